@@ -1,0 +1,50 @@
+# Two commands do all the set-up on a fresh Debian machine with Python 3.11:
+#   make quickstart   collect demos, train, evaluate, write a report
+#   make test         the test suite (what CI runs)
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+PIP    := $(VENV)/bin/pip
+TORCH_VERSION ?= 2.13.0
+EXTRAS ?= dev,adroit,onnx,slurm
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= egl
+
+.PHONY: install system-deps test quickstart bench clean
+
+# Debian libraries for headless MuJoCo rendering (EGL through Mesa) and a compiler for fpsample's sdist.
+system-deps:
+	@if command -v apt-get >/dev/null 2>&1; then \
+	  missing=""; \
+	  for p in libegl1 libgl1-mesa-dri libopengl0 libegl-mesa0 g++ ffmpeg; do \
+	    dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; \
+	  done; \
+	  if [ -n "$$missing" ]; then \
+	    echo "installing Debian packages:$$missing"; \
+	    (apt-get update -qq || sudo apt-get update -qq) && \
+	    (apt-get install -y -qq $$missing || sudo apt-get install -y -qq $$missing); \
+	  fi; \
+	fi
+
+$(VENV)/.installed: pyproject.toml
+	$(MAKE) system-deps
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip
+	# torch first and pinned: an unpinned resolve would pull a multi-GB CUDA build
+	$(PY) -c "import torch" 2>/dev/null || $(PIP) install -q torch==$(TORCH_VERSION)
+	$(PIP) install -q -e ".[$(EXTRAS)]"
+	touch $@
+
+install: $(VENV)/.installed
+
+test: install
+	$(PY) -m pytest -q
+
+quickstart: install
+	$(VENV)/bin/mamba-policy quickstart
+
+bench: install
+	$(PY) benchmarks/efficiency.py
+
+clean:
+	rm -rf $(VENV) build *.egg-info src/*.egg-info

@@ -1,0 +1,59 @@
+"""The `mamba-policy` command. Each subcommand lives in the module that does the job.
+
+A module joins the CLI by defining ``add_cli(subparsers)``, which registers its parser and sets
+``func`` to a callable taking the parsed namespace and returning an exit code. Modules are imported
+lazily only as far as needed to build the parsers, so `--help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# Order is the order shown in --help.
+COMMAND_MODULES = (
+    "mamba_policy.info",
+    "mamba_policy.collect",
+    "mamba_policy.show",
+    "mamba_policy.train",
+    "mamba_policy.evaluate",
+    "mamba_policy.quickstart",
+    "mamba_policy.bench",
+    "mamba_policy.doctor",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="mamba-policy",
+        description="3D diffusion policies (Mamba Policy, DP3) for robot manipulation: "
+        "collect demonstrations, train, evaluate, benchmark.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name == name:  # this command is not written yet
+                continue
+            raise
+        module.add_cli(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError) as err:
+        print(f"mamba-policy {args.command}: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
