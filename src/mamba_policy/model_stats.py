@@ -1,0 +1,55 @@
+"""Parameter and FLOP counts of a policy, shared by `info` and `bench`.
+
+FLOPs come from ``torch.utils.flop_counter`` (matmuls, convolutions, einsums and attention; 2 FLOPs per
+multiply-accumulate); elementwise work such as the scan's recurrence is not counted, as with the paper's
+hook-based counter. MACs are FLOPs / 2 — what the paper calls "GFLOPs".
+"""
+
+from __future__ import annotations
+
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from .config import PolicyConfig
+from .policy import DiffusionPolicy
+
+
+def count_params(policy: DiffusionPolicy) -> dict[str, int]:
+    denoiser = sum(p.numel() for p in policy.model.parameters())
+    encoder = sum(p.numel() for p in policy.encoder.parameters())
+    return {"denoiser": denoiser, "encoder": encoder, "total": denoiser + encoder}
+
+
+def _flops(fn) -> int:
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    return int(counter.get_total_flops())
+
+
+def count_flops(policy: DiffusionPolicy, batch: int = 1, num_points: int | None = None) -> dict[str, int]:
+    """FLOPs of one denoiser call and of the encoder for one observation history, at batch ``batch``."""
+    c: PolicyConfig = policy.config
+    dev = policy.device
+    P = num_points or c.num_points
+    x = torch.zeros(batch, c.horizon, c.action_dim, device=dev)
+    t = torch.zeros(batch, dtype=torch.long, device=dev)
+    cond = torch.zeros(batch, policy.encoder.output_dim * c.n_obs_steps, device=dev)
+    pc = torch.zeros(batch * c.n_obs_steps, P, 6 if c.use_pc_color else 3, device=dev)
+    pos = torch.zeros(batch * c.n_obs_steps, c.state_dim, device=dev)
+    with torch.no_grad():
+        denoiser = _flops(lambda: policy.model(x, t, cond))
+        encoder = _flops(lambda: policy.encoder(pc, pos))
+    steps = c.num_inference_steps
+    return {
+        "flops_per_denoiser_call": denoiser,
+        "macs_per_denoiser_call": denoiser // 2,
+        "flops_encoder": encoder,
+        "flops_per_chunk": steps * denoiser + encoder,
+        "macs_per_chunk": (steps * denoiser + encoder) // 2,
+    }
+
+
+def build_on_meta(config: PolicyConfig) -> DiffusionPolicy:
+    """Build a policy without allocating weights (fast even for DP3's 255 M parameters)."""
+    with torch.device("meta"):
+        return DiffusionPolicy(config)

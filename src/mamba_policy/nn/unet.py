@@ -1,0 +1,75 @@
+"""The conditional 1-D UNet over the action horizon, with a pluggable residual block (reference-spec §1.4).
+
+Wiring as the reference: len(down_dims) down levels of two blocks each (the last without downsampling),
+two mid blocks, len(down_dims)−1 up levels that all upsample, and the first level's skip never used.
+``simple=True`` gives Simple DP3's layout: one block per level and one mid block.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+
+from .blocks import BlockConfig, Conv1dBlock, Downsample1d, SinusoidalPosEmb, Upsample1d, build_block
+
+
+class ConditionalUnet1D(nn.Module):
+    def __init__(
+        self, action_dim: int, global_cond_dim: int, down_dims: list[int], block: BlockConfig,
+        diffusion_step_embed_dim: int = 128, simple: bool = False,
+    ) -> None:
+        super().__init__()
+        dsed = diffusion_step_embed_dim
+        self.diffusion_step_encoder = nn.Sequential(
+            SinusoidalPosEmb(dsed), nn.Linear(dsed, 4 * dsed), nn.Mish(), nn.Linear(4 * dsed, dsed)
+        )
+        cond_dim = dsed + global_cond_dim
+        dims = [action_dim, *down_dims]
+        pairs = list(zip(dims[:-1], dims[1:]))
+        per_level = 1 if simple else 2
+
+        def level(c_in: int, c_out: int, resample: nn.Module) -> nn.ModuleList:
+            blocks = [build_block(c_in, c_out, cond_dim, block)]
+            blocks += [build_block(c_out, c_out, cond_dim, block) for _ in range(per_level - 1)]
+            return nn.ModuleList([*blocks, resample])
+
+        self.down_modules = nn.ModuleList(
+            level(i, o, Downsample1d(o) if k < len(pairs) - 1 else nn.Identity())
+            for k, (i, o) in enumerate(pairs)
+        )
+        mid = down_dims[-1]
+        self.mid_modules = nn.ModuleList(build_block(mid, mid, cond_dim, block) for _ in range(per_level))
+        self.up_modules = nn.ModuleList(
+            level(2 * o, i, Upsample1d(i)) for i, o in reversed(pairs[1:])
+        )
+        self.final_conv = nn.Sequential(
+            Conv1dBlock(down_dims[0], down_dims[0], block.kernel_size, block.n_groups),
+            nn.Conv1d(down_dims[0], action_dim, 1),
+        )
+        self.horizon_multiple = 2 ** (len(down_dims) - 1)
+
+    def forward(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> Tensor:
+        """sample (B, T, Da), timestep (B,) or scalar, global_cond (B, C) → (B, T, Da)."""
+        x = sample.transpose(1, 2)
+        t = torch.as_tensor(timestep, device=x.device)
+        if t.dim() == 0:
+            t = t.expand(x.shape[0])
+        cond = torch.cat([self.diffusion_step_encoder(t), global_cond], dim=-1)
+        return self.forward_with_cond(x, cond).transpose(1, 2)
+
+    def forward_with_cond(self, x: Tensor, cond: Tensor) -> Tensor:
+        """Channels-first body, given the full FiLM condition [t_emb ‖ obs features]."""
+        skips = []
+        for *blocks, down in self.down_modules:
+            for blk in blocks:
+                x = blk(x, cond)
+            skips.append(x)
+            x = down(x)
+        for blk in self.mid_modules:
+            x = blk(x, cond)
+        for *blocks, up in self.up_modules:
+            x = torch.cat([x, skips.pop()], dim=1)
+            for blk in blocks:
+                x = blk(x, cond)
+            x = up(x)
+        return self.final_conv(x)

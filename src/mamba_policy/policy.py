@@ -1,0 +1,280 @@
+"""The diffusion policy: normalise → encode observations → denoise an action horizon → unnormalise.
+
+One class serves every preset (Mamba Policy, its ablations, DP3, Simple DP3); the preset only changes the
+denoiser's blocks. Checkpoints are a directory of ``config.json`` + ``model.safetensors`` +
+``normalizer.safetensors``; nothing is ever unpickled.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from collections import deque
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .config import PolicyConfig
+from .nn.encoders import DP3Encoder
+from .nn.unet import ConditionalUnet1D
+from .normalizer import LinearNormalizer
+
+OBS_KEYS = ("point_cloud", "agent_pos")
+CHECKPOINT_FORMAT = 1
+
+
+def _as_float_tensor(name: str, value: Any, device: torch.device) -> Tensor:
+    if isinstance(value, np.ndarray):
+        value = torch.from_numpy(value)
+    elif not isinstance(value, Tensor):
+        raise ValueError(f"{name} must be a torch.Tensor or numpy array, got {type(value).__name__}")
+    if not value.is_floating_point():
+        raise ValueError(f"{name} must be a floating-point array, got dtype {value.dtype}")
+    return value.to(device=device, dtype=torch.float32)
+
+
+class DiffusionPolicy(nn.Module):
+    def __init__(self, config: PolicyConfig, normalizer: LinearNormalizer | None = None) -> None:
+        super().__init__()
+        if config.state_dim is None or config.action_dim is None:
+            raise ValueError("PolicyConfig needs state_dim and action_dim: load it with task=... "
+                             "(e.g. load_policy_config('mamba_policy', task='metaworld/assembly'))")
+        T, To, Ta = config.horizon, config.n_obs_steps, config.n_action_steps
+        if not (1 <= To <= T and Ta >= 1 and To - 1 + Ta <= T):
+            raise ValueError(f"need 1 ≤ n_obs_steps ≤ horizon and n_obs_steps−1+n_action_steps ≤ horizon; "
+                             f"got horizon {T}, n_obs_steps {To}, n_action_steps {Ta}")
+        multiple = 2 ** (len(config.down_dims) - 1)
+        if T % multiple:
+            raise ValueError(f"horizon {T} must be divisible by {multiple} for {len(config.down_dims)} UNet levels")
+        if config.prediction_type not in ("sample", "epsilon"):
+            raise ValueError(f"prediction_type must be 'sample' or 'epsilon', got {config.prediction_type!r}")
+        self.config = config
+        self.encoder = DP3Encoder(config.state_dim, config.encoder_output_dim, tuple(config.state_mlp),
+                                  use_pc_color=config.use_pc_color)
+        self.model = ConditionalUnet1D(
+            config.action_dim, self.encoder.output_dim * To, list(config.down_dims), config.block,
+            diffusion_step_embed_dim=config.diffusion_step_embed_dim, simple=config.simple_unet,
+        )
+        self.normalizer = normalizer if normalizer is not None else LinearNormalizer()
+        self.noise_scheduler = self._make_scheduler()
+        self.reset()
+
+    # ------------------------------------------------------------------ diffusion
+
+    def _make_scheduler(self):
+        from diffusers import DDIMScheduler
+
+        c = self.config
+        sched = DDIMScheduler(
+            num_train_timesteps=c.num_train_timesteps, beta_schedule=c.beta_schedule,
+            clip_sample=c.clip_sample, set_alpha_to_one=True, steps_offset=0, prediction_type=c.prediction_type,
+        )
+        sched.set_timesteps(c.num_inference_steps)
+        return sched
+
+    def _ddim_step(self, model_out: Tensor, t: int, x: Tensor) -> Tensor:
+        sched = self.noise_scheduler
+        if not self.config.ddim_released_bug:
+            return sched.step(model_out, t, x).prev_sample
+        # diffusers 0.11.1 with x0 prediction used the raw model output in the direction term
+        # (huggingface/diffusers#1486): x_prev = √ᾱ_prev·clip(x̂0) + √(1−ᾱ_prev)·x̂0.
+        if self.config.prediction_type != "sample":
+            return sched.step(model_out, t, x).prev_sample
+        prev_t = t - sched.config.num_train_timesteps // sched.num_inference_steps
+        a_prev = sched.alphas_cumprod[prev_t] if prev_t >= 0 else sched.final_alpha_cumprod
+        x0 = model_out.clamp(-1, 1) if self.config.clip_sample else model_out
+        return a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * model_out
+
+    # ------------------------------------------------------------------ validation
+
+    def _check_obs(self, obs: Mapping[str, Any], min_steps: int, exact: bool) -> dict[str, Tensor]:
+        c, device = self.config, self.device
+        missing = [k for k in OBS_KEYS if k not in obs]
+        if missing:
+            raise ValueError(f"observation is missing key(s) {missing}; expected 'point_cloud' (B, To, P, "
+                             f"{6 if c.use_pc_color else 3}) and 'agent_pos' (B, To, {c.state_dim})")
+        pc = _as_float_tensor("point_cloud", obs["point_cloud"], device)
+        pos = _as_float_tensor("agent_pos", obs["agent_pos"], device)
+        steps = f"{c.n_obs_steps}" if exact else f"≥{min_steps}"
+        channels = 6 if c.use_pc_color else 3
+        if pc.dim() != 4 or pc.shape[-1] < channels or (exact and pc.shape[1] != min_steps) or pc.shape[1] < min_steps:
+            raise ValueError(f"point_cloud must have shape (B, {steps}, P, {channels}+), got {tuple(pc.shape)}")
+        if (pos.dim() != 3 or pos.shape[-1] != c.state_dim or pos.shape[:2] != pc.shape[:2]):
+            raise ValueError(f"agent_pos must have shape ({pc.shape[0]}, {pc.shape[1]}, {c.state_dim}) to match "
+                             f"point_cloud {tuple(pc.shape)}, got {tuple(pos.shape)}")
+        for name, t in (("point_cloud", pc), ("agent_pos", pos)):
+            if not torch.isfinite(t).all():
+                raise ValueError(f"{name} contains NaN or inf")
+        return {"point_cloud": pc, "agent_pos": pos}
+
+    # ------------------------------------------------------------------ networks
+
+    @property
+    def device(self) -> torch.device:
+        return next(self.model.parameters()).device
+
+    def encode_obs(self, obs: Mapping[str, Tensor]) -> Tensor:
+        """Normalised obs of the first To steps → global condition (B, To·(64+64))."""
+        To = self.config.n_obs_steps
+        pc = self.normalizer.normalize("point_cloud", obs["point_cloud"][:, :To])
+        pos = self.normalizer.normalize("agent_pos", obs["agent_pos"][:, :To])
+        B = pc.shape[0]
+        feats = self.encoder(pc.flatten(0, 1), pos.flatten(0, 1))
+        return feats.reshape(B, -1)
+
+    def compute_loss(self, batch: Mapping[str, Any], noise: Tensor | None = None,
+                     timesteps: Tensor | None = None) -> Tensor:
+        """MSE of the denoiser's target (x0 for 'sample', ε for 'epsilon') on a batch of windows.
+
+        batch: point_cloud (B, ≥To, P, 3), agent_pos (B, ≥To, Ds), action (B, T, Da).
+        """
+        c = self.config
+        obs = self._check_obs(batch, c.n_obs_steps, exact=False)
+        if "action" not in batch:
+            raise ValueError(f"batch is missing key 'action'; expected shape (B, {c.horizon}, {c.action_dim})")
+        action = _as_float_tensor("action", batch["action"], self.device)
+        B = obs["point_cloud"].shape[0]
+        if tuple(action.shape) != (B, c.horizon, c.action_dim):
+            raise ValueError(f"action must have shape ({B}, {c.horizon}, {c.action_dim}), got {tuple(action.shape)}")
+        if not torch.isfinite(action).all():
+            raise ValueError("action contains NaN or inf")
+        x0 = self.normalizer.normalize("action", action)
+        cond = self.encode_obs(obs)
+        if noise is None:
+            noise = torch.randn_like(x0)
+        if timesteps is None:
+            timesteps = torch.randint(0, c.num_train_timesteps, (B,), device=x0.device)
+        noisy = self.noise_scheduler.add_noise(x0, noise, timesteps)
+        pred = self.model(noisy, timesteps, cond)
+        target = x0 if c.prediction_type == "sample" else noise
+        return F.mse_loss(pred, target)
+
+    @torch.no_grad()
+    def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,
+                           generator: torch.Generator | None = None) -> Tensor:
+        """The whole denoised horizon (B, T, Da), unnormalised. obs holds exactly To steps."""
+        c = self.config
+        obs = self._check_obs(obs, c.n_obs_steps, exact=True)
+        B = obs["point_cloud"].shape[0]
+        cond = self.encode_obs(obs)
+        shape = (B, c.horizon, c.action_dim)
+        if noise is None:
+            noise = torch.randn(shape, generator=generator, device=self.device if generator is None else "cpu")
+        elif tuple(noise.shape) != shape:
+            raise ValueError(f"noise must have shape {shape}, got {tuple(noise.shape)}")
+        x = noise.to(self.device, torch.float32)
+        for t in self.noise_scheduler.timesteps.tolist():
+            x = self._ddim_step(self.model(x, torch.full((B,), t, device=self.device), cond), t, x)
+        return self.normalizer.unnormalize("action", x)
+
+    def predict_action_chunk(self, obs: Mapping[str, Any], noise: Tensor | None = None,
+                             generator: torch.Generator | None = None) -> Tensor:
+        """Ta actions (B, Ta, Da) starting at the current (last observed) step."""
+        start = self.config.n_obs_steps - 1
+        return self.predict_trajectory(obs, noise, generator)[:, start:start + self.config.n_action_steps]
+
+    # ------------------------------------------------------------------ closed-loop use
+
+    def reset(self) -> None:
+        """Forget the observation history and the queued actions (call at each episode start)."""
+        self._obs_history: deque = deque(maxlen=self.config.n_obs_steps)
+        self._action_queue: deque = deque()
+
+    def select_action(self, obs: Mapping[str, Any], generator: torch.Generator | None = None) -> Tensor:
+        """One observation step in, one action out; a new chunk is predicted when the queue runs dry.
+
+        obs: point_cloud (P, 3) or (B, P, 3), agent_pos (Ds,) or (B, Ds). After ``reset`` the first
+        observation is repeated to fill the history, as DP3's multi-step wrapper does.
+        """
+        missing = [k for k in OBS_KEYS if k not in obs]
+        if missing:
+            raise ValueError(f"observation is missing key(s) {missing}")
+        pc = _as_float_tensor("point_cloud", obs["point_cloud"], self.device)
+        pos = _as_float_tensor("agent_pos", obs["agent_pos"], self.device)
+        unbatched = pc.dim() == 2
+        if unbatched:
+            pc, pos = pc.unsqueeze(0), pos.unsqueeze(0)
+        if pc.dim() != 3 or pos.dim() != 2:
+            raise ValueError(f"select_action takes one step: point_cloud (P, 3) or (B, P, 3) and agent_pos (Ds,) "
+                             f"or (B, Ds); got {tuple(pc.shape)} and {tuple(pos.shape)}")
+        if not self._obs_history:
+            for _ in range(self.config.n_obs_steps - 1):
+                self._obs_history.append((pc, pos))
+        self._obs_history.append((pc, pos))
+        if not self._action_queue:
+            stacked = {"point_cloud": torch.stack([h[0] for h in self._obs_history], 1),
+                       "agent_pos": torch.stack([h[1] for h in self._obs_history], 1)}
+            chunk = self.predict_action_chunk(stacked, generator=generator)
+            self._action_queue.extend(chunk.unbind(1))
+        action = self._action_queue.popleft()
+        return action[0] if unbatched else action
+
+    # ------------------------------------------------------------------ save / load
+
+    def save_pretrained(self, directory: str | os.PathLike) -> Path:
+        """Write config.json, model.safetensors and normalizer.safetensors atomically into ``directory``."""
+        from safetensors.torch import save_file
+
+        if not self.normalizer.keys:
+            raise ValueError("the normalizer is not fitted; fit it on the demonstrations before saving")
+        target = Path(directory)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+        try:
+            state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()
+                     if not k.startswith("normalizer.")}
+            save_file(state, str(tmp / "model.safetensors"), metadata={"format": "pt"})
+            save_file(self.normalizer.to_tensors(), str(tmp / "normalizer.safetensors"))
+            meta = {"format_version": CHECKPOINT_FORMAT, "policy": self.config.to_dict()}
+            (tmp / "config.json").write_text(json.dumps(meta, indent=2))
+            _replace_dir(tmp, target)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return target
+
+    @classmethod
+    def from_pretrained(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu"
+                        ) -> "DiffusionPolicy":
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        root = Path(directory)
+        for name in ("config.json", "model.safetensors", "normalizer.safetensors"):
+            if not (root / name).is_file():
+                raise FileNotFoundError(f"{root} is not a policy checkpoint: {name} is missing")
+        try:
+            meta = json.loads((root / "config.json").read_text())
+            config = PolicyConfig.from_dict(meta["policy"])
+        except (json.JSONDecodeError, KeyError, ValueError) as err:
+            raise ValueError(f"{root / 'config.json'} is not a valid policy config: {err}") from None
+        try:
+            normalizer = LinearNormalizer.from_tensors(load_file(str(root / "normalizer.safetensors")))
+            state = load_file(str(root / "model.safetensors"), device=str(map_location))
+        except (SafetensorError, OSError) as err:
+            raise ValueError(f"{root}: cannot read safetensors file: {err}") from None
+        policy = cls(config, normalizer)
+        result = policy.load_state_dict(state, strict=False)
+        missing = [k for k in result.missing_keys if not k.startswith("normalizer.")]
+        if missing or result.unexpected_keys:
+            raise ValueError(f"{root / 'model.safetensors'} does not match the config: "
+                             f"missing {missing[:5]}, unexpected {result.unexpected_keys[:5]}")
+        return policy.to(map_location)
+
+
+def _replace_dir(new: Path, target: Path) -> None:
+    """Swap a finished temporary directory into place, so a reader never sees a half-written one."""
+    if target.exists():
+        old = target.with_name(f".{target.name}.old-{os.getpid()}")
+        os.replace(target, old)
+        os.replace(new, target)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(new, target)
