@@ -1,0 +1,218 @@
+"""The demonstration file: a zarr group with ``data/<array>`` (first axis = steps) and ``meta/episode_ends``.
+
+Reads zarr v3 files written here and zarr v2 files written by DP3 (numcodecs Blosc). The whole buffer is
+loaded into numpy once: reading windows from zarr costs about 1 ms per array, from numpy about 1 us.
+Writing is atomic: a temporary directory next to the target, renamed into place when complete.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+DATA_GROUP = "data"
+EPISODE_ENDS = "meta/episode_ends"
+CHUNK_STEPS = 100  # as DP3
+
+
+@dataclass
+class ReplayBuffer:
+    """Arrays of all steps of all episodes, in memory.
+
+    `data` maps names (``point_cloud``, ``state``, ``action``, ``full_state``, ...) to arrays whose first
+    axis is the step; episode ``i`` is ``[episode_ends[i-1], episode_ends[i])``.
+    """
+
+    data: dict[str, np.ndarray]
+    episode_ends: np.ndarray
+    attrs: dict[str, Any] = field(default_factory=dict)
+    path: str = "<memory>"
+
+    def __post_init__(self) -> None:
+        self.episode_ends = np.asarray(self.episode_ends)
+        validate(self.data, self.episode_ends, self.path)
+        self.episode_ends = self.episode_ends.astype(np.int64)
+
+    # -- reading -------------------------------------------------------------------------------------------
+    @classmethod
+    def load(cls, path: str | os.PathLike, keys: Sequence[str] | None = None) -> "ReplayBuffer":
+        """Open a zarr v2 or v3 directory and load `keys` of ``data/`` (all arrays when None) into numpy."""
+        import zarr
+
+        p = Path(path)
+        if not p.exists():
+            raise FileNotFoundError(f"no dataset at {p}")
+        try:
+            root = zarr.open_group(str(p), mode="r")
+        except Exception as err:  # noqa: BLE001 - zarr raises several types for non-zarr directories
+            raise ValueError(f"{p} is not a zarr group: {err}") from err
+        if DATA_GROUP not in root:
+            raise ValueError(f"{p} has no '{DATA_GROUP}' group (expected data/point_cloud, data/state, ...)")
+        data_group = root[DATA_GROUP]
+        available = sorted(name for name, _ in data_group.arrays())
+        names = available if keys is None else list(keys)
+        missing = [k for k in names if k not in available]
+        if missing:
+            raise ValueError(f"{p} has no array data/{missing[0]} (it has: {', '.join(available) or 'none'})")
+        try:
+            ends = root[EPISODE_ENDS]
+        except KeyError:
+            raise ValueError(f"{p} has no array {EPISODE_ENDS}") from None
+        arrays = {k: _read(p, f"{DATA_GROUP}/{k}", data_group[k]) for k in names}
+        episode_ends = _read(p, EPISODE_ENDS, ends)
+        return cls(arrays, episode_ends, attrs=dict(root.attrs), path=str(p))
+
+    # -- views ---------------------------------------------------------------------------------------------
+    @property
+    def n_steps(self) -> int:
+        """Total steps over all episodes."""
+        return int(self.episode_ends[-1])
+
+    @property
+    def n_episodes(self) -> int:
+        """Number of episodes."""
+        return int(len(self.episode_ends))
+
+    @property
+    def episode_starts(self) -> np.ndarray:
+        """First step of each episode."""
+        return np.concatenate([[0], self.episode_ends[:-1]]).astype(np.int64)
+
+    @property
+    def episode_lengths(self) -> np.ndarray:
+        """Steps in each episode."""
+        return np.diff(np.concatenate([[0], self.episode_ends])).astype(np.int64)
+
+    def episode_slice(self, i: int) -> slice:
+        """Step range of episode `i` (negative counts from the end)."""
+        n = self.n_episodes
+        if not -n <= i < n:
+            raise ValueError(f"{self.path} has {n} episodes; episode {i} does not exist")
+        i %= n
+        return slice(int(self.episode_starts[i]), int(self.episode_ends[i]))
+
+    def episode(self, i: int) -> dict[str, np.ndarray]:
+        """All arrays of episode `i`."""
+        s = self.episode_slice(i)
+        return {k: v[s] for k, v in self.data.items()}
+
+    # -- writing -------------------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike, *, overwrite: bool = False) -> Path:
+        """Write as zarr v3 (Blosc zstd, 100-step chunks), atomically."""
+        return write_zarr(path, self.data, self.episode_ends, self.attrs, overwrite=overwrite)
+
+
+def validate(data: Mapping[str, np.ndarray], episode_ends: np.ndarray, path: str) -> None:
+    """Raise ValueError naming the file and array when the buffer is inconsistent."""
+    ends = np.asarray(episode_ends)
+    if ends.ndim != 1 or ends.size == 0:
+        raise ValueError(f"{path}: {EPISODE_ENDS} must be a non-empty 1-D array, got shape {ends.shape}")
+    if not np.issubdtype(ends.dtype, np.integer):
+        raise ValueError(f"{path}: {EPISODE_ENDS} must hold integers, got dtype {ends.dtype}")
+    steps = np.diff(np.concatenate([[0], ends]))
+    if np.any(steps <= 0):
+        bad = int(np.flatnonzero(steps <= 0)[0])
+        raise ValueError(
+            f"{path}: {EPISODE_ENDS} must be strictly increasing and positive; "
+            f"entry {bad} is {int(ends[bad])} after {int(ends[bad - 1]) if bad else 0}"
+        )
+    if not data:
+        raise ValueError(f"{path}: no arrays under {DATA_GROUP}/")
+    n = int(ends[-1])
+    for name, arr in data.items():
+        if arr.ndim == 0 or arr.shape[0] != n:
+            length = arr.shape[0] if arr.ndim else "a scalar"
+            raise ValueError(
+                f"{path}: array {DATA_GROUP}/{name} has {length} steps but {EPISODE_ENDS} ends at {n}"
+            )
+        if np.issubdtype(arr.dtype, np.floating):
+            finite = np.isfinite(arr.reshape(n, -1)).all(axis=1)
+            if not finite.all():
+                step = int(np.flatnonzero(~finite)[0])
+                episode = int(np.searchsorted(ends, step, side="right"))
+                raise ValueError(
+                    f"{path}: array {DATA_GROUP}/{name} has NaN or inf at step {step} (episode {episode})"
+                )
+
+
+def _read(path: Path, name: str, arr: Any) -> np.ndarray:
+    """Read a whole zarr array, turning codec and chunk errors into a message naming file and array."""
+    try:
+        return np.asarray(arr[...])
+    except Exception as err:  # noqa: BLE001 - any decode failure means a corrupt file
+        raise ValueError(f"{path}: cannot read array {name}: {type(err).__name__}: {err}") from err
+
+
+def write_zarr(
+    path: str | os.PathLike,
+    data: Mapping[str, np.ndarray],
+    episode_ends: Iterable[int],
+    attrs: Mapping[str, Any] | None = None,
+    *,
+    overwrite: bool = False,
+) -> Path:
+    """Write a replay buffer as zarr v3, atomically; an existing target is replaced only with `overwrite`.
+
+    The arrays go to a hidden temporary directory next to the target, which is renamed into place only
+    after every array is written, so an interrupted run never leaves a half dataset at `path`.
+    """
+    import zarr
+    from zarr.codecs import BloscCodec
+
+    target = Path(path)
+    ends = np.asarray(list(episode_ends), dtype=np.int64)
+    validate(data, ends, str(target))
+    if target.exists() and not overwrite:
+        raise ValueError(f"{target} already exists; pass overwrite=True (--overwrite) to replace it")
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = target.parent / f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    try:
+        root = zarr.open_group(str(tmp), mode="w", zarr_format=3)
+        group = root.create_group(DATA_GROUP)
+        codec = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")
+        for name, arr in data.items():
+            arr = np.ascontiguousarray(arr)
+            chunks = (min(CHUNK_STEPS, arr.shape[0]),) + arr.shape[1:]
+            group.create_array(name, data=arr, chunks=chunks, compressors=codec)
+        meta = root.create_group("meta")
+        meta.create_array("episode_ends", data=ends, chunks=(len(ends),), compressors=codec)
+        root.attrs.update(_jsonable(dict(attrs or {})))
+        _replace(tmp, target)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def _replace(tmp: Path, target: Path) -> None:
+    """Move `tmp` to `target`; an old target is moved aside first and deleted only after the swap."""
+    if not target.exists():
+        os.replace(tmp, target)
+        return
+    old = target.parent / f".{target.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    os.replace(target, old)
+    try:
+        os.replace(tmp, target)
+    except BaseException:
+        os.replace(old, target)
+        raise
+    shutil.rmtree(old, ignore_errors=True)
+
+
+def _jsonable(value: Any) -> Any:
+    """numpy scalars and tuples -> plain JSON types, for zarr attributes."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
