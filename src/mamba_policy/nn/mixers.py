@@ -41,34 +41,40 @@ def selective_scan(
 
     x, dt: (b, L, c); A: (c, n); B, C: (b, L, n); D: (c,); state: (b, c, n) carried in from earlier steps.
     Returns y (b, L, c) and, if asked, the final state. dt must already be positive (softplus applied).
+
+    Each step discretises its own slice (from ``unbind``) and reduces its state against C at once, so no
+    (b, L, c, n) tensor is ever built and each step's backward touches only its own slice.
     """
     L = x.shape[1]
+    dtx = dt * x
     if L == 1 and state is None and not return_state:
         # One step from a zero state: h = dt·x⊗B, so y = dt·x·(B·C) without building h.
-        y = (dt * x) * (B * C).sum(-1, keepdim=True)
+        y = dtx * (B * C).sum(-1, keepdim=True)
     else:
-        dA = torch.exp(dt.unsqueeze(-1) * A)  # (b, L, c, n)
-        dBx = (dt * x).unsqueeze(-1) * B.unsqueeze(2)  # (b, L, c, n)
         h = state
-        hs = []
-        for a_t, b_t in zip(dA.unbind(1), dBx.unbind(1)):
-            h = b_t if h is None else a_t * h + b_t
-            hs.append(h)
-        H = torch.stack(hs, dim=1)  # (b, L, c, n)
-        y = torch.einsum("blcn,bln->blc", H, C)
+        ys = []
+        for dt_t, u_t, b_t, c_t in zip(dt.unbind(1), dtx.unbind(1), B.unbind(1), C.unbind(1)):
+            inc = u_t.unsqueeze(-1) * b_t.unsqueeze(1)  # (b, c, n)
+            h = inc if h is None else torch.exp(dt_t.unsqueeze(-1) * A) * h + inc
+            ys.append(torch.bmm(h, c_t.unsqueeze(-1)).squeeze(-1))
+        y = torch.stack(ys, dim=1)
     if D is not None:
         y = y + x * D
-    return (y, hs[-1]) if return_state else y
+    return (y, h) if return_state else y
 
 
 def naive_selective_scan(x, dt, A, B, C, D=None):
-    """The textbook loop with ``x[:, t]`` indexing; kept only as the benchmark's reference point."""
+    """The common textbook scan (transformers' and mamba_ssm's reference loops): discretise the whole
+    sequence into (b, L, c, n) tensors, then step with ``[:, t]`` indexing. Kept as the benchmark's
+    reference point; its backward writes a full-size gradient for every step."""
     b, L, c = x.shape
+    dA = torch.exp(dt.unsqueeze(-1) * A)
+    dBx = (dt * x).unsqueeze(-1) * B.unsqueeze(2)
     h = x.new_zeros(b, c, A.shape[1])
     ys = []
     for t in range(L):
-        h = torch.exp(dt[:, t, :, None] * A) * h + (dt[:, t] * x[:, t])[..., None] * B[:, t, None, :]
-        ys.append((h * C[:, t, None, :]).sum(-1))
+        h = dA[:, t] * h + dBx[:, t]
+        ys.append(torch.matmul(h, C[:, t].unsqueeze(-1)).squeeze(-1))
     y = torch.stack(ys, 1)
     return y + x * D if D is not None else y
 
@@ -115,6 +121,8 @@ class MambaState:
 
 class Mamba(nn.Module):
     """Mamba-1 mixer with ``mamba_ssm.modules.mamba_simple.Mamba``'s parameters (d_state 16, d_conv 4, expand 2)."""
+
+    scan = staticmethod(selective_scan)  # swappable, e.g. for the naive scan in benchmarks/mixers.py
 
     def __init__(
         self, d_model: int, d_state: int = 16, d_conv: int = 4, expand: int = 2,
@@ -166,7 +174,7 @@ class Mamba(nn.Module):
             ).transpose(1, 2)
         else:
             dt = F.softplus(dt_proj(dt))
-            y = selective_scan(x, dt, A, B, C, D)
+            y = self.scan(x, dt, A, B, C, D)
         return y * F.silu(z)
 
     def forward(self, u: Tensor) -> Tensor:
