@@ -34,12 +34,15 @@ ACTION_DIM = 4
 
 # World frame: table top at z = 0 spanning x in [-0.7, 0.7], y in [0.2, 1.0]; 12 cm retaining walls on its
 # border (inner faces at x = +-0.68, y = 0.22 and y = 0.98); floor at z = -0.913; robot base at the origin.
-# The box keeps the table top inside the walls, the arm above it and the objects; it drops the floor,
-# the walls, the robot's pedestal and controller box. Measured over 3 resets of all 50 tasks: 100 % of
-# the object/arm pixels kept for 39 tasks; the rest lose only the backs of fixtures that stand beyond
-# y = 0.97 (coffee machine, door frame, drawer case, button box: 80-98 % kept). See docs/metaworld.md.
-DEFAULT_CROP = CropBox(low=(-0.67, 0.23, -0.005), high=(0.67, 0.97, 1.0))
-TASK_CROPS: dict[str, CropBox] = {}  # per-task overrides; none needed so far
+# The box keeps the arm and the objects above the table and drops the floor, the walls, the robot's
+# pedestal and the table top itself (3 mm above it), so farthest point sampling spends its points on
+# what moves rather than on a flat plane. DP3's hand-tuned box (in its own frame) also ends at the table
+# plane. Fixtures standing beyond y = 0.97 (coffee machine, door frame, button box, drawer case) lose
+# their backs. `benchmarks/metaworld_crop.py` measures, for every task, what the box keeps.
+DEFAULT_CROP = CropBox(low=(-0.67, 0.23, 0.003), high=(0.67, 0.97, 1.0))
+# Two tasks use a scene whose table top (with a hole) is at z = 0.05.
+_RAISED_TABLE = CropBox(low=(-0.67, 0.23, 0.053), high=(0.67, 0.97, 1.0))
+TASK_CROPS: dict[str, CropBox] = {"hand-insert": _RAISED_TABLE, "sweep-into": _RAISED_TABLE}
 
 
 def task_name(task_id: str) -> str:

@@ -112,10 +112,13 @@ def depth_to_world(
 def farthest_point_sample(
     points: np.ndarray, num_points: int, method: FpsMethod = "bucket", *, warn: bool = True
 ) -> np.ndarray:
-    """Pick `num_points` rows of `points` (N, D) by farthest point sampling on xyz, starting at row 0.
+    """Pick `num_points` rows of `points` (N, D) by farthest point sampling on xyz.
 
-    The start index is fixed, so the result is deterministic. When N < num_points all points are kept
-    and zeros are appended (as the reference does), with a :class:`PointCloudPaddingWarning`.
+    ``exact`` is vanilla FPS starting at row 0 (the reference's rule). ``bucket`` is fpsample's
+    KD-tree bucket FPS (QuickFPS): a different but equally even selection (same coverage radius on
+    MetaWorld clouds) at about 1/8 of the time. Both are deterministic: the start index is fixed (for
+    ``bucket`` it indexes fpsample's internal tree order). When N < num_points all points are kept and
+    zeros are appended (as the reference does), with a :class:`PointCloudPaddingWarning`.
     """
     import fpsample
 
