@@ -156,6 +156,10 @@ class DiffusionPolicy(nn.Module):
         target = x0 if c.prediction_type == "sample" else noise
         return F.mse_loss(pred, target)
 
+    def forward(self, batch: Mapping[str, Any]) -> Tensor:
+        """The training loss; ``forward`` so that DistributedDataParallel wraps it."""
+        return self.compute_loss(batch)
+
     @torch.no_grad()
     def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,
                            generator: torch.Generator | None = None) -> Tensor:

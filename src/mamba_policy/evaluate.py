@@ -1,0 +1,358 @@
+"""`mamba-policy eval`: closed-loop rollouts of a policy in K parallel environment processes.
+
+Each environment process runs DP3's multi-step semantics (:class:`ChunkedEnv`): it keeps the last To
+observations (the first one repeated after a reset) and executes a whole action chunk open-loop. The
+parent batches the policy over the environments that are still running. Episode i always gets the same
+simulator seed and its own noise generator, so results do not depend on how many processes ran them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from functools import partial
+from pathlib import Path
+from typing import Any, Callable, Protocol
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+POLICY_KEYS = ("point_cloud", "agent_pos")
+
+
+def eval_seed(base_seed: int, index: int) -> int:
+    """Simulator seed of evaluation episode ``index``: a stream apart from the demo seeds."""
+    return int(np.random.SeedSequence([10**6 + int(base_seed), int(index)]).generate_state(1, np.uint32)[0])
+
+
+def wilson_interval(successes: float, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a success rate (sound at 0% and 100%, unlike the normal one)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+# ------------------------------------------------------------------------------------------------ envs
+
+
+def make_task_env(task: str, num_points: int, **kwargs: Any) -> gym.Env:
+    """The simulator of a task id, for evaluation (terminates at the first success where that is the rule)."""
+    suite = task.split("/", 1)[0]
+    if suite == "metaworld":
+        from .sim.metaworld import MetaWorldEnv
+
+        return MetaWorldEnv(task, num_points, terminate_on_success=True, **kwargs)
+    if suite == "adroit":
+        from .sim.adroit import AdroitEnv  # type: ignore[import-not-found]
+
+        return AdroitEnv(task, num_points, **kwargs)
+    raise ValueError(f"no simulator for task {task!r}")
+
+
+class ChunkedEnv(gym.Env):
+    """An env that takes an action chunk (Ta, Da) per step and returns the last To observations.
+
+    Stepping an episode that is over is a no-op, so a vector of these can step in lock-step while
+    some of its members wait for their next episode.
+    """
+
+    def __init__(self, env_fn: Callable[[], gym.Env], n_obs_steps: int, n_action_steps: int) -> None:
+        super().__init__()
+        self.env = env_fn()
+        self.To = n_obs_steps
+        space = self.env.observation_space
+        self.observation_space = gym.spaces.Dict({
+            k: gym.spaces.Box(-np.inf, np.inf, (n_obs_steps, *space[k].shape), np.float32) for k in POLICY_KEYS
+        })
+        a = self.env.action_space
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (n_action_steps, *a.shape), np.float32)
+        self.record = False
+        self._frames: list[np.ndarray] = []
+        self._history: list[dict] = []
+        self._done = True
+        self._info: dict = {}
+
+    def _stacked(self) -> dict[str, np.ndarray]:
+        return {k: np.stack([h[k] for h in self._history[-self.To:]]) for k in POLICY_KEYS}
+
+    def _push(self, obs: dict) -> None:
+        self._history.append({k: obs[k] for k in POLICY_KEYS})
+        del self._history[: -self.To]
+        if self.record:
+            self._frames.append(self.env.render())
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        obs, info = self.env.reset(seed=seed)
+        self._history, self._frames = [], []
+        for _ in range(self.To):
+            self._history.append({k: obs[k] for k in POLICY_KEYS})
+        if self.record:
+            self._frames.append(self.env.render())
+        self._done, self._reward, self._steps, self._success = False, 0.0, 0, False
+        return self._stacked(), {"episode_success": False, "steps": 0, "reward": 0.0}
+
+    def step(self, actions: np.ndarray):
+        terminated = truncated = False
+        if not self._done:
+            for a in np.asarray(actions):
+                obs, r, terminated, truncated, info = self.env.step(a)
+                self._reward += r
+                self._steps += 1
+                self._success = self._success or bool(info.get("episode_success", info.get("success", False)))
+                self._push(obs)
+                if terminated or truncated:
+                    self._done = True
+                    break
+        info = {"episode_success": self._success, "steps": self._steps, "reward": self._reward}
+        return self._stacked(), 0.0, self._done and terminated, self._done and not terminated, info
+
+    def take_frames(self) -> list[np.ndarray]:
+        frames, self._frames = self._frames, []
+        return frames
+
+    def close(self) -> None:
+        self.env.close()
+
+
+# ------------------------------------------------------------------------------------------------ policies
+
+
+class ChunkPolicy(Protocol):
+    n_obs_steps: int
+    n_action_steps: int
+
+    def act(self, obs: dict[str, np.ndarray], generators: list[torch.Generator]) -> np.ndarray: ...
+
+
+class DiffusionChunkPolicy:
+    """Adapter: a DiffusionPolicy as a batched chunk policy with one noise generator per episode."""
+
+    def __init__(self, policy) -> None:
+        self.policy = policy.eval()
+        c = policy.config
+        self.n_obs_steps, self.n_action_steps = c.n_obs_steps, c.n_action_steps
+        self.noise_shape = (c.horizon, c.action_dim)
+
+    def act(self, obs, generators):
+        noise = torch.stack([torch.randn(self.noise_shape, generator=g) for g in generators])
+        with torch.inference_mode():
+            chunk = self.policy.predict_action_chunk(
+                {k: torch.from_numpy(np.ascontiguousarray(obs[k])) for k in POLICY_KEYS}, noise=noise)
+        return chunk.cpu().numpy()
+
+
+@dataclass
+class ConstantChunkPolicy:
+    """Always the same action (e.g. the mean demo action): the baseline that tells whether a task needs perception."""
+
+    action: np.ndarray
+    n_obs_steps: int = 2
+    n_action_steps: int = 3
+
+    def act(self, obs, generators):
+        return np.broadcast_to(self.action, (len(generators), self.n_action_steps, len(self.action))).copy()
+
+
+# ------------------------------------------------------------------------------------------------ rollouts
+
+
+@dataclass
+class EvalResult:
+    task: str
+    per_episode: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+    chunk_ms: list[float] = field(default_factory=list)
+    videos: list[str] = field(default_factory=list)
+
+    @property
+    def success_rate(self) -> float:
+        return float(np.mean([e["success"] for e in self.per_episode])) if self.per_episode else 0.0
+
+    def aggregated(self) -> dict[str, Any]:
+        n = len(self.per_episode)
+        lo, hi = wilson_interval(sum(e["success"] for e in self.per_episode), n)
+        lat = np.asarray(self.chunk_ms) if self.chunk_ms else np.zeros(1)
+        return {"success_rate": self.success_rate, "ci95": [lo, hi], "episodes": n, "seconds": self.seconds,
+                "chunk_ms_p50": float(np.percentile(lat, 50)), "chunk_ms_p95": float(np.percentile(lat, 95))}
+
+
+def rollout(policy: ChunkPolicy, task: str, episodes: int, *, envs: int = 1, seed: int = 0,
+            num_points: int = 512, video_episodes: int = 0, progress: bool = True,
+            env_kwargs: dict | None = None) -> tuple[EvalResult, dict[int, list[np.ndarray]]]:
+    """Run ``episodes`` episodes in ``envs`` processes; returns the result and the recorded frames."""
+    from tqdm.auto import tqdm
+
+    if episodes <= 0 or envs <= 0:
+        raise ValueError(f"episodes and envs must be positive, got {episodes} and {envs}")
+    envs = min(envs, episodes)
+    env_fn = partial(make_task_env, task, num_points, **(env_kwargs or {}))
+    fns = [partial(ChunkedEnv, env_fn, policy.n_obs_steps, policy.n_action_steps) for _ in range(envs)]
+    t0 = time.perf_counter()
+    vec = gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=gym.vector.AutoresetMode.DISABLED,
+                                    shared_memory=True)
+    result = EvalResult(task)
+    frames: dict[int, list[np.ndarray]] = {}
+    try:
+        seeds = [eval_seed(seed, i) for i in range(episodes)]
+        slot_ep = list(range(envs))
+        next_ep = envs
+        if video_episodes:
+            vec.set_attr("record", [e < video_episodes for e in slot_ep])
+        obs, _ = vec.reset(seed=[seeds[e] for e in slot_ep])
+        gens = [torch.Generator().manual_seed(seeds[e]) for e in slot_ep]
+        records: dict[int, dict] = {}
+        bar = tqdm(total=episodes, desc=f"eval {task}", disable=not progress, leave=False)
+        while any(e is not None for e in slot_ep):
+            active = [i for i, e in enumerate(slot_ep) if e is not None]
+            t_inf = time.perf_counter()
+            chunk = policy.act({k: obs[k][active] for k in POLICY_KEYS}, [gens[i] for i in active])
+            result.chunk_ms.append((time.perf_counter() - t_inf) * 1e3)
+            actions = np.zeros(vec.action_space.shape, np.float32)
+            actions[active] = chunk
+            obs, _, term, trunc, info = vec.step(actions)
+            done = [i for i in active if term[i] or trunc[i]]
+            if not done:
+                continue
+            if video_episodes:
+                taken = vec.call("take_frames")
+            reset_seeds: list[int | None] = [None] * envs
+            for i in done:
+                e = slot_ep[i]
+                records[e] = {"index": e, "seed": seeds[e], "success": bool(info["episode_success"][i]),
+                              "steps": int(info["steps"][i]), "reward": float(info["reward"][i])}
+                if video_episodes and e < video_episodes:
+                    frames[e] = taken[i]
+                bar.update(1)
+                if next_ep < episodes:
+                    slot_ep[i] = next_ep
+                    reset_seeds[i] = seeds[next_ep]
+                    gens[i] = torch.Generator().manual_seed(seeds[next_ep])
+                    next_ep += 1
+                else:
+                    slot_ep[i] = None
+            mask = np.array([s is not None for s in reset_seeds])
+            if mask.any():
+                if video_episodes:
+                    vec.set_attr("record", [e is not None and e < video_episodes for e in slot_ep])
+                new_obs, _ = vec.reset(seed=reset_seeds, options={"reset_mask": mask})
+                for k in POLICY_KEYS:
+                    obs[k][mask] = new_obs[k][mask]
+        bar.close()
+        result.per_episode = [records[e] for e in range(episodes)]
+    finally:
+        vec.close()
+    result.seconds = time.perf_counter() - t0
+    return result, frames
+
+
+def _package_versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("mamba-policy", "torch", "numpy", "mujoco", "metaworld", "gymnasium", "diffusers"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            pass
+    return out
+
+
+def write_videos(frames: dict[int, list[np.ndarray]], out_dir: Path, fps: int = 20) -> list[str]:
+    """An mp4 per recorded episode and one PNG strip of evenly spaced frames from each."""
+    import imageio.v2 as imageio
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for e, fr in sorted(frames.items()):
+        path = out_dir / f"episode_{e:03d}.mp4"
+        imageio.mimsave(path, fr, fps=fps, macro_block_size=1)
+        paths.append(str(path))
+    if frames:
+        cols = 6
+        fig, axes = plt.subplots(len(frames), cols, figsize=(2 * cols, 2 * len(frames)), squeeze=False)
+        for row, (e, fr) in enumerate(sorted(frames.items())):
+            picks = np.linspace(0, len(fr) - 1, cols).round().astype(int)
+            for col, k in enumerate(picks):
+                ax = axes[row, col]
+                ax.imshow(fr[k])
+                ax.set_xticks([]), ax.set_yticks([])
+                ax.set_title(f"ep {e} step {k}", fontsize=7)
+        fig.tight_layout()
+        strip = out_dir / "frames.png"
+        fig.savefig(strip, dpi=90)
+        plt.close(fig)
+        paths.append(str(strip))
+    return paths
+
+
+def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs: int = 1, seed: int = 0,
+                        video: bool = False, video_episodes: int = 3, out: str | os.PathLike | None = None,
+                        task: str | None = None, num_points: int | None = None, progress: bool = True) -> dict:
+    """Evaluate a saved policy and write ``eval_info.json`` (and videos) next to it or into ``out``."""
+    from .policy import DiffusionPolicy
+
+    policy = DiffusionPolicy.from_pretrained(checkpoint)
+    task = task or policy.config.task
+    if task is None:
+        raise ValueError(f"{checkpoint} does not say which task it was trained on; pass --task")
+    result, frames = rollout(DiffusionChunkPolicy(policy), task, episodes, envs=envs, seed=seed,
+                             num_points=num_points or policy.config.num_points,
+                             video_episodes=video_episodes if video else 0, progress=progress)
+    out_dir = Path(out) if out else Path(checkpoint) / "eval"
+    info = {"task": task, "checkpoint": str(checkpoint), "seed": seed, "envs": envs,
+            "per_episode": result.per_episode, "aggregated": result.aggregated(),
+            "versions": _package_versions(), "command": " ".join(sys.argv)}
+    if video:
+        info["videos"] = write_videos(frames, out_dir / "videos")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / ".eval_info.json.tmp"
+    tmp.write_text(json.dumps(info, indent=2))
+    os.replace(tmp, out_dir / "eval_info.json")
+    info["path"] = str(out_dir / "eval_info.json")
+    return info
+
+
+def _run(args: argparse.Namespace) -> int:
+    info = evaluate_checkpoint(args.checkpoint, args.episodes, args.envs, args.seed, args.video,
+                               args.video_episodes, args.out, args.task, args.points)
+    agg = info["aggregated"]
+    lo, hi = agg["ci95"]
+    print(f"{info['task']}: success {agg['success_rate']:.1%} over {agg['episodes']} episodes "
+          f"(95% CI {lo:.1%}-{hi:.1%}), {agg['seconds']:.1f} s, chunk latency p50 {agg['chunk_ms_p50']:.1f} ms")
+    print(f"wrote {info['path']}")
+    for v in info.get("videos", []):
+        print(f"wrote {v}")
+    return 0
+
+
+def add_cli(sub) -> None:
+    p = sub.add_parser(
+        "eval", help="roll a trained policy out in the simulator",
+        description="Evaluate a checkpoint (a directory with config.json, model.safetensors, "
+        "normalizer.safetensors) over N seeded episodes in K parallel environment processes. Writes "
+        "eval_info.json with per-episode results and the success rate with its Wilson 95%% interval.",
+    )
+    p.add_argument("checkpoint", help="checkpoint directory, e.g. runs/<run>/checkpoints/last")
+    p.add_argument("--episodes", type=int, default=20, help="number of episodes (default 20)")
+    p.add_argument("--envs", type=int, default=1, help="parallel environment processes (default 1)")
+    p.add_argument("--seed", type=int, default=0, help="evaluation seed; episode i's variation depends on it")
+    p.add_argument("--video", action="store_true", help="also write mp4 videos and a PNG strip")
+    p.add_argument("--video-episodes", type=int, default=3, help="how many episodes to record (default 3)")
+    p.add_argument("--out", help="output folder (default: CHECKPOINT/eval)")
+    p.add_argument("--task", help="task id (default: the checkpoint's)")
+    p.add_argument("--points", type=int, help="points per cloud (default: the checkpoint's)")
+    p.set_defaults(func=_run)
