@@ -256,6 +256,7 @@ def collect_demos(
     success_steps: int = 5,
     full_episodes: bool = False,
     use_rgb: bool = False,
+    fps: str = "bucket",
     max_attempts: int | None = None,
     progress: bool = True,
 ) -> CollectSummary:
@@ -275,10 +276,12 @@ def collect_demos(
         raise ValueError(f"--points must be positive, got {points}")
     if success_steps <= 0:
         raise ValueError(f"success_steps must be positive, got {success_steps}")
+    if fps not in ("bucket", "exact"):
+        raise ValueError(f"--fps must be 'bucket' or 'exact', got {fps!r}")
     target = Path(out)
     if target.exists() and not overwrite:
         raise ValueError(f"{target} already exists; pass --overwrite to replace it")
-    settings = CollectSettings(f"metaworld/{name}", points, success_steps, full_episodes, use_rgb)
+    settings = CollectSettings(f"metaworld/{name}", points, success_steps, full_episodes, use_rgb, fps)
     kept, attempts = collect_episodes(settings, episodes, seed, workers, max_attempts, progress)
     data = {
         "point_cloud": np.concatenate([e.point_cloud for e in kept]),
@@ -315,6 +318,8 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
                    help="run every episode to step 200 as DP3 does, instead of ending it after the "
                    "5th success step")
     p.add_argument("--rgb", action="store_true", help="store xyz+rgb (P, 6) clouds instead of xyz")
+    p.add_argument("--fps", choices=("bucket", "exact"), default="bucket",
+                   help="farthest point sampling: fpsample's bucket FPS (default, fast) or exact FPS")
     p.add_argument("--max-attempts", type=int, default=None,
                    help=f"give up after this many episodes (default {ATTEMPTS_PER_DEMO} x episodes + 10)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -325,7 +330,7 @@ def _run_cli(args: argparse.Namespace) -> int:
     try:
         summary = collect_demos(
             args.task, args.episodes, args.out, points=args.points, seed=args.seed, workers=args.workers,
-            overwrite=args.overwrite, full_episodes=args.full_episodes, use_rgb=args.rgb,
+            overwrite=args.overwrite, full_episodes=args.full_episodes, use_rgb=args.rgb, fps=args.fps,
             max_attempts=args.max_attempts, progress=not args.quiet,
         )
     except CollectError as err:

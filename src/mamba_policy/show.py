@@ -155,10 +155,11 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "show",
         help="draw an episode's point clouds (or a task's crop) into a PNG",
-        description="Draw what the policy sees. With PATH: a few frames of one episode of a demo file "
-        "as 3-D scatter plots coloured by height, with the stored crop box. With --task: a fresh reset "
-        "of the task, showing the camera image, the whole depth cloud with the crop box, and the sampled "
-        "cloud.",
+        description="Draw what the policy sees.\n"
+        "  with PATH:   a few frames of one episode of a demo file as 3-D scatter plots coloured by\n"
+        "               height, with the stored crop box (red);\n"
+        "  with --task: the task after a few expert steps: camera image, the whole depth cloud with the\n"
+        "               crop box, and the sampled cloud the policy gets.",
         epilog="examples: mamba-policy show data/assembly.zarr --episode 0 --out ep0.png\n"
         "          mamba-policy show --task metaworld/assembly --out crop.png",
         formatter_class=argparse.RawDescriptionHelpFormatter,

@@ -40,9 +40,11 @@ def test_collect_keeps_successful_episodes_and_stops_after_five_success_steps(tm
     buf = _check_demo_file(out, "metaworld/reach", 2, 64)
     assert buf.attrs["seeds"] == summary.seeds and buf.attrs["base_seed"] == 3
     # Replaying the stored actions from the stored seed succeeds at the last step, as the keep rule says.
-    from mamba_policy.sim.metaworld import MetaWorldEnv
+    from mamba_policy.sim.metaworld import MetaWorldEnv, env_kwargs_from_attrs
 
-    env = MetaWorldEnv("metaworld/reach", num_points=64)
+    kwargs = env_kwargs_from_attrs(buf.attrs)
+    assert kwargs["num_points"] == 64 and kwargs["use_rgb"] is False
+    env = MetaWorldEnv(buf.attrs["task_id"], **kwargs)
     try:
         for e in range(2):
             obs, _ = env.reset(seed=buf.attrs["seeds"][e])

@@ -269,6 +269,22 @@ class ScriptedExpert:
         return np.asarray(action, dtype=np.float32)
 
 
+def env_kwargs_from_attrs(attrs: dict[str, Any]) -> dict[str, Any]:
+    """Env keyword arguments that reproduce the observations of a demo file (from its attributes).
+
+    Evaluate a policy with the same point count, colour channels, FPS method and crop box as its demos:
+    ``MetaWorldEnv(attrs["task_id"], **env_kwargs_from_attrs(attrs))``.
+    """
+    if attrs.get("suite") != SUITE or "crop_box" not in attrs:
+        raise ValueError("these attributes are not from a MetaWorld demo file written by `mamba-policy collect`")
+    return {
+        "num_points": int(attrs["num_points"]),
+        "use_rgb": attrs.get("point_cloud_channels") == "xyzrgb",
+        "fps": attrs.get("fps", "bucket"),
+        "crop": CropBox.from_list(attrs["crop_box"]),
+    }
+
+
 def make_env(task: str, **kwargs: Any) -> MetaWorldEnv:
     """Build the env for ``metaworld/<task>``; keyword arguments as for :class:`MetaWorldEnv`."""
     return MetaWorldEnv(task, **kwargs)
