@@ -51,7 +51,7 @@ def measure(task: str, resets: int) -> dict[str, float]:
     try:
         for s in range(resets):
             env.reset(seed=s)
-            cam = env._camera
+            cam = env.camera
             depth = cam.render_depth(env.data)
             seg_r.update_scene(env.data, camera=cam.cam_id)
             labels = body_labels(env, seg_r.render())

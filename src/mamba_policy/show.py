@@ -114,7 +114,7 @@ def show_task(task: str, out: str | Path, seed: int = 0, points: int = 512, step
         obs, _ = env.reset(seed=seed)
         for _ in range(steps):  # move the arm towards the object so both are in view
             obs, *_ = env.step(expert(env.expert_state()))
-        cam = env._camera
+        cam = env.camera
         depth = cam.render_depth(env.data)
         full, _ = cam.world_points(env.data, depth)
         with FrameRenderer(env.model, "corner2", 256, 256, flip=True) as frames:

@@ -145,7 +145,7 @@ def test_rgb_point_clouds_have_six_channels():
 def test_corner2_points_agree_with_mj_ray(env):
     env.reset(seed=2)
     model, data = env.model, env.data
-    cam = env._camera
+    cam = env.camera
     depth = cam.render_depth(data)
     cid = cam.cam_id
     pts = depth_to_world(depth, model.cam_fovy[cid], data.cam_xpos[cid], data.cam_xmat[cid])

@@ -14,7 +14,10 @@ from .split import SPLIT_SEED, split_episodes
 
 _TORCH_NAMES = {"PointCloudDataset", "WindowSpec", "make_datasets", "normalizer_data"}
 
-__all__ = ["ReplayBuffer", "SequenceSampler", "SPLIT_SEED", "split_episodes", "window_pads", "write_zarr", *sorted(_TORCH_NAMES)]
+__all__ = [
+    "ReplayBuffer", "SequenceSampler", "SPLIT_SEED", "split_episodes", "window_pads", "write_zarr",
+    *sorted(_TORCH_NAMES),
+]
 
 
 def __getattr__(name: str) -> Any:

@@ -225,6 +225,11 @@ class MetaWorldEnv(gym.Env):
         return self._mw.data
 
     @property
+    def camera(self) -> PointCloudCamera:
+        """The corner2 depth camera that makes the clouds (render_depth, world_points, capture)."""
+        return self._camera
+
+    @property
     def steps(self) -> int:
         """Steps taken in the current episode."""
         return self._steps
