@@ -269,7 +269,7 @@ class _Logger:
 def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop_after_epochs: int | None = None
           ) -> dict:
     """Train (or resume) a run; returns a summary. ``stop_after_epochs`` ends early (tests, budgets)."""
-    from accelerate import Accelerator
+    from accelerate import Accelerator, DistributedDataParallelKwargs
     from diffusers.optimization import get_scheduler
     from diffusers.training_utils import EMAModel
     from tqdm.auto import tqdm
@@ -281,7 +281,10 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     cfg = run.train
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    acc = Accelerator(cpu=not torch.cuda.is_available())
+    # At sequence length 1 a scan never uses its decay A (the state starts at zero), so the mid blocks'
+    # A_log get no gradient; DDP must be told that some parameters may be unused.
+    acc = Accelerator(cpu=not torch.cuda.is_available(),
+                      kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
     main = acc.is_main_process
     run_dir = Path(run_dir)
     if main:
@@ -421,11 +424,14 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
             break
     bar.close()
     logger.close()
+    # One number per process: equal values show the replicas trained in step.
+    checksum = torch.stack([p.detach().double().sum() for p in policy.parameters()]).sum().reshape(1)
+    per_rank = acc.gather(checksum.to(acc.device)).cpu().tolist() if world > 1 else checksum.tolist()
     summary = {"run_dir": str(run_dir), "steps": progress.step, "epochs": progress.epoch,
                "eval_history": progress.eval_history,
                **{f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)},
                "train_seconds": progress.train_seconds, "wall_seconds": time.perf_counter() - t_start,
-               "world_size": world,
+               "world_size": world, "param_checksum_per_rank": per_rank,
                "checkpoint": str(last_dir)}
     if main:
         (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))

@@ -1,0 +1,132 @@
+"""Training loop: exact resume after SIGKILL, two-process DDP, SR_K, checkpoint layout."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from safetensors.torch import load_file
+
+from mamba_policy.data.replay_buffer import write_zarr
+from mamba_policy.train import sr_k
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["policy.down_dims=[16,32,64]", "policy.diffusion_step_embed_dim=32", "policy.encoder_output_dim=16",
+        "policy.state_mlp=[16,16]", "policy.num_points=32"]
+
+
+def synthetic_demos(path: Path, episodes: int = 4, length: int = 12, points: int = 32) -> Path:
+    """A small, learnable dataset: the action is a function of the state, the cloud moves with it."""
+    rng = np.random.default_rng(0)
+    state = rng.normal(size=(episodes * length, 9)).astype(np.float32)
+    cloud = rng.normal(size=(episodes * length, points, 3)).astype(np.float32) + state[:, None, :3]
+    action = np.tanh(state[:, :4]).astype(np.float32)
+    ends = np.arange(1, episodes + 1) * length
+    return write_zarr(path, {"point_cloud": cloud, "state": state, "action": action}, ends, {"task": "synthetic"})
+
+
+def train_cmd(data: Path, out: Path, *extra: str) -> list[str]:
+    return [sys.executable, "-m", "mamba_policy.cli", "train", "--policy", "mamba_policy_small",
+            "--task", "metaworld/reach", "--train-preset", "cpu", "--data", str(data), "--out", str(out),
+            *TINY, "train.epochs=8", "train.batch_size=8", "train.warmup_steps=3", "train.eval_every=0",
+            "train.checkpoint_every=1", "train.progress=false", "train.threads=1", *extra]
+
+
+def _env():
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "src"), OMP_NUM_THREADS="1")
+    return env
+
+
+@pytest.mark.slow
+def test_sigkill_and_resume_gives_the_same_weights(tmp_path):
+    data = synthetic_demos(tmp_path / "demos.zarr")
+    ref = tmp_path / "ref"
+    subprocess.run(train_cmd(data, ref), check=True, env=_env(), capture_output=True, timeout=300)
+
+    run = tmp_path / "killed"
+    proc = subprocess.Popen(train_cmd(data, run), env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    state = run / "checkpoints" / "last" / "training_state" / "state.json"
+    deadline = time.time() + 240
+    while time.time() < deadline:
+        if state.exists() and json.loads(state.read_text())["progress"]["epoch"] >= 3:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    killed_at = json.loads(state.read_text())["progress"]["epoch"]
+    assert 3 <= killed_at < 8, "the run must be killed in the middle"
+
+    out = subprocess.run([sys.executable, "-m", "mamba_policy.cli", "train", "--resume", str(run)],
+                         env=_env(), capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert f"resumed {run} at epoch {killed_at}" in out.stdout
+    for name in ("model.safetensors", "training_state/online_model.safetensors"):
+        a = load_file(str(ref / "checkpoints" / "last" / name))
+        b = load_file(str(run / "checkpoints" / "last" / name))
+        assert a.keys() == b.keys()
+        for k in a:
+            assert (a[k] == b[k]).all(), f"{name}:{k} differs after resume"
+    assert json.loads((run / "summary.json").read_text())["steps"] == json.loads((ref / "summary.json").read_text())["steps"]
+
+
+@pytest.mark.slow
+def test_two_cpu_processes_train_in_step(tmp_path):
+    data = synthetic_demos(tmp_path / "demos.zarr")
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "accelerate.commands.launch", "--multi_gpu", "--num_processes", "2",
+           "--num_machines", "1", "--mixed_precision", "no", "--dynamo_backend", "no", "--main_process_port", "29533",
+           "-m", "mamba_policy.cli", *train_cmd(data, out)[3:]]
+    res = subprocess.run(cmd, env=_env(), capture_output=True, text=True, timeout=400)
+    assert res.returncode == 0, res.stderr[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["world_size"] == 2
+    a, b = summary["param_checksum_per_rank"]
+    assert a == b
+    losses = [json.loads(line)["loss"] for line in (out / "log.jsonl").read_text().splitlines()
+              if "loss" in json.loads(line)]
+    assert losses and all(np.isfinite(losses))
+    ckpts = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert ckpts == ["best", "last"]  # written once, by the main process only
+    assert not list((out / "checkpoints").glob(".*"))
+
+
+def test_sr_k_is_the_mean_of_the_k_best():
+    hist = [{"success_rate": r} for r in (0.0, 0.6, 0.4, 0.9, 0.5)]
+    assert sr_k(hist, 1) == pytest.approx(0.9)
+    assert sr_k(hist, 3) == pytest.approx((0.9 + 0.6 + 0.5) / 3)
+    assert sr_k(hist[:2], 5) == pytest.approx(0.3)
+
+
+def test_training_reduces_the_loss_and_writes_the_run_layout(tmp_path):
+    from mamba_policy.train import load_run_config, train
+
+    data = synthetic_demos(tmp_path / "demos.zarr")
+    run = load_run_config("metaworld/reach", "mamba_policy_small", "cpu",
+                          [*TINY, "train.epochs=25", "train.batch_size=16", "train.warmup_steps=5",
+                           "train.eval_every=0", "train.checkpoint_every=25", "train.progress=false",
+                           "train.log_every=1", "train.lr=3e-3"], data=str(data))
+    summary = train(run, tmp_path / "run")
+    losses = [json.loads(l)["loss"] for l in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert summary["steps"] == 25 * 3
+    assert np.mean(losses[-5:]) < 0.8 * np.mean(losses[:5])
+    last = tmp_path / "run" / "checkpoints" / "last"
+    assert {p.name for p in last.iterdir()} == {"config.json", "model.safetensors", "normalizer.safetensors",
+                                                 "training_state"}
+    assert (tmp_path / "run" / "tb").is_dir() and (tmp_path / "run" / "run.json").is_file()
+
+
+def test_bad_overrides_and_missing_demos_are_clear_errors(tmp_path):
+    from mamba_policy.train import ensure_demos, load_run_config
+
+    with pytest.raises(ValueError, match="policy. or train."):
+        load_run_config("metaworld/reach", "mamba_policy_small", "cpu", ["lr=1"])
+    with pytest.raises(ValueError, match="unknown train preset"):
+        load_run_config("metaworld/reach", "mamba_policy_small", "nope")
+    run = load_run_config("adroit/door", "mamba_policy_small", "cpu", data=str(tmp_path / "none.zarr"))
+    with pytest.raises(FileNotFoundError, match="mamba-policy collect adroit/door"):
+        ensure_demos(run)
