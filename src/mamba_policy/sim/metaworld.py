@@ -105,6 +105,7 @@ class MetaWorldEnv(gym.Env):
         terminate_on_success: bool = False,
         render_mode: str | None = "rgb_array",
         render_size: tuple[int, int] = (256, 256),
+        observe_point_cloud: bool = True,
     ) -> None:
         super().__init__()
         import mujoco
@@ -121,6 +122,8 @@ class MetaWorldEnv(gym.Env):
         self.terminate_on_success = terminate_on_success
         self.render_mode = render_mode
         self.render_size = render_size
+        # False skips the depth render and returns zeros: for baselines that ignore observations.
+        self.observe_point_cloud = observe_point_cloud
 
         env_cls = ALL_V3_ENVIRONMENTS_GOAL_OBSERVABLE[f"{self.name}-v3-goal-observable"]
         self._mw = env_cls(seed=seed)
@@ -242,10 +245,14 @@ class MetaWorldEnv(gym.Env):
         return np.concatenate([mw.tcp_center, right, left]).astype(np.float32)
 
     def _observe(self) -> dict[str, np.ndarray]:
-        frame = self._camera.capture(self._mw.data)
-        self.last_num_cropped = frame.num_cropped
+        if self.observe_point_cloud:
+            frame = self._camera.capture(self._mw.data)
+            self.last_num_cropped = frame.num_cropped
+            points = frame.points
+        else:
+            points = np.zeros(self.observation_space["point_cloud"].shape, np.float32)
         return {
-            "point_cloud": frame.points,
+            "point_cloud": points,
             "agent_pos": self.agent_pos(),
             "full_state": np.asarray(self._full_state, dtype=np.float32),
         }
