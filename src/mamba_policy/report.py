@@ -1,0 +1,436 @@
+"""`mamba-policy report`: the tables and plots of a sweep, with the paper's metric beside the honest one.
+
+The paper's metric is SR_K, the mean of the K best evaluation success rates seen during one training run,
+averaged over seeds with the **population** std (reference-spec §7.2). It selects checkpoints with the same
+episodes it reports on, so it is optimistic. The honest metric is the success rate of the final EMA
+checkpoint on ``final_eval_episodes`` episodes that no training evaluation used, per seed with its Wilson 95%
+interval, and its mean over seeds. The report shows both and their gap (SR_K − final, percentage points).
+
+Reads a sweep folder (``sweep.json`` and the cells' ``cell_done.json``) and writes ``report.md``,
+``table.csv`` (one row per task × method), ``cells.csv`` (one row per seed), ``training_curves.png`` and
+``bars.png``. Rates in the CSV files are fractions; the Markdown shows percentages.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Optional
+
+import numpy as np
+
+KS = ("SR_5", "SR_3", "SR_1")  # the paper's column order (Tables III and IV)
+
+
+@dataclass
+class CellResult:
+    task: str
+    method: str
+    label: str
+    seed: int
+    sr: dict[str, Optional[float]]  # None: no evaluation ran during training
+    history: list[dict]
+    steps: int
+    epochs: int
+    train_seconds: float
+    final: Optional[dict] = None  # success_rate, successes, episodes, ci95
+
+
+@dataclass
+class GroupStats:
+    """One task × method over its seeds."""
+
+    task: str
+    method: str
+    label: str
+    seeds: list[int]
+    sr_mean: dict[str, Optional[float]]  # None when a seed had no evaluation during training
+    sr_std: dict[str, Optional[float]]
+    final_rates: list[float] = field(default_factory=list)
+    final_mean: Optional[float] = None
+    final_std: Optional[float] = None
+    pooled: Optional[dict] = None  # successes, episodes, ci95 over all seeds' final episodes
+    gap: dict[str, Optional[float]] = field(default_factory=dict)  # SR_K mean − final mean
+
+    @property
+    def n(self) -> int:
+        return len(self.seeds)
+
+
+def _wilson(k: float, n: int) -> tuple[float, float]:
+    from .evaluate import wilson_interval
+
+    return wilson_interval(k, n)
+
+
+def load_sweep(sweep_dir: str | os.PathLike) -> tuple[dict, list[CellResult], list[str]]:
+    """The experiment record, the finished cells and the names of the unfinished ones."""
+    from .sweep import CELL_DONE, CELL_SPEC, SWEEP_SPEC
+
+    root = Path(sweep_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"no sweep folder {root}")
+    spec_path = root / SWEEP_SPEC
+    exp = json.loads(spec_path.read_text())["experiment"] if spec_path.is_file() else {}
+    done, unfinished = [], []
+    for d in sorted(p for p in root.iterdir() if (p / CELL_SPEC).is_file()):
+        path = d / CELL_DONE
+        if not path.is_file():
+            unfinished.append(d.name)
+            continue
+        rec = json.loads(path.read_text())
+        c, s = rec["cell"], rec["summary"]
+        done.append(CellResult(c["task"], c["method"], c.get("label") or c["method"], int(c["seed"]),
+                               {k: float(s[k]) if s.get("eval_history") else None for k in KS},
+                               s.get("eval_history", []), int(s["steps"]),
+                               int(s["epochs"]), float(s.get("train_seconds", 0.0)), rec.get("final_eval")))
+    if not done and not unfinished:
+        raise FileNotFoundError(f"{root} holds no sweep cells (no */cell.json); run `mamba-policy sweep` first")
+    return exp, done, unfinished
+
+
+def _order(exp: dict, cells: list[CellResult]) -> tuple[list[str], list[str]]:
+    tasks = [t for t in exp.get("tasks", []) if any(c.task == t for c in cells)]
+    tasks += sorted({c.task for c in cells} - set(tasks))
+    methods = [m["name"] for m in exp.get("methods", []) if any(c.method == m["name"] for c in cells)]
+    methods += sorted({c.method for c in cells} - set(methods))
+    return tasks, methods
+
+
+def group_stats(cells: list[CellResult]) -> GroupStats:
+    """Mean ± population std (ddof 0, as the paper) of SR_K over seeds; the final-checkpoint numbers."""
+    cells = sorted(cells, key=lambda c: c.seed)
+    rated = all(c.history for c in cells)
+    g = GroupStats(cells[0].task, cells[0].method, cells[0].label, [c.seed for c in cells],
+                   {k: float(np.mean([c.sr[k] for c in cells])) if rated else None for k in KS},
+                   {k: float(np.std([c.sr[k] for c in cells])) if rated else None for k in KS})
+    finals = [c.final for c in cells if c.final]
+    if finals and len(finals) == len(cells):
+        g.final_rates = [f["success_rate"] for f in finals]
+        g.final_mean, g.final_std = float(np.mean(g.final_rates)), float(np.std(g.final_rates))
+        k, n = sum(f["successes"] for f in finals), sum(f["episodes"] for f in finals)
+        g.pooled = {"successes": k, "episodes": n, "ci95": list(_wilson(k, n))}
+    g.gap = {k: (g.sr_mean[k] - g.final_mean if None not in (g.final_mean, g.sr_mean[k]) else None) for k in KS}
+    return g
+
+
+def _pct(x: Optional[float]) -> str:
+    return "–" if x is None else f"{100 * x:.1f}"
+
+
+def _pm(mean: Optional[float], std: Optional[float]) -> str:
+    return "–" if mean is None else f"{100 * mean:.1f} ± {100 * std:.1f}"
+
+
+def _ci(lo_hi) -> str:
+    lo, hi = lo_hi
+    return f"[{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _headers(tasks: list[str]) -> dict[str, str]:
+    names = [t.split("/", 1)[1] for t in tasks]
+    return {t: ("-".join(w.capitalize() for w in n.split("-")) if names.count(n) == 1 else t)
+            for t, n in zip(tasks, names)}
+
+
+def _md_table(header: list[str], rows: list[list[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _csv_text(header: list[str], rows: list[list[Any]]) -> str:
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(header)
+    for r in rows:
+        w.writerow(["" if v is None else (round(v, 6) if isinstance(v, float) else v) for v in r])
+    return buf.getvalue()
+
+
+# ------------------------------------------------------------------------------------------------ plots
+
+
+def _curves(groups: dict[tuple[str, str], list[CellResult]], stats: dict, tasks, methods, labels, path: Path
+            ) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(3, len(tasks))
+    rows = math.ceil(len(tasks) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.6 * rows), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        drawn = False
+        for i, m in enumerate(methods):
+            cells = groups.get((task, m))
+            if not cells:
+                continue
+            color = f"C{i % 10}"
+            epochs = sorted({h["epoch"] for c in cells for h in c.history})
+            if epochs:
+                per = [[h["success_rate"] for c in cells for h in c.history if h["epoch"] == e] for e in epochs]
+                mean = np.array([np.mean(v) for v in per]) * 100
+                std = np.array([np.std(v) for v in per]) * 100
+                ax.plot(epochs, mean, "o-", ms=3, lw=1.6, color=color, label=f"{labels[m]} (n={len(cells)})")
+                ax.fill_between(epochs, np.clip(mean - std, 0, 100), np.clip(mean + std, 0, 100), color=color,
+                                alpha=0.18, lw=0)
+                drawn = True
+            g = stats[(task, m)]
+            if g.pooled:
+                x = max([c.epochs for c in cells])
+                lo, hi = g.pooled["ci95"]
+                y = 100 * g.final_mean
+                ax.errorbar([x], [y], yerr=[[max(0.0, y - 100 * lo)], [max(0.0, 100 * hi - y)]], fmt="D", mfc="white", color=color,
+                            capsize=3, label=f"{labels[m]}: final EMA" if not epochs else None)
+                drawn = True
+        ax.set_title(task)
+        ax.set_xlabel("epoch")
+        ax.set_ylabel("success rate (%)")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+        if drawn:
+            ax.legend(fontsize=7, loc="lower right")
+        else:
+            ax.text(0.5, 0.5, "no evaluations", ha="center", va="center", transform=ax.transAxes)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    fig.suptitle("Success during training: mean over seeds, band ± population std; ◇ final EMA, pooled 95% CI",
+                 fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _bars(groups, stats: dict, tasks, methods, labels, metric: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(3, len(tasks))
+    rows = math.ceil(len(tasks) / cols)
+    width = max(4.0, 1.1 * len(methods) + 1.5)
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, 3.8 * rows), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        present = [m for m in methods if (task, m) in stats]
+        x = np.arange(len(present))
+        for j, m in enumerate(present):
+            g, cells = stats[(task, m)], groups[(task, m)]
+            if g.sr_mean[metric] is not None:
+                ax.bar(j - 0.2, 100 * g.sr_mean[metric], 0.38, yerr=100 * g.sr_std[metric], capsize=3, color="C0",
+                       label=f"{metric} ± std" if j == 0 else None)
+                ax.scatter(np.full(len(cells), j - 0.2), [100 * c.sr[metric] for c in cells], s=10, color="k",
+                           zorder=3)
+            if g.pooled:
+                lo, hi = g.pooled["ci95"]
+                y = 100 * g.final_mean
+                ax.bar(j + 0.2, y, 0.38, yerr=[[max(0.0, y - 100 * lo)], [max(0.0, 100 * hi - y)]], capsize=3,
+                       color="C1",
+                       label="final EMA, 95% CI" if j == 0 else None)
+                ax.scatter(np.full(len(g.final_rates), j + 0.2), np.array(g.final_rates) * 100, s=10, color="k",
+                           zorder=3)
+        ax.set_xticks(x, [labels[m] for m in present], rotation=20 if len(present) > 3 else 0, ha="right"
+                      if len(present) > 3 else "center", fontsize=8)
+        ax.set_xlim(-0.7, len(present) - 0.3)
+        ax.set_ylim(0, 122)
+        ax.set_yticks(range(0, 101, 20))
+        ax.set_ylabel("success rate (%)")
+        ax.set_title(task)
+        ax.grid(axis="y", alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="upper center", ncol=2, frameon=False)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    fig.suptitle("Per task: the paper's metric against the final checkpoint (dots: seeds)", fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _save(fig, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=110, format="png")
+    os.replace(tmp, path)
+
+
+# ------------------------------------------------------------------------------------------------ report
+
+
+def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = None) -> dict:
+    """Write report.md, table.csv, cells.csv and the two plots; returns their paths and the statistics."""
+    exp, cells, unfinished = load_sweep(sweep_dir)
+    root = Path(sweep_dir)
+    out_dir = Path(out) if out else root / "report"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    metric = exp.get("metric", "SR_5")
+    if not cells:
+        raise ValueError(f"no cell of {root} has finished yet ({len(unfinished)} unfinished); rerun the sweep")
+    tasks, methods = _order(exp, cells)
+    groups: dict[tuple[str, str], list[CellResult]] = {}
+    for c in cells:
+        groups.setdefault((c.task, c.method), []).append(c)
+    stats = {key: group_stats(v) for key, v in groups.items()}
+    labels = {m: next(c.label for c in cells if c.method == m) for m in methods}
+    heads = _headers(tasks)
+
+    name = exp.get("name") or root.name
+    budget = exp.get("budget")
+    lines = [f"# {name}" + (f" (budget {budget})" if budget else " (full budget)"), ""]
+    if exp.get("description"):
+        lines += [exp["description"], ""]
+    if budget and exp.get("budgets", {}).get(budget, {}).get("description"):
+        lines += [f"Budget {budget}: {exp['budgets'][budget]['description']}.", ""]
+    total = len(cells) + len(unfinished)
+    lines += [f"Cells finished: {len(cells)} of {total}. Train preset `{exp.get('train_preset', '?')}`"
+              + (f", overrides `{' '.join(exp['overrides'])}`" if exp.get("overrides") else "")
+              + f". Paper reference: {exp.get('paper') or 'none given'}.", ""]
+    seed_sets = {tuple(g.seeds) for g in stats.values()}
+    if len(seed_sets) > 1:
+        lines += ["**Not every task × method has the same seeds** (see the seeds columns): compare with care.", ""]
+
+    # the paper's metric, in the shape of Tables I/II: methods × tasks
+    lines += [f"## The paper's metric: {metric} (%), mean ± population std over seeds", "",
+              f"{metric} = mean of the {metric[-1]} best evaluation success rates seen during a run "
+              "(fewer evaluations: all of them), per seed; then mean ± std (ddof 0) over seeds.", ""]
+    rows = []
+    for m in methods:
+        row = [labels[m]]
+        vals = []
+        for t in tasks:
+            g = stats.get((t, m))
+            row.append(_pm(g.sr_mean[metric], g.sr_std[metric]) if g else "–")
+            if g and g.sr_mean[metric] is not None:
+                vals.append(g.sr_mean[metric])
+        row.append(_pct(float(np.mean(vals))) if len(vals) == len(tasks) else "–")
+        rows.append(row)
+    lines += [_md_table(["Method", *[heads[t] for t in tasks], "Avg"], rows), ""]
+
+    # SR_5 / SR_3 / SR_1 per task, in the shape of Tables III/IV
+    lines += ["## SR_5 / SR_3 / SR_1 per task (%), mean ± population std over seeds", ""]
+    for t in tasks:
+        rows = []
+        for m in methods:
+            g = stats.get((t, m))
+            if g:
+                rows.append([labels[m], *[_pm(g.sr_mean[k], g.sr_std[k]) for k in KS], ", ".join(map(str, g.seeds))])
+        lines += [f"### {t}", "", _md_table(["Method", *KS, "seeds"], rows), ""]
+
+    # the honest metric
+    n_eps = sorted({c.final["episodes"] for c in cells if c.final})
+    lines += ["## The honest metric: the final EMA checkpoint on fresh episodes", ""]
+    if n_eps:
+        lines += [f"Success of `checkpoints/last` (the EMA weights at the end of training, not a selected one) on "
+                  f"{'/'.join(map(str, n_eps))} episodes per seed from an evaluation stream that training's "
+                  "checks did not use; per seed with its Wilson 95% interval, then mean ± population std over "
+                  "seeds and the Wilson interval of all seeds' episodes pooled (it ignores seed-to-seed "
+                  f"variation). Gap = {metric} − final mean, in percentage points.", ""]
+        rows = []
+        for t in tasks:
+            for m in methods:
+                g = stats.get((t, m))
+                if not g:
+                    continue
+                if g.pooled is None:
+                    rows.append([t, labels[m], "not evaluated", "–", "–", _pct(g.sr_mean[metric]), "–"])
+                    continue
+                finals = [c.final for c in sorted(groups[(t, m)], key=lambda c: c.seed)]
+                per = "; ".join(f"s{c.seed}: {_pct(f['success_rate'])} {_ci(f['ci95'])}"
+                                for c, f in zip(sorted(groups[(t, m)], key=lambda c: c.seed), finals))
+                rows.append([t, labels[m], per, _pm(g.final_mean, g.final_std),
+                             f"{g.pooled['successes']}/{g.pooled['episodes']} {_ci(g.pooled['ci95'])}",
+                             _pct(g.sr_mean[metric]),
+                             "–" if g.gap[metric] is None else f"{100 * g.gap[metric]:+.1f}"])
+        lines += [_md_table(["Task", "Method", "final success per seed [95% CI]", "mean ± std", "pooled [95% CI]",
+                             metric, "gap"], rows), ""]
+    else:
+        lines += ["No cell ran a final evaluation (final_eval_episodes was 0): only the paper's metric is "
+                  "available.", ""]
+
+    curves, bars = out_dir / "training_curves.png", out_dir / "bars.png"
+    _curves(groups, stats, tasks, methods, labels, curves)
+    _bars(groups, stats, tasks, methods, labels, metric, bars)
+    lines += ["## Plots", "", f"![success during training]({curves.name})", "", f"![per task]({bars.name})", ""]
+
+    lines += ["## Cells", ""]
+    rows = []
+    for t in tasks:
+        for m in methods:
+            for c in sorted(groups.get((t, m), []), key=lambda c: c.seed):
+                f = c.final
+                rows.append([t, labels[m], str(c.seed), str(c.steps), str(c.epochs), f"{c.train_seconds:.0f}",
+                             str(len(c.history)), *[_pct(c.sr[k]) for k in KS],
+                             f"{_pct(f['success_rate'])} ({f['successes']}/{f['episodes']})" if f else "–"])
+    lines += [_md_table(["Task", "Method", "seed", "steps", "epochs", "train s", "evals", *KS, "final"], rows), ""]
+    if unfinished:
+        lines += [f"Unfinished ({len(unfinished)}): " + ", ".join(f"`{u}`" for u in unfinished), ""]
+    _atomic_text(out_dir / "report.md", "\n".join(lines))
+
+    header = ["task", "method", "label", "seeds", "n_seeds"]
+    for k in KS:
+        header += [f"{k}_mean", f"{k}_std"]
+    header += ["final_mean", "final_std", "final_pooled_successes", "final_pooled_episodes",
+               "final_pooled_ci95_lo", "final_pooled_ci95_hi", *[f"gap_{k}" for k in KS]]
+    rows = []
+    for t in tasks:
+        for m in methods:
+            g = stats.get((t, m))
+            if not g:
+                continue
+            r: list[Any] = [t, m, g.label, " ".join(map(str, g.seeds)), g.n]
+            for k in KS:
+                r += [g.sr_mean[k], g.sr_std[k]]
+            p = g.pooled or {}
+            r += [g.final_mean, g.final_std, p.get("successes"), p.get("episodes"),
+                  *(p.get("ci95") or [None, None]), *[g.gap[k] for k in KS]]
+            rows.append(r)
+    _atomic_text(out_dir / "table.csv", _csv_text(header, rows))
+
+    header = ["task", "method", "label", "seed", "steps", "epochs", "train_seconds", "evaluations", *KS,
+              "final_success_rate", "final_successes", "final_episodes", "final_ci95_lo", "final_ci95_hi"]
+    rows = []
+    for c in sorted(cells, key=lambda c: (tasks.index(c.task), methods.index(c.method), c.seed)):
+        f = c.final or {}
+        rows.append([c.task, c.method, c.label, c.seed, c.steps, c.epochs, c.train_seconds, len(c.history),
+                     *[c.sr[k] for k in KS], f.get("success_rate"), f.get("successes"), f.get("episodes"),
+                     *(f.get("ci95") or [None, None])])
+    _atomic_text(out_dir / "cells.csv", _csv_text(header, rows))
+    return {"markdown": str(out_dir / "report.md"), "table_csv": str(out_dir / "table.csv"),
+            "cells_csv": str(out_dir / "cells.csv"), "plots": [str(curves), str(bars)],
+            "stats": stats, "unfinished": unfinished}
+
+
+def _run(args: argparse.Namespace) -> int:
+    res = make_report(args.sweep_dir, args.out)
+    for key in ("markdown", "table_csv", "cells_csv"):
+        print(f"wrote {res[key]}")
+    for p in res["plots"]:
+        print(f"wrote {p}")
+    if res["unfinished"]:
+        print(f"{len(res['unfinished'])} cell(s) unfinished; rerun the sweep to complete them")
+    return 0
+
+
+def add_cli(sub) -> None:
+    p = sub.add_parser(
+        "report", help="tables and plots of a sweep: the paper's SR_K and the final checkpoint's success",
+        description="Read a sweep folder and write report.md, table.csv, cells.csv, training_curves.png and "
+        "bars.png: SR_1/SR_3/SR_5 per task and method (mean ± population std over seeds, the paper's tables), "
+        "the final EMA checkpoint's success with Wilson 95%% intervals, and the gap between them.",
+    )
+    p.add_argument("sweep_dir", help="the folder `mamba-policy sweep` wrote")
+    p.add_argument("--out", help="output folder (default SWEEP_DIR/report)")
+    p.set_defaults(func=_run)
