@@ -184,6 +184,10 @@ class DiffusionPolicy(nn.Module):
         start = self.config.n_obs_steps - 1
         return self.predict_trajectory(obs, noise, generator)[:, start:start + self.config.n_action_steps]
 
+    def fast_inference(self, compile: bool = False) -> "FastSampler":
+        """An inference-only view that computes the same actions with less work per chunk (see FastSampler)."""
+        return FastSampler(self, compile=compile)
+
     # ------------------------------------------------------------------ closed-loop use
 
     def reset(self) -> None:
@@ -271,6 +275,56 @@ class DiffusionPolicy(nn.Module):
             raise ValueError(f"{root / 'model.safetensors'} does not match the config: "
                              f"missing {missing[:5]}, unexpected {result.unexpected_keys[:5]}")
         return policy.to(map_location)
+
+
+class FastSampler:
+    """The same DDIM sampling as :meth:`DiffusionPolicy.predict_trajectory`, restructured for latency.
+
+    The timestep embeddings of all inference steps and every block's FiLM scale and bias for all of them
+    are computed up front in one batched matmul per block (the condition is fixed during sampling, only
+    the timestep changes), so each denoising step runs only the convolution/mixer path. Sequence-length-1
+    shortcuts (attention over one token is its value projection; a scan from a zero state needs no decay)
+    are in the modules themselves. ``compile=True`` additionally hands the per-step body to torch.compile.
+    Actions equal the eager policy's up to float rounding.
+    """
+
+    def __init__(self, policy: DiffusionPolicy, compile: bool = False) -> None:
+        self.policy = policy
+        self.config = policy.config
+        model = policy.model
+        self.films = [blk.film for blk in model.residual_blocks()]
+        self.body = torch.compile(model.forward_with_cond, dynamic=False) if compile else model.forward_with_cond
+        ts = policy.noise_scheduler.timesteps
+        self.timesteps = ts.tolist()
+
+    @torch.no_grad()
+    def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,
+                           generator: torch.Generator | None = None) -> Tensor:
+        pol, c = self.policy, self.config
+        obs = pol._check_obs(obs, c.n_obs_steps, exact=True)
+        B = obs["point_cloud"].shape[0]
+        dev = pol.device
+        feats = pol.encode_obs(obs)  # (B, F)
+        S = len(self.timesteps)
+        t_emb = pol.model.diffusion_step_encoder(torch.tensor(self.timesteps, device=dev))  # (S, dsed)
+        cond = torch.cat([t_emb[:, None].expand(S, B, -1), feats[None].expand(S, B, -1)], dim=-1).reshape(S * B, -1)
+        per_block = []
+        for film in self.films:
+            scale, bias = film.scale_bias(cond)  # (S·B, o, 1) each
+            per_block.append((scale.view(S, B, -1, 1), bias.view(S, B, -1, 1)))
+        shape = (B, c.horizon, c.action_dim)
+        if noise is None:
+            noise = torch.randn(shape, generator=generator, device=dev if generator is None else "cpu")
+        x = noise.to(dev, torch.float32)
+        for i, t in enumerate(self.timesteps):
+            step_cond = [(s[i], b[i]) for s, b in per_block]
+            out = self.body(x.transpose(1, 2), step_cond).transpose(1, 2)
+            x = pol._ddim_step(out, t, x)
+        return pol.normalizer.unnormalize("action", x)
+
+    def predict_action_chunk(self, obs, noise=None, generator=None) -> Tensor:
+        start = self.config.n_obs_steps - 1
+        return self.predict_trajectory(obs, noise, generator)[:, start:start + self.config.n_action_steps]
 
 
 def _replace_dir(new: Path, target: Path) -> None:

@@ -60,9 +60,14 @@ class FiLM(nn.Module):
         self.channels = channels
         self.proj = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * channels))
 
-    def forward(self, h: Tensor, cond: Tensor) -> Tensor:
-        scale, bias = self.proj(cond).unsqueeze(-1).chunk(2, dim=1)
+    def forward(self, h: Tensor, cond: Tensor | tuple[Tensor, Tensor]) -> Tensor:
+        """``cond`` is the condition vector, or an already computed (scale, bias) pair."""
+        scale, bias = cond if isinstance(cond, tuple) else self.scale_bias(cond)
         return scale * h + bias
+
+    def scale_bias(self, cond: Tensor) -> tuple[Tensor, Tensor]:
+        scale, bias = self.proj(cond).unsqueeze(-1).chunk(2, dim=1)
+        return scale, bias
 
 
 class Mlp(nn.Sequential):

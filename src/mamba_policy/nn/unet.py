@@ -57,19 +57,36 @@ class ConditionalUnet1D(nn.Module):
         cond = torch.cat([self.diffusion_step_encoder(t), global_cond], dim=-1)
         return self.forward_with_cond(x, cond).transpose(1, 2)
 
-    def forward_with_cond(self, x: Tensor, cond: Tensor) -> Tensor:
-        """Channels-first body, given the full FiLM condition [t_emb ‖ obs features]."""
+    def forward_with_cond(self, x: Tensor, cond: Tensor | list) -> Tensor:
+        """Channels-first body, given the full FiLM condition [t_emb ‖ obs features], or one precomputed
+        (scale, bias) per residual block in the order of :meth:`residual_blocks`."""
+        per_block = isinstance(cond, list)
+        k = 0
         skips = []
+
+        def run(blk, x):
+            nonlocal k
+            out = blk(x, cond[k] if per_block else cond)
+            k += 1
+            return out
+
         for *blocks, down in self.down_modules:
             for blk in blocks:
-                x = blk(x, cond)
+                x = run(blk, x)
             skips.append(x)
             x = down(x)
         for blk in self.mid_modules:
-            x = blk(x, cond)
+            x = run(blk, x)
         for *blocks, up in self.up_modules:
             x = torch.cat([x, skips.pop()], dim=1)
             for blk in blocks:
-                x = blk(x, cond)
+                x = run(blk, x)
             x = up(x)
         return self.final_conv(x)
+
+    def residual_blocks(self) -> list[nn.Module]:
+        """The residual blocks in the order the body runs them."""
+        blocks = [b for *bs, _ in self.down_modules for b in bs]
+        blocks += list(self.mid_modules)
+        blocks += [b for *bs, _ in self.up_modules for b in bs]
+        return blocks

@@ -1,0 +1,363 @@
+"""`mamba-policy bench`: parameters, FLOPs, training-step time and memory, action-chunk latency — side by side.
+
+Everything is measured in one process and in interleaved rounds (each round times every policy once), and
+medians are reported, because a shared machine's speed drifts. The same run measures the machine's limits
+(fp32 matmul rate; read bandwidth over a buffer the size of the weights) and prints each figure's floor:
+the FLOP floor for training, and for batch-1 inference the weight-streaming floor (all weights read once per
+denoiser call, ten calls per chunk).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+DEFAULT_POLICIES = ("mamba_policy", "mamba_policy_released", "dp3", "simple_dp3")
+
+
+# ------------------------------------------------------------------------------------------------ limits
+
+
+def matmul_gflops(n: int = 2048, repeats: int = 5, device: str = "cpu") -> float:
+    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+    times = []
+    for _ in range(repeats + 1):
+        _sync(device)
+        t0 = time.perf_counter()
+        a @ b
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return 2 * n**3 / statistics.median(times[1:]) / 1e9
+
+
+def read_bandwidth_gbs(nbytes: int, repeats: int = 5, device: str = "cpu") -> float:
+    """Bytes per second of a full read (a sum) over a buffer of ``nbytes``."""
+    buf = torch.ones(max(1, nbytes // 4), device=device)
+    times = []
+    for _ in range(repeats + 1):
+        _sync(device)
+        t0 = time.perf_counter()
+        buf.sum()
+        _sync(device)
+        times.append(time.perf_counter() - t0)
+    return buf.numel() * 4 / statistics.median(times[1:]) / 1e9
+
+
+def _sync(device) -> None:
+    if str(device).startswith("cuda"):
+        torch.cuda.synchronize()
+
+
+# ------------------------------------------------------------------------------------------------ memory
+
+
+def _peak_rss_reset() -> bool:
+    try:  # Linux: writing 5 to clear_refs resets the peak resident set size (VmHWM)
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _rss_mb(field: str) -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+# ------------------------------------------------------------------------------------------------ policies
+
+
+def _make(preset: str, task: str, points: int, device: str, overrides=()):
+    from .config import load_policy_config
+    from .policy import DiffusionPolicy
+
+    cfg = load_policy_config(preset, [f"num_points={points}", *overrides], task=task)
+    torch.manual_seed(0)
+    policy = DiffusionPolicy(cfg)
+    g = torch.Generator().manual_seed(0)
+    policy.normalizer.fit({"point_cloud": torch.rand(1000, 3, generator=g), "agent_pos": torch.rand(1000, cfg.state_dim, generator=g),
+                           "action": torch.rand(1000, cfg.action_dim, generator=g) * 2 - 1})
+    return policy.to(device)
+
+
+def _batch(cfg, B: int, device: str, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    return {"point_cloud": torch.rand(B, cfg.horizon, cfg.num_points, 3, generator=g).to(device),
+            "agent_pos": torch.rand(B, cfg.horizon, cfg.state_dim, generator=g).to(device),
+            "action": (torch.rand(B, cfg.horizon, cfg.action_dim, generator=g) * 2 - 1).to(device)}
+
+
+class TrainStep:
+    """One optimizer step as in training: forward, backward, AdamW, EMA — each part timed."""
+
+    def __init__(self, policy, batch: int, device: str) -> None:
+        from diffusers.training_utils import EMAModel
+
+        self.policy, self.device = policy.train(), device
+        self.batch = _batch(policy.config, batch, device)
+        self.opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
+        self.ema = EMAModel(policy.parameters(), decay=0.9999, use_ema_warmup=True, power=0.75)
+
+    def __call__(self) -> dict[str, float]:
+        d = self.device
+        t = [time.perf_counter()]
+        loss = self.policy.compute_loss(self.batch)
+        _sync(d), t.append(time.perf_counter())
+        loss.backward()
+        _sync(d), t.append(time.perf_counter())
+        self.opt.step()
+        self.opt.zero_grad(set_to_none=True)
+        _sync(d), t.append(time.perf_counter())
+        self.ema.step(self.policy.parameters())
+        _sync(d), t.append(time.perf_counter())
+        return {"forward": t[1] - t[0], "backward": t[2] - t[1], "optimizer": t[3] - t[2], "ema": t[4] - t[3],
+                "total": t[4] - t[0]}
+
+    def encoder_seconds(self) -> float:
+        """Forward + backward of the encoder alone on this batch (its share of the step)."""
+        c = self.policy.config
+        pc = self.policy.normalizer.normalize("point_cloud", self.batch["point_cloud"][:, :c.n_obs_steps]).flatten(0, 1)
+        pos = self.policy.normalizer.normalize("agent_pos", self.batch["agent_pos"][:, :c.n_obs_steps]).flatten(0, 1)
+        _sync(self.device)
+        t0 = time.perf_counter()
+        self.policy.encoder(pc, pos).sum().backward()
+        _sync(self.device)
+        self.policy.zero_grad(set_to_none=True)
+        return time.perf_counter() - t0
+
+    def peak_memory_mb(self) -> dict[str, float]:
+        """CUDA: torch allocated memory at the peak of loss.backward (the paper's figure). CPU: peak RSS growth."""
+        if self.device.startswith("cuda"):
+            loss = self.policy.compute_loss(self.batch)
+            torch.cuda.synchronize()
+            torch.cuda.reset_peak_memory_stats()
+            before = torch.cuda.memory_allocated()
+            loss.backward()
+            torch.cuda.synchronize()
+            peak = torch.cuda.max_memory_allocated()
+            self.opt.zero_grad(set_to_none=True)
+            return {"train_peak_mem_mb": peak / 2**20, "backward_extra_mem_mb": (peak - before) / 2**20,
+                    "memory_kind": "torch.cuda.max_memory_allocated during loss.backward"}
+        self.opt.zero_grad(set_to_none=True)
+        base = _rss_mb("VmRSS:")
+        ok = _peak_rss_reset()
+        self()
+        peak = _rss_mb("VmHWM:") if ok else float("nan")
+        return {"train_peak_mem_mb": peak - base, "memory_kind": "peak resident-set growth over one training step"}
+
+
+def chunk_timer(policy, batch: int, fast: bool, device: str):
+    c = policy.config
+    g = torch.Generator().manual_seed(1)
+    obs = {"point_cloud": torch.rand(batch, c.n_obs_steps, c.num_points, 3, generator=g).to(device),
+           "agent_pos": torch.rand(batch, c.n_obs_steps, c.state_dim, generator=g).to(device)}
+    noise = torch.randn(batch, c.horizon, c.action_dim, generator=g).to(device)
+    runner = policy.fast_inference() if fast else policy
+
+    def run() -> float:
+        _sync(device)
+        t0 = time.perf_counter()
+        with torch.inference_mode():
+            runner.predict_action_chunk(obs, noise=noise)
+        _sync(device)
+        return time.perf_counter() - t0
+
+    return run
+
+
+# ------------------------------------------------------------------------------------------------ the bench
+
+
+def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int = 512, train_batch: int = 128,
+              rounds: int = 5, train_rounds: int = 3, device: str | None = None, threads: int | None = None,
+              progress: bool = True) -> dict:
+    from .model_stats import count_flops, count_params
+
+    device = device or ("cuda" if torch.cuda.is_available() else "cpu")
+    if threads:
+        torch.set_num_threads(threads)
+    say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if progress else (lambda *a: None)
+    t_start = time.perf_counter()
+    out: dict = {"task": task, "points": points, "train_batch": train_batch, "device": device,
+                 "device_name": torch.cuda.get_device_name() if device.startswith("cuda") else (platform.processor() or platform.machine()),
+                 "threads": torch.get_num_threads(), "torch": torch.__version__, "policies": {}}
+    built = {}
+    for name in policies:
+        say(f"building {name}")
+        built[name] = _make(name, task, points, device)
+    weight_bytes = {n: 4 * sum(p.numel() for p in pol.model.parameters()) for n, pol in built.items()}
+    gflops = matmul_gflops(device=device)
+    bandwidth = read_bandwidth_gbs(max(weight_bytes.values()), device=device)
+    out["limits"] = {"matmul_gflops_fp32": gflops, "read_bandwidth_gbs": bandwidth,
+                     "bandwidth_buffer_mb": max(weight_bytes.values()) / 2**20}
+    say(f"machine: {gflops:.0f} GFLOP/s fp32 matmul, {bandwidth:.1f} GB/s read")
+
+    for name, pol in built.items():
+        entry = out["policies"][name] = {}
+        entry["params"] = count_params(pol)
+        fl = count_flops(pol, batch=1)
+        entry.update(fl)
+        # training FLOPs: per sample the encoder over To clouds and one denoiser call, forward ×3 for
+        # forward + backward; every counted op is linear in the batch
+        entry["flops_per_train_step"] = 3 * train_batch * (fl["flops_encoder"] + fl["flops_per_denoiser_call"])
+        entry["train_step_floor_ms"] = entry["flops_per_train_step"] / (gflops * 1e9) * 1e3
+        entry["chunk_floor_ms"] = pol.config.num_inference_steps * weight_bytes[name] / (bandwidth * 1e9) * 1e3
+        entry["chunk_flop_floor_ms"] = fl["flops_per_chunk"] / (gflops * 1e9) * 1e3
+
+    # inference: interleaved rounds over policies × {eager, fast} × batch sizes
+    timers = {}
+    for name, pol in built.items():
+        pol.eval()
+        for mode in ("eager", "fast"):
+            for b in (1, 8, 32):
+                if mode == "fast" and b != 1:
+                    continue
+                timers[name, mode, b] = chunk_timer(pol, b, mode == "fast", device)
+    samples = {k: [] for k in timers}
+    say("warming up inference")
+    for k, run in timers.items():
+        run(), run()
+    for r in range(rounds):
+        say(f"inference round {r + 1}/{rounds}")
+        for k, run in timers.items():
+            samples[k].append(run() * 1e3)
+    for name in built:
+        e = out["policies"][name]
+        fast = sorted(samples[name, "fast", 1])
+        e["chunk_ms"] = {"eager_p50": statistics.median(samples[name, "eager", 1]),
+                         "eager_p95": _p95(samples[name, "eager", 1]),
+                         "fast_p50": statistics.median(fast), "fast_p95": _p95(fast),
+                         "per_env_b8": statistics.median(samples[name, "eager", 8]) / 8,
+                         "per_env_b32": statistics.median(samples[name, "eager", 32]) / 32}
+        e["chunk_fast_over_floor"] = e["chunk_ms"]["fast_p50"] / e["chunk_floor_ms"]
+        e["chunk_fast_speedup"] = e["chunk_ms"]["eager_p50"] / e["chunk_ms"]["fast_p50"]
+
+    # training: one policy's optimizer state at a time (DP3 alone needs ~3 GB), rounds interleaved
+    steps = {}
+    for name, pol in built.items():
+        say(f"training step: {name}")
+        step = TrainStep(pol, train_batch, device)
+        step()  # warm-up
+        parts = [step() for _ in range(train_rounds)]
+        enc = statistics.median(step.encoder_seconds() for _ in range(train_rounds))
+        mem = step.peak_memory_mb()
+        e = out["policies"][name]
+        e["train_step_ms"] = statistics.median(p["total"] for p in parts) * 1e3
+        e["train_step_parts_ms"] = {k: statistics.median(p[k] for p in parts) * 1e3
+                                    for k in ("forward", "backward", "optimizer", "ema")}
+        e["train_encoder_share"] = enc * 1e3 / (e["train_step_parts_ms"]["forward"] + e["train_step_parts_ms"]["backward"])
+        e["train_step_over_floor"] = e["train_step_ms"] / e["train_step_floor_ms"]
+        e.update(mem)
+        steps[name] = step
+        del step
+        pol.zero_grad(set_to_none=True)
+    if "dp3" in built:
+        ref = out["policies"]["dp3"]
+        for name, e in out["policies"].items():
+            e["vs_dp3"] = {"params": e["params"]["denoiser"] / ref["params"]["denoiser"],
+                           "macs": e["macs_per_denoiser_call"] / ref["macs_per_denoiser_call"],
+                           "train_step": e["train_step_ms"] / ref["train_step_ms"],
+                           "train_peak_mem": e["train_peak_mem_mb"] / ref["train_peak_mem_mb"],
+                           "chunk_eager": e["chunk_ms"]["eager_p50"] / ref["chunk_ms"]["eager_p50"]}
+    out["seconds"] = time.perf_counter() - t_start
+    return out
+
+
+def _p95(values) -> float:
+    v = sorted(values)
+    return v[min(len(v) - 1, int(round(0.95 * (len(v) - 1))))]
+
+
+def markdown_table(res: dict) -> str:
+    lim = res["limits"]
+    lines = [f"Device: {res['device_name']} ({res['device']}), {res['threads']} threads, torch {res['torch']}; "
+             f"task {res['task']}, {res['points']} points; fp32 matmul {lim['matmul_gflops_fp32']:.0f} GFLOP/s, "
+             f"read bandwidth {lim['read_bandwidth_gbs']:.1f} GB/s.", "",
+             "| policy | denoiser params | GMACs / call | train step ms (floor) | encoder share | train peak MB | "
+             "chunk ms eager p50 | fast p50 / p95 (floor) | per env b8 / b32 |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, e in res["policies"].items():
+        c = e["chunk_ms"]
+        lines.append(
+            f"| `{name}` | {e['params']['denoiser'] / 1e6:.2f} M | {e['macs_per_denoiser_call'] / 1e9:.4f} | "
+            f"{e['train_step_ms']:.0f} ({e['train_step_floor_ms']:.0f}) | {e['train_encoder_share']:.0%} | "
+            f"{e['train_peak_mem_mb']:.0f} | {c['eager_p50']:.1f} | {c['fast_p50']:.1f} / {c['fast_p95']:.1f} "
+            f"({e['chunk_floor_ms']:.1f}) | {c['per_env_b8']:.1f} / {c['per_env_b32']:.1f} |")
+    return "\n".join(lines)
+
+
+def plot(res: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    names = list(res["policies"])
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
+    metrics = [("params (M)", [res["policies"][n]["params"]["denoiser"] / 1e6 for n in names]),
+               ("train step (ms, batch %d)" % res["train_batch"], [res["policies"][n]["train_step_ms"] for n in names]),
+               ("action chunk (ms, batch 1)", [res["policies"][n]["chunk_ms"]["eager_p50"] for n in names])]
+    for ax, (title, vals) in zip(axes, metrics):
+        bars = ax.bar(range(len(names)), vals, color=[f"C{i}" for i in range(len(names))])
+        if title.startswith("action"):
+            ax.bar(range(len(names)), [res["policies"][n]["chunk_ms"]["fast_p50"] for n in names],
+                   width=0.4, color="k", alpha=0.5, label="fast path")
+            ax.scatter(range(len(names)), [res["policies"][n]["chunk_floor_ms"] for n in names], marker="_", s=400,
+                       color="r", label="weight-streaming floor", zorder=3)
+            ax.legend(fontsize=8)
+        ax.set_xticks(range(len(names)), names, rotation=20, fontsize=8)
+        ax.set_title(title)
+        ax.bar_label(bars, fmt="%.0f", fontsize=8)
+        ax.grid(axis="y", alpha=0.3)
+    fig.suptitle(f"{res['device_name']} · {res['threads']} threads · torch {res['torch']}", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _run(args: argparse.Namespace) -> int:
+    res = run_bench(args.policies, args.task, args.points, args.batch, args.rounds, args.train_rounds,
+                    args.device, args.threads)
+    text = markdown_table(res)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(json.dumps(res, indent=2))
+    if args.markdown:
+        Path(args.markdown).write_text(text + "\n")
+    if args.plot:
+        plot(res, args.plot)
+    return 0
+
+
+def add_cli(sub) -> None:
+    p = sub.add_parser(
+        "bench", help="parameters, FLOPs, training speed and memory, inference latency",
+        description="Measure every preset side by side in one process (interleaved rounds, medians): parameters, "
+        "MACs/FLOPs, training-step time and peak memory at batch 128, action-chunk latency (batch 1, eager and "
+        "fast path; per env at batch 8 and 32), and the machine's limits with each figure's floor.",
+    )
+    p.add_argument("--policies", nargs="+", default=list(DEFAULT_POLICIES), help="presets to compare")
+    p.add_argument("--task", default="adroit/pen", help="task whose sizes to use (default adroit/pen, as the paper)")
+    p.add_argument("--points", type=int, default=512, help="points per cloud (default 512)")
+    p.add_argument("--batch", type=int, default=128, help="training batch (default 128)")
+    p.add_argument("--rounds", type=int, default=5, help="interleaved inference rounds (default 5)")
+    p.add_argument("--train-rounds", type=int, default=3, help="timed training steps per policy (default 3)")
+    p.add_argument("--device", help="cpu or cuda (default: cuda if available)")
+    p.add_argument("--threads", type=int, help="torch threads")
+    p.add_argument("--json", help="write all figures to this JSON file")
+    p.add_argument("--markdown", help="write the table to this Markdown file")
+    p.add_argument("--plot", help="write a PNG chart")
+    p.set_defaults(func=_run)

@@ -1,0 +1,119 @@
+"""`mamba-policy doctor`: diagnose the install and headless rendering, with a fix for each problem found."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import platform
+import sys
+import time
+
+
+def _check(name: str, fn):
+    t0 = time.perf_counter()
+    try:
+        detail = fn()
+        return True, name, f"{detail} ({(time.perf_counter() - t0) * 1e3:.0f} ms)"
+    except Exception as err:  # report, never crash: this command exists to explain failures
+        return False, name, f"{type(err).__name__}: {err}"
+
+
+def _torch():
+    import torch
+
+    cuda = f", CUDA {torch.version.cuda} on {torch.cuda.get_device_name()}" if torch.cuda.is_available() else ", no GPU"
+    return f"torch {torch.__version__}, {torch.get_num_threads()} threads{cuda}"
+
+
+def _module(name: str):
+    def fn():
+        mod = importlib.import_module(name)
+        return f"{name} {getattr(mod, '__version__', '')}".strip()
+
+    return fn
+
+
+def _mamba_ssm():
+    try:
+        from mamba_ssm.ops.selective_scan_interface import selective_scan_fn  # noqa: F401
+    except Exception as err:
+        return f"not available ({type(err).__name__}); the pure-PyTorch mixers are used (this is fine on CPU)"
+    return "CUDA selective scan available"
+
+
+def _render():
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    import mujoco
+    import numpy as np
+
+    xml = """<mujoco><worldbody><light pos="0 0 2"/><camera name="c" pos="0 -1 0.5" xyaxes="1 0 0 0 0.5 1"/>
+             <geom type="box" size=".1 .1 .1"/></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    r = mujoco.Renderer(model, 32, 32)
+    try:
+        r.enable_depth_rendering()
+        r.update_scene(data, camera="c")
+        depth = r.render()
+    finally:
+        r.close()
+    if not np.isfinite(depth).all() or depth.min() <= 0:
+        raise RuntimeError("depth image is not finite and positive")
+    return f"MUJOCO_GL={os.environ['MUJOCO_GL']}: depth render ok, box at {depth.min():.2f} m"
+
+
+def _metaworld():
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
+
+    return f"{len(ALL_V3_ENVIRONMENTS)} v3 tasks"
+
+
+def _ffmpeg():
+    import imageio_ffmpeg
+
+    return imageio_ffmpeg.get_ffmpeg_exe()
+
+
+FIXES = {
+    "torch": "pip install torch==2.13.0 (CPU) — never an unpinned torch on a CPU machine",
+    "headless rendering": "apt-get install -y libegl1 libgl1-mesa-dri libegl-mesa0 (EGL), or set MUJOCO_GL=osmesa "
+                          "after apt-get install -y libosmesa6",
+    "metaworld": "pip install metaworld packaging (metaworld imports packaging without declaring it)",
+    "fpsample": "pip install fpsample (needs g++ to build its sdist)",
+    "video encoding": "pip install imageio-ffmpeg",
+}
+
+
+def run_doctor() -> int:
+    checks = [
+        ("python", lambda: f"{sys.version.split()[0]} on {platform.platform()}"),
+        ("torch", _torch),
+        ("diffusers", _module("diffusers")),
+        ("safetensors", _module("safetensors")),
+        ("mamba_ssm (optional)", _mamba_ssm),
+        ("mujoco", _module("mujoco")),
+        ("headless rendering", _render),
+        ("metaworld", _metaworld),
+        ("fpsample", _module("fpsample")),
+        ("zarr", _module("zarr")),
+        ("video encoding", _ffmpeg),
+    ]
+    failed = 0
+    for name, fn in checks:
+        ok, name, detail = _check(name, fn)
+        print(f"[{'ok' if ok else 'FAIL'}] {name}: {detail}")
+        if not ok:
+            failed += 1
+            if name in FIXES:
+                print(f"       fix: {FIXES[name]}")
+    print("all checks passed" if not failed else f"{failed} check(s) failed")
+    return 1 if failed else 0
+
+
+def add_cli(sub) -> None:
+    p = sub.add_parser("doctor", help="diagnose the install and headless rendering",
+                       description="Check torch, the optional CUDA kernels, MuJoCo headless rendering (EGL), "
+                       "MetaWorld, fpsample, zarr and video encoding, and print a fix for each failure.")
+    p.set_defaults(func=lambda args: run_doctor())
