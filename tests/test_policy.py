@@ -171,3 +171,14 @@ def test_epsilon_prediction_trains_on_noise():
     policy = make_policy(overrides=["prediction_type=epsilon"])
     loss = policy.compute_loss(make_batch())
     assert torch.isfinite(loss) and loss.item() > 0.1  # untrained ε-prediction is far from zero
+
+
+@pytest.mark.parametrize("preset", ["mamba_policy", "mamba_policy_released", "dp3", "mamba_policy_hydra"])
+def test_fast_sampler_gives_the_eager_actions(preset):
+    extra = ["block.mixer_kwargs.headdim=16", "block.mixer_kwargs.d_state=16"] if preset.endswith("hydra") else []
+    policy = make_policy(preset, extra).eval()
+    obs = {k: v[:3, :2] for k, v in make_batch().items() if k != "action"}
+    noise = torch.randn(3, 4, 4)
+    eager = policy.predict_action_chunk(obs, noise=noise)
+    fast = policy.fast_inference().predict_action_chunk(obs, noise=noise)
+    torch.testing.assert_close(fast, eager, atol=1e-4, rtol=0)
