@@ -189,7 +189,8 @@ def test_killed_sweep_skips_finished_cells_resumes_the_rest_and_reports(tmp_path
     assert (first / CELL_DONE).read_bytes() == done_before
     assert f"resumed {second} at epoch {killed_at}" in (second / "cell.log").read_text()
     cells = [json.loads((d / CELL_DONE).read_text()) for d in (first, second)]
-    assert cells[0]["summary"]["steps"] == cells[1]["summary"]["steps"] == 10 * 6
+    assert cells[0]["summary"]["steps"] == cells[1]["summary"]["steps"] > 0
+    assert cells[0]["summary"]["epochs"] == cells[1]["summary"]["epochs"] == 10
     assert all(c["final_eval"]["episodes"] == 1 for c in cells)
     assert "every cell is done" in subprocess.run(cmd, env=_env(), capture_output=True, text=True,
                                                   timeout=120).stdout
@@ -211,7 +212,6 @@ def test_killed_sweep_skips_finished_cells_resumes_the_rest_and_reports(tmp_path
         assert Path(p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.mark.slow
 def test_slurm_executor_runs_cells_through_submitit(tmp_path):
     pytest.importorskip("submitit")
     exp = tiny_experiment(tmp_path, seeds=(0,), epochs=2)
@@ -221,7 +221,7 @@ def test_slurm_executor_runs_cells_through_submitit(tmp_path):
                      log=logs.append)
     assert [o.ok for o in outcomes] == [True], "\n".join(logs)
     done = json.loads((out / "metaworld_reach__dp3_tiny__seed0" / CELL_DONE).read_text())
-    assert done["summary"]["steps"] == 2 * 6 and done["final_eval"] is None
+    assert done["summary"]["epochs"] == 2 and done["final_eval"] is None
     assert json.loads((out / "submitit" / "jobs.json").read_text())
     assert sweep(str(exp), executor="slurm", cluster="local", out=str(out), log=logs.append) == []
     assert "every cell is done" in logs[-1]

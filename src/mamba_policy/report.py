@@ -172,7 +172,7 @@ def _curves(groups: dict[tuple[str, str], list[CellResult]], stats: dict, tasks,
 
     cols = min(3, len(tasks))
     rows = math.ceil(len(tasks) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.6 * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(max(6.5, 5.2 * cols), 3.8 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         drawn = False
         for i, m in enumerate(methods):
@@ -208,8 +208,8 @@ def _curves(groups: dict[tuple[str, str], list[CellResult]], stats: dict, tasks,
             ax.text(0.5, 0.5, "no evaluations", ha="center", va="center", transform=ax.transAxes)
     for ax in list(axes.flat)[len(tasks):]:
         ax.axis("off")
-    fig.suptitle("Success during training: mean over seeds, band ± population std; ◇ final EMA, pooled 95% CI",
-                 fontsize=9)
+    fig.suptitle("Success during training: mean over seeds, band ± population std\n"
+                 "◇ final EMA checkpoint, mean over seeds with the pooled 95% interval", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
@@ -318,6 +318,8 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
         row.append(_pct(float(np.mean(vals))) if len(vals) == len(tasks) else "–")
         rows.append(row)
     lines += [_md_table(["Method", *[heads[t] for t in tasks], "Avg"], rows), ""]
+    if any(g.sr_mean[metric] is None for g in stats.values()):
+        lines += ["– : no evaluation ran during training (train.eval_every 0), so there is no SR_K.", ""]
 
     # SR_5 / SR_3 / SR_1 per task, in the shape of Tables III/IV
     lines += ["## SR_5 / SR_3 / SR_1 per task (%), mean ± population std over seeds", ""]
@@ -338,6 +340,9 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
                   "checks did not use; per seed with its Wilson 95% interval, then mean ± population std over "
                   "seeds and the Wilson interval of all seeds' episodes pooled (it ignores seed-to-seed "
                   f"variation). Gap = {metric} − final mean, in percentage points.", ""]
+        if n_eps[0] < 100:
+            lines += [f"Only {n_eps[0]} final episodes per seed (the honest number wants ≥ 100): the intervals "
+                      "are wide.", ""]
         rows = []
         for t in tasks:
             for m in methods:
@@ -429,7 +434,7 @@ def add_cli(sub) -> None:
         "report", help="tables and plots of a sweep: the paper's SR_K and the final checkpoint's success",
         description="Read a sweep folder and write report.md, table.csv, cells.csv, training_curves.png and "
         "bars.png: SR_1/SR_3/SR_5 per task and method (mean ± population std over seeds, the paper's tables), "
-        "the final EMA checkpoint's success with Wilson 95%% intervals, and the gap between them.",
+        "the final EMA checkpoint's success with Wilson 95% intervals, and the gap between them.",
     )
     p.add_argument("sweep_dir", help="the folder `mamba-policy sweep` wrote")
     p.add_argument("--out", help="output folder (default SWEEP_DIR/report)")

@@ -39,6 +39,7 @@ CELL_DONE = "cell_done.json"
 FINAL_EVAL_DIR = "final_eval"
 SWEEP_SPEC = "sweep.json"
 METRICS = ("SR_1", "SR_3", "SR_5")
+DEMO_SEED = 0  # missing demos are collected with this seed, whichever cell (training seed) needs them first
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 
 
@@ -130,12 +131,10 @@ def _experiment_node(source: str | os.PathLike):
 def load_experiment(source: str | os.PathLike, budget: str | None = None, sets: list[str] | tuple = ()
                     ) -> Experiment:
     """An experiment preset name or YAML path, then the budget, then ``key=value`` overrides (``--set``)."""
-    schema = OmegaConf.structured(Experiment)
+    raw = _experiment_node(source)
     try:
-        node = OmegaConf.merge(schema, _experiment_node(source))
-    except (ValueError, FileNotFoundError):
-        raise
-    except Exception as err:
+        node = OmegaConf.merge(OmegaConf.structured(Experiment), raw)
+    except Exception as err:  # omegaconf's own error types: name the problem plainly
         raise ValueError(f"invalid experiment {source}: {err}") from None
     chosen = budget or node.budget
     if chosen is not None:
@@ -423,9 +422,10 @@ def run_cell(cell_dir: str | os.PathLike, log: Callable[..., None] = print) -> d
                 shutil.rmtree(cell_dir / "tb", ignore_errors=True)
                 shutil.rmtree(cell_dir / "checkpoints", ignore_errors=True)
             data = Path(spec.data)
-            if not data.exists():  # cells of one task share its demos: collect them once
+            if not data.exists():  # the cells of a task share its demos: collected once, with one seed
                 with _wait_lock(data.parent / f".{data.name}.lock"):
-                    ensure_demos(run, log)
+                    ensure_demos(dataclasses.replace(run, train=dataclasses.replace(run.train, seed=DEMO_SEED)),
+                                 log)
             log(f"{cell_dir.name}: {'resuming' if resume else 'starting'} {spec.method} on {spec.task}, "
                 f"seed {spec.seed}")
             summary = train(run, cell_dir, resume=resume)
@@ -437,10 +437,7 @@ def run_cell(cell_dir: str | os.PathLike, log: Callable[..., None] = print) -> d
                   "final_eval": final, "seconds_this_session": time.perf_counter() - t0,
                   "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
         _atomic_write_text(cell_dir / CELL_DONE, json.dumps(record, indent=2))
-        msg = f"{cell_dir.name}: done, SR_5 {summary['SR_5']:.1%}"
-        if final:
-            msg += f", final {final['success_rate']:.1%} over {final['episodes']} episodes"
-        log(msg)
+        log(f"{cell_dir.name}: done, {_done_line(record)}")
         return record
     finally:
         lock.close()
@@ -574,7 +571,8 @@ def run_local(cells: list[Cell], jobs: int = 1, log: Callable[..., None] = print
 
 def _done_line(done: dict) -> str:
     s = done["summary"]
-    line = f"SR_1 {s['SR_1']:.1%} SR_3 {s['SR_3']:.1%} SR_5 {s['SR_5']:.1%}"
+    line = (f"SR_1 {s['SR_1']:.1%} SR_3 {s['SR_3']:.1%} SR_5 {s['SR_5']:.1%}" if s.get("eval_history")
+            else "no evaluation during training")
     f = done.get("final_eval")
     if f:
         line += f", final {f['success_rate']:.1%} over {f['episodes']} episodes"
@@ -735,9 +733,13 @@ def _split(values: list[str] | None) -> list[str] | None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    outcomes = sweep(args.experiment, args.executor, args.jobs, args.dry_run, args.out, args.budget,
-                     _split(args.tasks), _split(args.methods), args.set or (), args.slurm_cluster,
-                     not args.no_wait, log=lambda *a: print(*a, flush=True))
+    try:
+        outcomes = sweep(args.experiment, args.executor, args.jobs, args.dry_run, args.out, args.budget,
+                         _split(args.tasks), _split(args.methods), args.set or (), args.slurm_cluster,
+                         not args.no_wait, log=lambda *a: print(*a, flush=True))
+    except KeyboardInterrupt:
+        print("mamba-policy sweep: interrupted; the same command resumes", file=sys.stderr)
+        return 130
     return 1 if any(not o.ok for o in outcomes) else 0
 
 
