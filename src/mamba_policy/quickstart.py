@@ -61,8 +61,9 @@ def _plots(run_dir: Path, history: list[dict], final: dict, out: Path) -> list[s
     ax.set_ylim(-5, 105)
     ax.set_xlabel("optimizer step")
     ax.set_ylabel("success rate (%)")
-    ax.set_title(f"Success over training ({', '.join(f'{x}' for x in n[:-1])} episodes per check)" if len(n) > 1
-                 else "Success")
+    checks = sorted(set(n[:-1]))
+    ax.set_title(f"Success over training ({'/'.join(map(str, checks))}-episode checks)" if checks
+                 else "Success after training")
     ax.grid(alpha=0.3)
     ax.legend(loc="lower right")
     fig.tight_layout()

@@ -356,7 +356,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
         res, _ = rollout(DiffusionChunkPolicy(ema_policy or policy), run.task, cfg.eval_episodes,
                          envs=cfg.eval_envs, seed=cfg.eval_seed, num_points=pc.num_points, progress=False)
         entry = {"epoch": epoch, "step": progress.step, "success_rate": res.success_rate,
-                 "eval_seconds": res.seconds}
+                 "episodes": len(res.per_episode), "eval_seconds": res.seconds}
         progress.eval_history.append(entry)
         sr = {f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)}
         logger.log(progress.step, epoch=epoch, eval_success=res.success_rate, **sr)
