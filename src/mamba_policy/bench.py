@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import statistics
 import sys
@@ -245,7 +244,6 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         e["chunk_fast_speedup"] = e["chunk_ms"]["eager_p50"] / e["chunk_ms"]["fast_p50"]
 
     # training: one policy's optimizer state at a time (DP3 alone needs ~3 GB), rounds interleaved
-    steps = {}
     for name, pol in built.items():
         say(f"training step: {name}")
         step = TrainStep(pol, train_batch, device)
@@ -260,7 +258,6 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         e["train_encoder_share"] = enc * 1e3 / (e["train_step_parts_ms"]["forward"] + e["train_step_parts_ms"]["backward"])
         e["train_step_over_floor"] = e["train_step_ms"] / e["train_step_floor_ms"]
         e.update(mem)
-        steps[name] = step
         del step
         pol.zero_grad(set_to_none=True)
     if "dp3" in built:
@@ -303,7 +300,7 @@ def plot(res: dict, path: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import numpy as np
+
 
     names = list(res["policies"])
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))

@@ -19,6 +19,8 @@ from typing import Any, Iterator
 
 import numpy as np
 
+from .fileio import package_versions
+
 # Expert success is below 100 % on some tasks; give up after this many attempts per wanted demo (+10).
 ATTEMPTS_PER_DEMO = 3
 
@@ -203,16 +205,6 @@ def collect_episodes(
 
 
 # -- the file ------------------------------------------------------------------------------------------------
-def _package_versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for name in ("mamba-policy", "metaworld", "mujoco", "numpy", "zarr", "numcodecs", "fpsample", "gymnasium"):
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            out[name] = "not installed"
-    return out
 
 
 def dataset_attrs(settings: CollectSettings, kept: list[Episode], attempts: int, seed: int) -> dict[str, Any]:
@@ -240,7 +232,7 @@ def dataset_attrs(settings: CollectSettings, kept: list[Episode], attempts: int,
         "attempts": attempts,
         "expert_success_rate": len(kept) / attempts,
         "episode_lengths": [e.length for e in kept],
-        "versions": _package_versions(),
+        "versions": package_versions(),
     }
 
 

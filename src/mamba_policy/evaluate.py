@@ -23,6 +23,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from .fileio import atomic_write_text, package_versions
+
 POLICY_KEYS = ("point_cloud", "agent_pos")
 
 
@@ -255,16 +257,6 @@ def rollout(policy: ChunkPolicy, task: str, episodes: int, *, envs: int = 1, see
     return result, frames
 
 
-def _package_versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for name in ("mamba-policy", "torch", "numpy", "mujoco", "metaworld", "gymnasium", "diffusers"):
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            pass
-    return out
 
 
 def write_videos(frames: dict[int, list[np.ndarray]], out_dir: Path, fps: int = 20) -> list[str]:
@@ -315,13 +307,10 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
     out_dir = Path(out) if out else Path(checkpoint) / "eval"
     info = {"task": task, "checkpoint": str(checkpoint), "seed": seed, "envs": envs,
             "per_episode": result.per_episode, "aggregated": result.aggregated(),
-            "versions": _package_versions(), "command": " ".join(sys.argv)}
+            "versions": package_versions(), "command": " ".join(sys.argv)}
     if video:
         info["videos"] = write_videos(frames, out_dir / "videos")
-    out_dir.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir / ".eval_info.json.tmp"
-    tmp.write_text(json.dumps(info, indent=2))
-    os.replace(tmp, out_dir / "eval_info.json")
+    atomic_write_text(out_dir / "eval_info.json", json.dumps(info, indent=2))
     info["path"] = str(out_dir / "eval_info.json")
     return info
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import tempfile
 from collections import deque
 from collections.abc import Mapping
 from pathlib import Path
@@ -22,6 +21,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .config import PolicyConfig
+from .fileio import replace_dir, temp_dir_beside
 from .nn.encoders import DP3Encoder
 from .nn.unet import ConditionalUnet1D
 from .normalizer import LinearNormalizer
@@ -233,8 +233,7 @@ class DiffusionPolicy(nn.Module):
         if not self.normalizer.keys:
             raise ValueError("the normalizer is not fitted; fit it on the demonstrations before saving")
         target = Path(directory)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+        tmp = temp_dir_beside(target)
         try:
             state = {k: v.detach().contiguous().cpu() for k, v in self.state_dict().items()
                      if not k.startswith("normalizer.")}
@@ -242,7 +241,7 @@ class DiffusionPolicy(nn.Module):
             save_file(self.normalizer.to_tensors(), str(tmp / "normalizer.safetensors"))
             meta = {"format_version": CHECKPOINT_FORMAT, "policy": self.config.to_dict()}
             (tmp / "config.json").write_text(json.dumps(meta, indent=2))
-            _replace_dir(tmp, target)
+            replace_dir(tmp, target)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
             raise
@@ -325,14 +324,3 @@ class FastSampler:
     def predict_action_chunk(self, obs, noise=None, generator=None) -> Tensor:
         start = self.config.n_obs_steps - 1
         return self.predict_trajectory(obs, noise, generator)[:, start:start + self.config.n_action_steps]
-
-
-def _replace_dir(new: Path, target: Path) -> None:
-    """Swap a finished temporary directory into place, so a reader never sees a half-written one."""
-    if target.exists():
-        old = target.with_name(f".{target.name}.old-{os.getpid()}")
-        os.replace(target, old)
-        os.replace(new, target)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(new, target)

@@ -96,7 +96,8 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
                    policy: str = DEFAULT_POLICY, train_preset: str = DEFAULT_TRAIN_PRESET, seed: int = 0,
                    episodes: int = 50, envs: int = 2, overrides: list[str] = (), progress: bool = True) -> dict:
     from .data.replay_buffer import ReplayBuffer
-    from .evaluate import ConstantChunkPolicy, DiffusionChunkPolicy, _package_versions, rollout, wilson_interval
+    from .evaluate import ConstantChunkPolicy, DiffusionChunkPolicy, rollout, wilson_interval
+    from .fileio import atomic_write_text, package_versions
     from .model_stats import count_params
     from .policy import DiffusionPolicy
     from .train import load_run_config, train
@@ -139,13 +140,13 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
         "steps": summary["steps"], "demos": run.train.demos, "batch_size": run.train.batch_size,
         "num_points": run.policy.num_points, "down_dims": list(run.policy.down_dims),
         "params": params, "chunk_latency_ms": latency, "eval_history": summary["eval_history"],
-        "per_episode": result.per_episode, "checkpoint": str(ckpt), "versions": _package_versions(),
+        "per_episode": result.per_episode, "checkpoint": str(ckpt), "versions": package_versions(),
     }
     plots = _plots(run_dir, summary["eval_history"],
                    {"steps": summary["steps"], "success_rate": agg["success_rate"], "ci95": agg["ci95"],
                     "episodes": agg["episodes"], "constant_action_success": const.success_rate}, out)
     report["plots"] = plots
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+    atomic_write_text(out / "report.json", json.dumps(report, indent=2))
     lo, hi = agg["ci95"]
     md = [
         f"# Quickstart: {policy} on {task}",
@@ -166,7 +167,7 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
         "![success rate](success_rate.png)",
         "",
     ]
-    (out / "report.md").write_text("\n".join(md))
+    atomic_write_text(out / "report.md", "\n".join(md))
     say("\n".join(md[:8]))
     say(f"wrote {out / 'report.md'}, {out / 'report.json'} and {', '.join(Path(p).name for p in plots)}")
     return report

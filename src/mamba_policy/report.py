@@ -13,6 +13,7 @@ Reads a sweep folder (``sweep.json`` and the cells' ``cell_done.json``) and writ
 
 from __future__ import annotations
 
+from .fileio import atomic_write_text
 import argparse
 import csv
 import io
@@ -143,12 +144,6 @@ def _md_table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
     lines += ["| " + " | ".join(r) + " |" for r in rows]
     return "\n".join(lines)
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
 
 
 def _csv_text(header: list[str], rows: list[list[Any]]) -> str:
@@ -382,7 +377,7 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
     lines += [_md_table(["Task", "Method", "seed", "steps", "epochs", "train s", "evals", *KS, "final"], rows), ""]
     if unfinished:
         lines += [f"Unfinished ({len(unfinished)}): " + ", ".join(f"`{u}`" for u in unfinished), ""]
-    _atomic_text(out_dir / "report.md", "\n".join(lines))
+    atomic_write_text(out_dir / "report.md", "\n".join(lines))
 
     header = ["task", "method", "label", "seeds", "n_seeds"]
     for k in KS:
@@ -402,7 +397,7 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
             r += [g.final_mean, g.final_std, p.get("successes"), p.get("episodes"),
                   *(p.get("ci95") or [None, None]), *[g.gap[k] for k in KS]]
             rows.append(r)
-    _atomic_text(out_dir / "table.csv", _csv_text(header, rows))
+    atomic_write_text(out_dir / "table.csv", _csv_text(header, rows))
 
     header = ["task", "method", "label", "seed", "steps", "epochs", "train_seconds", "evaluations", *KS,
               "final_success_rate", "final_successes", "final_episodes", "final_ci95_lo", "final_ci95_hi"]
@@ -412,7 +407,7 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
         rows.append([c.task, c.method, c.label, c.seed, c.steps, c.epochs, c.train_seconds, len(c.history),
                      *[c.sr[k] for k in KS], f.get("success_rate"), f.get("successes"), f.get("episodes"),
                      *(f.get("ci95") or [None, None])])
-    _atomic_text(out_dir / "cells.csv", _csv_text(header, rows))
+    atomic_write_text(out_dir / "cells.csv", _csv_text(header, rows))
     return {"markdown": str(out_dir / "report.md"), "table_csv": str(out_dir / "table.csv"),
             "cells_csv": str(out_dir / "cells.csv"), "plots": [str(curves), str(bars)],
             "stats": stats, "unfinished": unfinished}

@@ -32,6 +32,7 @@ from typing import Any, Callable, Optional
 
 from omegaconf import DictConfig, OmegaConf
 
+from .fileio import atomic_write_text
 from .config import PRESET_DIR
 
 CELL_SPEC = "cell.json"
@@ -347,20 +348,13 @@ def _identity(spec_dict: dict) -> dict:
         return spec_dict
 
 
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_cell_spec(cell: Cell) -> None:
     old = _read_json(cell.run_dir / CELL_SPEC)
     if old is not None and _identity(old) != cell.spec.identity():
         diff = sorted(k for k, v in cell.spec.identity().items() if _identity(old).get(k) != v)
         raise ValueError(f"{cell.run_dir} was started with a different configuration ({', '.join(diff)} "
                          f"changed); delete it or sweep into another --out")
-    _atomic_write_text(cell.run_dir / CELL_SPEC, json.dumps(dataclasses.asdict(cell.spec), indent=2))
+    atomic_write_text(cell.run_dir / CELL_SPEC, json.dumps(dataclasses.asdict(cell.spec), indent=2))
 
 
 # ------------------------------------------------------------------------------------------------ one cell
@@ -436,7 +430,7 @@ def run_cell(cell_dir: str | os.PathLike, log: Callable[..., None] = print) -> d
                   "summary": {k: v for k, v in summary.items() if k != "param_checksum_per_rank"},
                   "final_eval": final, "seconds_this_session": time.perf_counter() - t0,
                   "finished_at": time.strftime("%Y-%m-%dT%H:%M:%S%z")}
-        _atomic_write_text(cell_dir / CELL_DONE, json.dumps(record, indent=2))
+        atomic_write_text(cell_dir / CELL_DONE, json.dumps(record, indent=2))
         log(f"{cell_dir.name}: done, {_done_line(record)}")
         return record
     finally:
@@ -599,7 +593,7 @@ def run_submitit(cells: list[Cell], exp: Experiment, folder: Path, jobs: int | N
     ex.update_parameters(**{k: v for k, v in params.items() if v is not None})
     submitted = ex.map_array(CellJob(), [str(c.run_dir) for c in cells])
     ids = {c.key: j.job_id for c, j in zip(cells, submitted)}
-    _atomic_write_text(folder / "jobs.json", json.dumps(ids, indent=2))
+    atomic_write_text(folder / "jobs.json", json.dumps(ids, indent=2))
     log(f"submitted {len(submitted)} cell(s) through submitit ({cluster}); job ids in {folder / 'jobs.json'}")
     if not wait:
         return [Outcome(c, True, f"submitted as {j.job_id}") for c, j in zip(cells, submitted)]
@@ -699,7 +693,7 @@ def sweep(experiment: str, executor: str = "local", jobs: int = 1, dry_run: bool
         raise ValueError(f"{len(changed)} cell(s) in {out_dir} were started with a different configuration "
                          f"(e.g. {changed[0]}); delete them or sweep into another --out")
     out_dir.mkdir(parents=True, exist_ok=True)
-    _atomic_write_text(out_dir / SWEEP_SPEC, json.dumps(
+    atomic_write_text(out_dir / SWEEP_SPEC, json.dumps(
         {"experiment": OmegaConf.to_container(OmegaConf.structured(exp)), "source": str(experiment),
          "command": " ".join(sys.argv)}, indent=2))
     todo = []

@@ -20,7 +20,6 @@ import math
 import os
 import shutil
 import sys
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +30,7 @@ import torch
 from omegaconf import OmegaConf
 
 from .config import PRESET_DIR, PolicyConfig, load_policy_config
+from .fileio import atomic_write_text, replace_dir, temp_dir_beside
 
 STATE_DIR = "training_state"
 
@@ -115,19 +115,6 @@ def run_config_from_dict(d: dict) -> RunConfig:
 # ------------------------------------------------------------------------------------------------ state io
 
 
-def _atomic_dir(target: Path):
-    """Context-free helper: a temp dir beside ``target`` and a function that swaps it in."""
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-
-    def commit() -> None:
-        from .policy import _replace_dir
-
-        _replace_dir(tmp, target)
-
-    return tmp, commit
-
-
 def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
     sd = opt.state_dict()
     tensors, meta_state = {}, {}
@@ -162,7 +149,7 @@ def save_checkpoint(target: Path, policy, ema_policy, optimizer, scheduler, ema,
                     with_state: bool) -> None:
     from safetensors.torch import save_file
 
-    tmp, commit = _atomic_dir(target)
+    tmp = temp_dir_beside(target)
     try:
         saved = (ema_policy or policy).save_pretrained(tmp / "policy")
         for f in saved.iterdir():
@@ -183,7 +170,7 @@ def save_checkpoint(target: Path, policy, ema_policy, optimizer, scheduler, ema,
                     "scheduler": scheduler.state_dict(),
                     "ema_optimization_step": None if ema is None else int(ema.optimization_step)}
             (sd / "state.json").write_text(json.dumps(meta, indent=1, default=float))
-        commit()
+        replace_dir(tmp, target)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -302,7 +289,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
         raise ValueError(f"{data_path}: state/action sizes {shapes['agent_pos']}/{shapes['action']} do not match "
                          f"task {run.task} ({pc.state_dim}/{pc.action_dim})")
     if main and not resume:
-        (run_dir / "run.json").write_text(json.dumps(dataclasses.asdict(run), indent=2))
+        atomic_write_text(run_dir / "run.json", json.dumps(dataclasses.asdict(run), indent=2))
 
     torch.manual_seed(cfg.seed)
     policy = DiffusionPolicy(pc)
@@ -434,7 +421,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
                "world_size": world, "param_checksum_per_rank": per_rank,
                "checkpoint": str(last_dir)}
     if main:
-        (run_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
     return summary
 
 

@@ -16,6 +16,8 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from ..fileio import replace_dir
+
 DATA_GROUP = "data"
 EPISODE_ENDS = "meta/episode_ends"
 CHUNK_STEPS = 100  # as DP3
@@ -183,26 +185,11 @@ def write_zarr(
         meta = root.create_group("meta")
         meta.create_array("episode_ends", data=ends, chunks=(len(ends),), compressors=codec)
         root.attrs.update(_jsonable(dict(attrs or {})))
-        _replace(tmp, target)
+        replace_dir(tmp, target)
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     return target
-
-
-def _replace(tmp: Path, target: Path) -> None:
-    """Move `tmp` to `target`; an old target is moved aside first and deleted only after the swap."""
-    if not target.exists():
-        os.replace(tmp, target)
-        return
-    old = target.parent / f".{target.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    os.replace(target, old)
-    try:
-        os.replace(tmp, target)
-    except BaseException:
-        os.replace(old, target)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
 
 
 def _jsonable(value: Any) -> Any:
