@@ -141,6 +141,7 @@ class DiffusionChunkPolicy:
 
     def __init__(self, policy) -> None:
         self.policy = policy.eval()
+        self.sampler = policy.fast_inference()  # same actions as predict_action_chunk, less work per chunk
         c = policy.config
         self.n_obs_steps, self.n_action_steps = c.n_obs_steps, c.n_action_steps
         self.noise_shape = (c.horizon, c.action_dim)
@@ -148,7 +149,7 @@ class DiffusionChunkPolicy:
     def act(self, obs, generators):
         noise = torch.stack([torch.randn(self.noise_shape, generator=g) for g in generators])
         with torch.inference_mode():
-            chunk = self.policy.predict_action_chunk(
+            chunk = self.sampler.predict_action_chunk(
                 {k: torch.from_numpy(np.ascontiguousarray(obs[k])) for k in POLICY_KEYS}, noise=noise)
         return chunk.cpu().numpy()
 

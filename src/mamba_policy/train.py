@@ -59,6 +59,7 @@ class TrainConfig:
     eval_episodes: int = 20
     eval_envs: int = 1
     eval_seed: int = 0
+    eval_at_end: bool = True  # also evaluate after the last step (off when a larger evaluation follows)
     checkpoint_every: int = 200  # epochs
     log_every: int = 10  # optimizer steps
     val_ratio: float = 0.02
@@ -402,7 +403,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
         stopping = stop_after_epochs is not None and epoch - first_epoch >= stop_after_epochs
         final = done or epoch >= cfg.epochs or stopping
         improved = False
-        if main and cfg.eval_every and (epoch % cfg.eval_every == 0 or final):
+        if main and cfg.eval_every and (epoch % cfg.eval_every == 0 or (final and cfg.eval_at_end)):
             improved = evaluate_now(epoch)
         if main and ((cfg.checkpoint_every and epoch % cfg.checkpoint_every == 0) or final or improved):
             checkpoint(with_best=improved or not cfg.eval_every)
