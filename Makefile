@@ -12,11 +12,12 @@ export PYOPENGL_PLATFORM ?= egl
 
 .PHONY: install system-deps test quickstart bench clean
 
-# Debian libraries for headless MuJoCo rendering (EGL through Mesa) and a compiler for fpsample's sdist.
+# Debian libraries for headless MuJoCo rendering (EGL through Mesa) and a compiler for fpsample's sdist
+# (videos use the ffmpeg binary that imageio-ffmpeg ships).
 system-deps:
 	@if command -v apt-get >/dev/null 2>&1; then \
 	  missing=""; \
-	  for p in libegl1 libgl1-mesa-dri libopengl0 libegl-mesa0 g++ ffmpeg; do \
+	  for p in libegl1 libgl1-mesa-dri libopengl0 libegl-mesa0 g++; do \
 	    dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; \
 	  done; \
 	  if [ -n "$$missing" ]; then \
