@@ -50,6 +50,17 @@ def read_bandwidth_gbs(nbytes: int, repeats: int = 5, device: str = "cpu") -> fl
     return buf.numel() * 4 / statistics.median(times[1:]) / 1e9
 
 
+def cpu_name() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def _sync(device) -> None:
     if str(device).startswith("cuda"):
         torch.cuda.synchronize()
@@ -190,7 +201,7 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if progress else (lambda *a: None)
     t_start = time.perf_counter()
     out: dict = {"task": task, "points": points, "train_batch": train_batch, "device": device,
-                 "device_name": torch.cuda.get_device_name() if device.startswith("cuda") else (platform.processor() or platform.machine()),
+                 "device_name": torch.cuda.get_device_name() if device.startswith("cuda") else cpu_name(),
                  "threads": torch.get_num_threads(), "torch": torch.__version__, "policies": {}}
     built = {}
     for name in policies:
