@@ -164,6 +164,8 @@ def save_checkpoint(target: Path, policy, ema_policy, optimizer, scheduler, ema,
             opt_t, opt_meta = _flatten_optimizer(optimizer)
             save_file(opt_t, str(sd / "optimizer.safetensors"))
             rng = {"torch": torch.get_rng_state()}
+            if torch.cuda.is_available():
+                rng.update({f"cuda.{i}": st for i, st in enumerate(torch.cuda.get_rng_state_all())})
             if ema is not None:
                 rng.update({f"ema.{i}": p.detach().contiguous().cpu() for i, p in enumerate(ema.shadow_params)})
             save_file(rng, str(sd / "rng_and_ema.safetensors"))
@@ -184,11 +186,18 @@ def load_training_state(ckpt: Path, policy, optimizer, scheduler, ema) -> Progre
     if not (sd / "state.json").is_file():
         raise FileNotFoundError(f"{ckpt} has no {STATE_DIR}/ to resume from")
     meta = json.loads((sd / "state.json").read_text())
-    policy.load_state_dict(load_file(str(sd / "online_model.safetensors")), strict=False)
+    result = policy.load_state_dict(load_file(str(sd / "online_model.safetensors")), strict=False)
+    missing = [k for k in result.missing_keys if not k.startswith("normalizer.")]
+    if missing or result.unexpected_keys:
+        raise ValueError(f"{sd / 'online_model.safetensors'} does not match the run's policy: missing {missing[:5]}, "
+                         f"unexpected {result.unexpected_keys[:5]}")
     optimizer.load_state_dict(_unflatten_optimizer(load_file(str(sd / "optimizer.safetensors")), meta["optimizer"]))
     scheduler.load_state_dict(meta["scheduler"])
     rng = load_file(str(sd / "rng_and_ema.safetensors"))
     torch.set_rng_state(rng["torch"])
+    cuda_states = [rng[k] for k in sorted((k for k in rng if k.startswith("cuda.")), key=lambda k: int(k[5:]))]
+    if cuda_states and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(cuda_states)
     if ema is not None:
         with torch.no_grad():
             for i, p in enumerate(ema.shadow_params):
@@ -295,8 +304,10 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     torch.manual_seed(cfg.seed)
     policy = DiffusionPolicy(pc)
     policy.normalizer.fit(train_set.normalizer_data())
+    policy.to(acc.device)
     ema_policy = DiffusionPolicy(pc, policy.normalizer) if cfg.use_ema else None
     if ema_policy is not None:
+        ema_policy.to(acc.device)
         ema_policy.load_state_dict(policy.state_dict())
         ema_policy.eval()
     optimizer = torch.optim.AdamW(policy.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps,
