@@ -293,8 +293,7 @@ class FastSampler:
         model = policy.model
         self.films = [blk.film for blk in model.residual_blocks()]
         self.body = torch.compile(model.forward_with_cond, dynamic=False) if compile else model.forward_with_cond
-        ts = policy.noise_scheduler.timesteps
-        self.timesteps = ts.tolist()
+        self.timesteps = policy.noise_scheduler.timesteps.tolist()
 
     @torch.no_grad()
     def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,

@@ -14,6 +14,7 @@ Runs under ``accelerate launch`` for DDP: each process takes its share of every 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -387,7 +388,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
                 # DDP averages gradients over processes; weigh each shard so the result is the mean
                 # over the whole global batch, and divide by the accumulation count.
                 weight = len(mine) / len(idx) * world / len(group)
-                ctx = acc.no_sync(model) if (world > 1 and j < len(group) - 1) else _nullctx()
+                ctx = acc.no_sync(model) if (world > 1 and j < len(group) - 1) else contextlib.nullcontext()
                 with ctx:
                     loss = model(batch)
                     (loss * weight).backward()
@@ -435,14 +436,6 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     if main:
         atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
     return summary
-
-
-class _nullctx:
-    def __enter__(self):
-        return self
-
-    def __exit__(self, *exc):
-        return False
 
 
 # ------------------------------------------------------------------------------------------------ CLI

@@ -102,6 +102,16 @@ def ssd_scan(x: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
 # Mamba-1
 
 
+def conv_step(conv: nn.Conv1d, state: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
+    """One token of a causal depthwise conv: state (b, c, k−1) holds the previous inputs, x (b, c).
+    Returns the conv output (b, c) and the next state."""
+    window = torch.cat([state, x.unsqueeze(-1)], dim=-1)  # (b, c, k)
+    y = (window * conv.weight.squeeze(1)).sum(-1)
+    if conv.bias is not None:
+        y = y + conv.bias
+    return y, window[..., 1:]
+
+
 def _init_dt_bias(dt_proj_bias: Tensor, dt_min: float, dt_max: float, dt_init_floor: float) -> None:
     """dt log-uniform in [dt_min, dt_max], stored as softplus⁻¹ so softplus(bias) = dt (mamba_ssm's init)."""
     with torch.no_grad():
@@ -195,10 +205,7 @@ class Mamba(nn.Module):
     def step(self, u: Tensor, state: MambaState) -> tuple[Tensor, MambaState]:
         """One token: u (b, d_model) → y (b, d_model) and the next state."""
         x, z = self.in_proj(u).chunk(2, dim=-1)
-        window = torch.cat([state.conv, x.unsqueeze(-1)], dim=-1)  # (b, di, d_conv)
-        xc = (window * self.conv1d.weight.squeeze(1)).sum(-1)
-        if self.conv1d.bias is not None:
-            xc = xc + self.conv1d.bias
+        xc, conv_state = conv_step(self.conv1d, state.conv, x)
         xc = F.silu(xc)
         dt, B, C = torch.split(self.x_proj(xc), [self.dt_rank, self.d_state, self.d_state], dim=-1)
         dt = F.softplus(self.dt_proj(dt))
@@ -206,7 +213,7 @@ class Mamba(nn.Module):
         h = torch.exp(dt.unsqueeze(-1) * A) * state.ssm + (dt * xc).unsqueeze(-1) * B.unsqueeze(1)
         y = (h * C.unsqueeze(1)).sum(-1) + xc * self.D
         y = self.out_proj(y * F.silu(z))
-        return y, MambaState(conv=window[..., 1:], ssm=h)
+        return y, MambaState(conv=conv_state, ssm=h)
 
 
 class BiMamba(Mamba):
@@ -308,10 +315,7 @@ class Mamba2(nn.Module):
 
     def step(self, u: Tensor, state: Mamba2State) -> tuple[Tensor, Mamba2State]:
         z, xBC, dt = self._split(self.in_proj(u))
-        window = torch.cat([state.conv, xBC.unsqueeze(-1)], dim=-1)
-        xBC = (window * self.conv1d.weight.squeeze(1)).sum(-1)
-        if self.conv1d.bias is not None:
-            xBC = xBC + self.conv1d.bias
+        xBC, conv_state = conv_step(self.conv1d, state.conv, xBC)
         x, B, C, dt, A = self._finish(F.silu(xBC), dt)  # x (b,h,p); B,C (b,g,n); dt (b,h)
         rep = self.nheads // self.ngroups
         B = B.repeat_interleave(rep, dim=1)
@@ -319,7 +323,7 @@ class Mamba2(nn.Module):
         h = torch.exp(dt * A)[..., None, None] * state.ssm + (dt[..., None] * x).unsqueeze(-1) * B.unsqueeze(2)
         y = (h * C.unsqueeze(2)).sum(-1) + x * self.D[:, None]
         y = self.out_proj(self.norm(y.reshape(u.shape[0], self.d_inner), z))
-        return y, Mamba2State(conv=window[..., 1:], ssm=h)
+        return y, Mamba2State(conv=conv_state, ssm=h)
 
 
 # ----------------------------------------------------------------------------------------------
