@@ -115,10 +115,12 @@ class TrainStep:
     def __init__(self, policy, batch: int, device: str) -> None:
         from diffusers.training_utils import EMAModel
 
+        from .train import make_optimizer
+
         self.policy, self.device = policy.train(), device
         self.batch = _batch(policy.config, batch, device)
-        self.opt = torch.optim.AdamW(policy.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
-        self.ema = EMAModel(policy.parameters(), decay=0.9999, use_ema_warmup=True, power=0.75)
+        self.opt = make_optimizer(policy.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
+        self.ema = EMAModel(policy.parameters(), decay=0.9999, use_ema_warmup=True, power=0.75, foreach=True)
 
     def __call__(self) -> dict[str, float]:
         d = self.device
@@ -220,11 +222,11 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         fl = count_flops(pol, batch=1)
         entry.update(fl)
         # training FLOPs: per sample the encoder over To clouds and one denoiser call, forward ×3 for
-        # forward + backward; every counted op is linear in the batch
-        entry["flops_per_train_step"] = 3 * train_batch * (fl["flops_encoder"] + fl["flops_per_denoiser_call"])
+        # forward + backward (taps over padding excluded); every counted op is linear in the batch
+        entry["flops_per_train_step"] = 3 * train_batch * (fl["flops_encoder"] + fl["flops_computed_per_denoiser_call"])
         entry["train_step_floor_ms"] = entry["flops_per_train_step"] / (gflops * 1e9) * 1e3
         entry["chunk_floor_ms"] = pol.config.num_inference_steps * weight_bytes[name] / (bandwidth * 1e9) * 1e3
-        entry["chunk_flop_floor_ms"] = fl["flops_per_chunk"] / (gflops * 1e9) * 1e3
+        entry["chunk_flop_floor_ms"] = fl["flops_computed_per_chunk"] / (gflops * 1e9) * 1e3
 
     # inference: interleaved rounds over policies × {eager, fast} × batch sizes
     timers = {}

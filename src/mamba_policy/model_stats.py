@@ -2,7 +2,9 @@
 
 FLOPs come from ``torch.utils.flop_counter`` (matmuls, convolutions, einsums and attention; 2 FLOPs per
 multiply-accumulate); elementwise work such as the scan's recurrence is not counted, as with the paper's
-hook-based counter. MACs are FLOPs / 2 — what the paper calls "GFLOPs".
+hook-based counter. MACs are FLOPs / 2 — what the paper calls "GFLOPs". The paper's counts include the conv
+taps that only meet padding at the UNet's 1–2-step levels; ``*_computed`` figures are what our convs
+(which skip those taps, exactly) actually multiply, and are what the bench's floors use.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from .config import PolicyConfig
+from .nn.blocks import all_taps
 from .policy import DiffusionPolicy
 
 
@@ -37,14 +40,18 @@ def count_flops(policy: DiffusionPolicy, batch: int = 1, num_points: int | None 
     pc = torch.zeros(batch * c.n_obs_steps, P, 6 if c.use_pc_color else 3, device=dev)
     pos = torch.zeros(batch * c.n_obs_steps, c.state_dim, device=dev)
     with torch.no_grad():
-        denoiser = _flops(lambda: policy.model(x, t, cond))
+        with all_taps():
+            denoiser = _flops(lambda: policy.model(x, t, cond))
+        computed = _flops(lambda: policy.model(x, t, cond))
         encoder = _flops(lambda: policy.encoder(pc, pos))
     steps = c.num_inference_steps
     return {
         "flops_per_denoiser_call": denoiser,
         "macs_per_denoiser_call": denoiser // 2,
+        "flops_computed_per_denoiser_call": computed,
         "flops_encoder": encoder,
         "flops_per_chunk": steps * denoiser + encoder,
+        "flops_computed_per_chunk": steps * computed + encoder,
         "macs_per_chunk": (steps * denoiser + encoder) // 2,
     }
 

@@ -198,3 +198,22 @@ def test_cuda_fast_path_equals_pure_pytorch():  # pragma: no cover - needs a GPU
     finally:
         mixers._cuda_selective_scan = saved
     torch.testing.assert_close(fast, slow, atol=1e-4, rtol=1e-3)
+
+
+@pytest.mark.parametrize("k,left", [(4, 3), (4, 2), (7, 3), (3, 0)])
+@pytest.mark.parametrize("L", [1, 2, 3, 5, 16])
+def test_depthwise_conv_equals_conv1d(k, left, L):
+    """The shifted multiply-adds give nn.Conv1d's output (and gradients) for any length, kernel and padding."""
+    torch.manual_seed(L * 10 + k)
+    conv = torch.nn.Conv1d(6, 6, k, groups=6, padding=max(left, k - 1 - left))
+    x = torch.randn(3, L, 6, requires_grad=True)
+    full = conv(x.transpose(1, 2))
+    start = conv.padding[0] - left  # the output index where y_t reads x_{t-left}
+    ref = full[..., start:start + L].transpose(1, 2)
+    got = mixers.depthwise_conv(x, conv, left)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+    g = torch.randn_like(ref)
+    ref_grads = torch.autograd.grad(ref, [x, conv.weight, conv.bias], g)
+    got_grads = torch.autograd.grad(got, [x, conv.weight, conv.bias], g)
+    for a, b in zip(got_grads, ref_grads):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)

@@ -109,3 +109,20 @@ def test_unknown_override_is_a_clear_error():
         load_policy_config("mamba_policy", ["no_such_key=1"])
     with pytest.raises(ValueError, match="unknown policy preset"):
         load_policy_config("not_a_preset")
+
+
+@pytest.mark.parametrize("L", [1, 2, 3, 8])
+def test_same_conv_skips_only_padding_taps(L):
+    """SameConv1d at sequences shorter than its kernel equals the full nn.Conv1d, values and gradients."""
+    from mamba_policy.nn.blocks import SameConv1d
+
+    torch.manual_seed(L)
+    conv = SameConv1d(5, 7, 5, padding=2)
+    x = torch.randn(4, 5, L, requires_grad=True)
+    ref = torch.nn.functional.conv1d(x, conv.weight, conv.bias, padding=2)
+    got = conv(x)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+    g = torch.randn_like(ref)
+    for a, b in zip(torch.autograd.grad(got, [x, conv.weight, conv.bias], g),
+                    torch.autograd.grad(ref, [x, conv.weight, conv.bias], g)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)

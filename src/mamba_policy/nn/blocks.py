@@ -6,6 +6,7 @@ sequence and the channels as features, so they transpose to (B, T, C) around the
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass, field
 from typing import Any, Optional
@@ -31,12 +32,44 @@ class SinusoidalPosEmb(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
+class SameConv1d(nn.Conv1d):
+    """A 'same'-padded Conv1d that skips the taps which can only ever meet padding.
+
+    At the UNet's deepest levels the horizon is 1–2 steps, shorter than the kernel: at length 1 only the
+    centre tap of a 5-tap kernel touches data, so the conv is a matmul with that slice. Dropping taps that
+    multiply zeros is exact, and oneDNN's conv backward at these shapes is slow. FLOP counts in the paper's
+    convention include those taps: count inside :func:`all_taps`.
+    """
+
+    trim = True
+
+    def forward(self, x: Tensor) -> Tensor:
+        L, p = x.shape[-1], self.padding[0]
+        if not SameConv1d.trim or L > p or self.groups != 1 or self.stride[0] != 1 or self.dilation[0] != 1 or isinstance(self.padding, str):
+            return super().forward(x)
+        if L == 1:
+            return F.linear(x.squeeze(-1), self.weight[:, :, p], self.bias).unsqueeze(-1)
+        return F.conv1d(x, self.weight[:, :, p - L + 1: p + L], self.bias, padding=L - 1)
+
+
+@contextlib.contextmanager
+def all_taps():
+    """Run every SameConv1d as a plain Conv1d (the reference computation, for FLOP counts)."""
+    before, SameConv1d.trim = SameConv1d.trim, False
+    try:
+        yield
+    finally:
+        SameConv1d.trim = before
+
+
 class Conv1dBlock(nn.Sequential):
     """Conv1d → GroupNorm → Mish."""
 
     def __init__(self, c_in: int, c_out: int, kernel_size: int, n_groups: int = 8) -> None:
+        if kernel_size % 2 == 0:
+            raise ValueError(f"kernel_size must be odd for 'same' padding, got {kernel_size}")
         super().__init__(
-            nn.Conv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
+            SameConv1d(c_in, c_out, kernel_size, padding=kernel_size // 2),
             nn.GroupNorm(n_groups, c_out),
             nn.Mish(),
         )

@@ -102,6 +102,30 @@ def ssd_scan(x: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
 # Mamba-1
 
 
+def depthwise_conv(x: Tensor, conv: nn.Conv1d, left: int) -> Tensor:
+    """A depthwise Conv1d over (b, L, c) tokens as k shifted multiply-adds: y_t = bias + Σ_j w_j · x_{t−left+j},
+    zeros outside [0, L). ``left`` = k − 1 is the causal conv; k // 2 is a centred one (Hydra).
+
+    Same result as ``conv(x.transpose(1, 2))`` cut to L steps, without the transposes; at our 1–32-step
+    sequences oneDNN's depthwise conv (above all its backward) costs far more than these few products.
+    """
+    L = x.shape[1]
+    w = conv.weight[:, 0, :]  # (c, k)
+    y = None
+    for j in range(w.shape[1]):
+        s = left - j  # this tap reads x_{t−s}
+        if abs(s) >= L:
+            continue  # it only ever meets padding
+        if s > 0:
+            term = F.pad(x[:, : L - s], (0, 0, s, 0)) * w[:, j]
+        elif s < 0:
+            term = F.pad(x[:, -s:], (0, 0, 0, -s)) * w[:, j]
+        else:
+            term = x * w[:, j]
+        y = term if y is None else y + term
+    return y + conv.bias if conv.bias is not None else y
+
+
 def conv_step(conv: nn.Conv1d, state: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
     """One token of a causal depthwise conv: state (b, c, k−1) holds the previous inputs, x (b, c).
     Returns the conv output (b, c) and the next state."""
@@ -172,8 +196,7 @@ class Mamba(nn.Module):
     def _ssm(self, x: Tensor, z: Tensor, suffix: str = "") -> Tensor:
         """x, z: (b, L, d_inner) → gated scan output (b, L, d_inner)."""
         conv, x_proj, dt_proj, A_log, D = self._branch(suffix)
-        L = x.shape[1]
-        x = F.silu(conv(x.transpose(1, 2))[..., :L]).transpose(1, 2)
+        x = F.silu(depthwise_conv(x, conv, self.d_conv - 1))
         dt, B, C = torch.split(x_proj(x), [self.dt_rank, self.d_state, self.d_state], dim=-1)
         A = -torch.exp(A_log.float())
         if _cuda_selective_scan is not None and x.is_cuda:
@@ -300,7 +323,7 @@ class Mamba2(nn.Module):
     def forward(self, u: Tensor) -> Tensor:
         b, L, _ = u.shape
         z, xBC, dt = self._split(self.in_proj(u))
-        xBC = F.silu(self.conv1d(xBC.transpose(1, 2))[..., :L]).transpose(1, 2)
+        xBC = F.silu(depthwise_conv(xBC, self.conv1d, self.d_conv - 1))
         x, B, C, dt, A = self._finish(xBC, dt)
         y = ssd_scan(x, dt, A, B, C) + x * self.D[:, None]
         return self.out_proj(self.norm(y.reshape(b, L, self.d_inner), z))
@@ -365,7 +388,7 @@ class Hydra(nn.Module):
         z, xBC, dt = torch.split(self.in_proj(u), [self.d_inner, self.d_inner + 4 * gn, 2 * H], dim=-1)
         dt = torch.cat([dt[..., :H], dt[..., H:].flip(1)], dim=0)  # (2b, L, H)
         dt = F.softplus(dt + self.dt_bias)
-        xBC = F.silu(self.conv1d(xBC.transpose(1, 2))[..., :L].transpose(1, 2))
+        xBC = F.silu(depthwise_conv(xBC, self.conv1d, self.conv1d.padding[0]))
         x, BC = torch.split(xBC, [self.d_inner, 4 * gn], dim=-1)
         x_og = x
         x = torch.cat([x, x.flip(1)], dim=0).reshape(2 * b, L, H, P)
