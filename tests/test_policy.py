@@ -182,3 +182,20 @@ def test_fast_sampler_gives_the_eager_actions(preset):
     eager = policy.predict_action_chunk(obs, noise=noise)
     fast = policy.fast_inference().predict_action_chunk(obs, noise=noise)
     torch.testing.assert_close(fast, eager, atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("preset", ["mamba_policy", "dp3"])
+def test_onnx_sampler_gives_the_eager_actions(preset, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from mamba_policy.deploy.onnx_sampler import OnnxSampler
+
+    policy = make_policy(preset).eval()
+    sampler = OnnxSampler(policy, threads=1, cache_dir=tmp_path)
+    for batch in (1, 3):  # one exported graph per batch size
+        obs = {k: v[:batch, :2] for k, v in make_batch().items() if k != "action"}
+        noise = torch.randn(batch, 4, 4)
+        eager = policy.predict_action_chunk(obs, noise=noise)
+        torch.testing.assert_close(sampler.predict_action_chunk(obs, noise=noise), eager, atol=1e-4, rtol=0)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["step_b1.onnx", "step_b3.onnx"]
+    with pytest.raises(ValueError, match="noise must have shape"):
+        sampler.predict_action_chunk(obs, noise=torch.randn(batch, 5, 4))

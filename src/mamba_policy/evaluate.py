@@ -139,9 +139,10 @@ class ChunkPolicy(Protocol):
 class DiffusionChunkPolicy:
     """Adapter: a DiffusionPolicy as a batched chunk policy with one noise generator per episode."""
 
-    def __init__(self, policy) -> None:
+    def __init__(self, policy, inference: str = "torch") -> None:
         self.policy = policy.eval()
-        self.sampler = policy.fast_inference()  # same actions as predict_action_chunk, less work per chunk
+        # same actions as predict_action_chunk (within 1e-4), less work per chunk
+        self.sampler = policy.compile_for_inference(inference)
         c = policy.config
         self.n_obs_steps, self.n_action_steps = c.n_obs_steps, c.n_action_steps
         self.noise_shape = (c.horizon, c.action_dim)
@@ -294,7 +295,8 @@ def write_videos(frames: dict[int, list[np.ndarray]], out_dir: Path, fps: int = 
 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs: int = 1, seed: int = 0,
                         video: bool = False, video_episodes: int = 3, out: str | os.PathLike | None = None,
-                        task: str | None = None, num_points: int | None = None, progress: bool = True) -> dict:
+                        task: str | None = None, num_points: int | None = None, progress: bool = True,
+                        inference: str = "torch") -> dict:
     """Evaluate a saved policy and write ``eval_info.json`` (and videos) next to it or into ``out``."""
     from .policy import DiffusionPolicy
 
@@ -302,11 +304,11 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
     task = task or policy.config.task
     if task is None:
         raise ValueError(f"{checkpoint} does not say which task it was trained on; pass --task")
-    result, frames = rollout(DiffusionChunkPolicy(policy), task, episodes, envs=envs, seed=seed,
+    result, frames = rollout(DiffusionChunkPolicy(policy, inference), task, episodes, envs=envs, seed=seed,
                              num_points=num_points or policy.config.num_points,
                              video_episodes=video_episodes if video else 0, progress=progress)
     out_dir = Path(out) if out else Path(checkpoint) / "eval"
-    info = {"task": task, "checkpoint": str(checkpoint), "seed": seed, "envs": envs,
+    info = {"task": task, "checkpoint": str(checkpoint), "seed": seed, "envs": envs, "inference": inference,
             "per_episode": result.per_episode, "aggregated": result.aggregated(),
             "versions": package_versions(), "command": " ".join(sys.argv)}
     if video:
@@ -318,7 +320,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
 
 def _run(args: argparse.Namespace) -> int:
     info = evaluate_checkpoint(args.checkpoint, args.episodes, args.envs, args.seed, args.video,
-                               args.video_episodes, args.out, args.task, args.points)
+                               args.video_episodes, args.out, args.task, args.points, inference=args.inference)
     agg = info["aggregated"]
     lo, hi = agg["ci95"]
     print(f"{info['task']}: success {agg['success_rate']:.1%} over {agg['episodes']} episodes "
@@ -345,4 +347,7 @@ def add_cli(sub) -> None:
     p.add_argument("--out", help="output folder (default: CHECKPOINT/eval)")
     p.add_argument("--task", help="task id (default: the checkpoint's)")
     p.add_argument("--points", type=int, help="points per cloud (default: the checkpoint's)")
+    p.add_argument("--inference", choices=("torch", "onnx"), default="torch",
+                   help="sampler: torch (FastSampler) or onnx (denoiser steps in onnxruntime, needs the onnx extra; "
+                        "exports the graph at start, a few seconds); same actions within 1e-4")
     p.set_defaults(func=_run)

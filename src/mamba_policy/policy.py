@@ -168,15 +168,20 @@ class DiffusionPolicy(nn.Module):
         obs = self._check_obs(obs, c.n_obs_steps, exact=True)
         B = obs["point_cloud"].shape[0]
         cond = self.encode_obs(obs)
-        shape = (B, c.horizon, c.action_dim)
+        x = self.initial_noise(B, noise, generator)
+        for t in self.noise_scheduler.timesteps.tolist():
+            x = self._ddim_step(self.model(x, torch.full((B,), t, device=self.device), cond), t, x)
+        return self.normalizer.unnormalize("action", x)
+
+    def initial_noise(self, batch: int, noise: Tensor | None = None,
+                      generator: torch.Generator | None = None) -> Tensor:
+        """The sampler's starting point: the given noise (checked) or a fresh draw, (B, T, Da) float32."""
+        shape = (batch, self.config.horizon, self.config.action_dim)
         if noise is None:
             noise = torch.randn(shape, generator=generator, device=self.device if generator is None else "cpu")
         elif tuple(noise.shape) != shape:
             raise ValueError(f"noise must have shape {shape}, got {tuple(noise.shape)}")
-        x = noise.to(self.device, torch.float32)
-        for t in self.noise_scheduler.timesteps.tolist():
-            x = self._ddim_step(self.model(x, torch.full((B,), t, device=self.device), cond), t, x)
-        return self.normalizer.unnormalize("action", x)
+        return _as_float_tensor("noise", noise, self.device)
 
     def predict_action_chunk(self, obs: Mapping[str, Any], noise: Tensor | None = None,
                              generator: torch.Generator | None = None) -> Tensor:
@@ -187,6 +192,17 @@ class DiffusionPolicy(nn.Module):
     def fast_inference(self, compile: bool = False) -> "FastSampler":
         """An inference-only view that computes the same actions with less work per chunk (see FastSampler)."""
         return FastSampler(self, compile=compile)
+
+    def compile_for_inference(self, backend: str = "torch", threads: int | None = None):
+        """The fastest sampler for deployment: ``"torch"`` (FastSampler) or ``"onnx"`` (the whole chunk as one
+        ONNX Runtime graph; needs the ``onnx`` extra). Both return the eager policy's actions within 1e-4."""
+        if backend == "torch":
+            return FastSampler(self)
+        if backend == "onnx":
+            from .deploy.onnx_sampler import OnnxSampler
+
+            return OnnxSampler(self, threads=threads)
+        raise ValueError(f"unknown inference backend {backend!r}; choose 'torch' or 'onnx'")
 
     # ------------------------------------------------------------------ closed-loop use
 
@@ -298,27 +314,38 @@ class FastSampler:
     @torch.no_grad()
     def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,
                            generator: torch.Generator | None = None) -> Tensor:
-        pol, c = self.policy, self.config
-        obs = pol._check_obs(obs, c.n_obs_steps, exact=True)
-        B = obs["point_cloud"].shape[0]
-        dev = pol.device
-        feats = pol.encode_obs(obs)  # (B, F)
-        S = len(self.timesteps)
-        t_emb = pol.model.diffusion_step_encoder(torch.tensor(self.timesteps, device=dev))  # (S, dsed)
-        cond = torch.cat([t_emb[:, None].expand(S, B, -1), feats[None].expand(S, B, -1)], dim=-1).reshape(S * B, -1)
-        per_block = []
-        for film in self.films:
-            scale, bias = film.scale_bias(cond)  # (S·B, o, 1) each
-            per_block.append((scale.view(S, B, -1, 1), bias.view(S, B, -1, 1)))
-        shape = (B, c.horizon, c.action_dim)
-        if noise is None:
-            noise = torch.randn(shape, generator=generator, device=dev if generator is None else "cpu")
-        x = noise.to(dev, torch.float32)
+        pol = self.policy
+        obs = pol._check_obs(obs, self.config.n_obs_steps, exact=True)
+        x = pol.initial_noise(obs["point_cloud"].shape[0], noise, generator)
+        return self.sample(obs["point_cloud"], obs["agent_pos"], x)
+
+    def sample(self, point_cloud: Tensor, agent_pos: Tensor, noise: Tensor, step=None) -> Tensor:
+        """Checked observations (B, To, P, C), (B, To, Ds) and noise (B, T, Da) → unnormalised trajectory.
+        ``step`` replaces :meth:`denoise_step` (the ONNX sampler runs it in onnxruntime)."""
+        pol = self.policy
+        feats = pol.encode_obs({"point_cloud": point_cloud, "agent_pos": agent_pos})  # (B, F)
+        films = self.film_table(feats)
+        step = step or self.denoise_step
+        x = noise
         for i, t in enumerate(self.timesteps):
-            step_cond = [(s[i], b[i]) for s, b in per_block]
-            out = self.body(x.transpose(1, 2), step_cond).transpose(1, 2)
-            x = pol._ddim_step(out, t, x)
+            x = pol._ddim_step(step(x, films[i]), t, x)
         return pol.normalizer.unnormalize("action", x)
+
+    def film_table(self, feats: Tensor) -> Tensor:
+        """Every block's FiLM (scale ‖ bias) for every inference step: (S, B, Σ 2·C), one matmul per block."""
+        S, B = len(self.timesteps), feats.shape[0]
+        t_emb = self.policy.model.diffusion_step_encoder(torch.tensor(self.timesteps, device=feats.device))
+        cond = torch.cat([t_emb[:, None].expand(S, B, -1), feats[None].expand(S, B, -1)], dim=-1).reshape(S * B, -1)
+        return torch.cat([film.proj(cond) for film in self.films], dim=-1).view(S, B, -1)
+
+    def denoise_step(self, x: Tensor, film: Tensor) -> Tensor:
+        """One denoiser call from a row of :meth:`film_table`: x (B, T, Da), film (B, Σ 2·C) → (B, T, Da)."""
+        per_block, k = [], 0
+        for f in self.films:
+            c = f.channels
+            per_block.append((film[:, k:k + c, None], film[:, k + c:k + 2 * c, None]))
+            k += 2 * c
+        return self.body(x.transpose(1, 2), per_block).transpose(1, 2)
 
     def predict_action_chunk(self, obs, noise=None, generator=None) -> Tensor:
         start = self.config.n_obs_steps - 1

@@ -49,6 +49,8 @@ class SameConv1d(nn.Conv1d):
             return super().forward(x)
         if L == 1:
             return F.linear(x.squeeze(-1), self.weight[:, :, p], self.bias).unsqueeze(-1)
+        if torch.onnx.is_in_onnx_export():
+            return super().forward(x)  # the TorchScript exporter cannot type a conv over a sliced kernel
         return F.conv1d(x, self.weight[:, :, p - L + 1: p + L], self.bias, padding=L - 1)
 
 

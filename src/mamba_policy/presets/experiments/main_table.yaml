@@ -18,11 +18,11 @@ final_eval_envs: 4
 slurm: {timeout_min: 2880, cpus_per_task: 8, gpus_per_node: 1}
 budgets:
   cpu:
-    description: "2-core CPU: both UNets at down_dims [64,128,256] (= mamba_policy_small / dp3_small), train preset cpu (300 epochs of batch 64, lr 1e-3, 20 episodes every 100 epochs), 100 final episodes"
+    description: "2-core CPU, about 5 min a cell: both UNets at down_dims [64,128,256] (= mamba_policy_small / dp3_small), train preset cpu (batch 64, lr 1e-3) cut to 400 optimizer steps, 10 evaluation episodes every 9 epochs, 100 final episodes"
     train_preset: cpu
-    overrides: ["policy.down_dims=[64,128,256]"]
+    overrides: ["policy.down_dims=[64,128,256]", "train.max_steps=400", "train.eval_every=9", "train.eval_episodes=10"]
     final_eval_episodes: 100
-    final_eval_envs: 2
+    final_eval_envs: 8
   smoke:
     description: "plumbing check: one seed, tiny nets, 2 epochs with a 2-episode evaluation after each, 4 final episodes"
     train_preset: cpu

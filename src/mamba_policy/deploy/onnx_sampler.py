@@ -1,0 +1,117 @@
+"""The denoiser step of the fast sampler as an ONNX Runtime graph.
+
+At batch 1 the eager policy spends most of a chunk in per-operator overhead, not arithmetic: a few hundred
+small PyTorch ops per denoiser call. :class:`FastSampler` computes the encoder and every step's FiLM table in
+PyTorch once per chunk; the ten denoiser calls then run as one traced static graph in onnxruntime, which
+has a fraction of that overhead and fuses LayerNorm, GELU and MatMul+Add. (Tracing the whole ten-step loop
+into one graph runs no faster and takes minutes to export; one step exports in seconds.) Shapes are fixed
+at export (batch, horizon); a sampler keeps one session per batch size it has seen.
+
+Needs the ``onnx`` extra (``pip install mamba-policy[onnx]``). Actions equal the eager policy's within 1e-4.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import warnings
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor, nn
+
+OPSET = 17
+
+
+def _require_onnxruntime():
+    try:
+        import onnxruntime
+    except ImportError as e:  # pragma: no cover - exercised only without the extra
+        raise ImportError("the ONNX Runtime sampler needs the onnx extra: pip install 'mamba-policy[onnx]'") from e
+    return onnxruntime
+
+
+class _StepGraph(nn.Module):
+    """What gets traced: (x, one row of the FiLM table) → the denoiser's output."""
+
+    def __init__(self, sampler) -> None:
+        super().__init__()
+        self.model = sampler.policy.model  # registers the weights
+        self.sampler = sampler
+
+    def forward(self, x: Tensor, film: Tensor) -> Tensor:
+        return self.sampler.denoise_step(x, film)
+
+
+def export_onnx(policy, path: str | os.PathLike, batch: int = 1) -> Path:
+    """Write the denoiser step of ``policy`` for ``batch`` samples to ``path`` (atomically)."""
+    import onnx  # noqa: F401 - the exporter needs it; fail early with the extra's name
+
+    from ..policy import FastSampler
+
+    c = policy.config
+    if policy.device.type != "cpu":
+        raise ValueError("export from a CPU policy (policy.to('cpu')); the graph runs on onnxruntime's CPU provider")
+    sampler = FastSampler(policy)
+    x = torch.zeros(batch, c.horizon, c.action_dim)
+    film = torch.zeros(batch, sum(2 * f.channels for f in sampler.films))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(path.name + ".partial")
+    was_training = policy.training
+    policy.eval()
+    try:
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the TorchScript exporter announces its deprecation and tracer notes
+            torch.onnx.export(_StepGraph(sampler), (x, film), str(partial), dynamo=False, opset_version=OPSET,
+                              input_names=["x", "film"], output_names=["out"])
+        os.replace(partial, path)
+    finally:
+        policy.train(was_training)
+        partial.unlink(missing_ok=True)
+    return path
+
+
+class OnnxSampler:
+    """Same interface as FastSampler (predict_trajectory / predict_action_chunk), run by onnxruntime."""
+
+    def __init__(self, policy, threads: int | None = None, cache_dir: str | os.PathLike | None = None) -> None:
+        from ..policy import FastSampler
+
+        self.ort = _require_onnxruntime()
+        self.policy = policy.to("cpu").eval()
+        self.config = policy.config
+        self.fast = FastSampler(self.policy)
+        self.threads = threads or torch.get_num_threads()
+        self._dir = Path(cache_dir) if cache_dir else Path(tempfile.mkdtemp(prefix="mamba_policy_onnx_"))
+        self._sessions: dict[int, Any] = {}
+
+    def session(self, batch: int):
+        if batch not in self._sessions:
+            path = export_onnx(self.policy, self._dir / f"step_b{batch}.onnx", batch)
+            opts = self.ort.SessionOptions()
+            opts.intra_op_num_threads = self.threads
+            opts.inter_op_num_threads = 1
+            opts.graph_optimization_level = self.ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+            self._sessions[batch] = self.ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        return self._sessions[batch]
+
+    @torch.no_grad()
+    def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,
+                           generator: torch.Generator | None = None) -> Tensor:
+        pol = self.policy
+        obs = pol._check_obs(obs, self.config.n_obs_steps, exact=True)
+        x = pol.initial_noise(obs["point_cloud"].shape[0], noise, generator)
+        run = self.session(x.shape[0]).run
+
+        def step(x: Tensor, film: Tensor) -> Tensor:
+            (out,) = run(None, {"x": x.contiguous().numpy(), "film": film.contiguous().numpy()})
+            return torch.from_numpy(out)
+
+        return self.fast.sample(obs["point_cloud"], obs["agent_pos"], x, step=step)
+
+    def predict_action_chunk(self, obs, noise=None, generator=None) -> Tensor:
+        start = self.config.n_obs_steps - 1
+        return self.predict_trajectory(obs, noise, generator)[:, start:start + self.config.n_action_steps]
