@@ -3,8 +3,9 @@
 Everything is measured in one process and in interleaved rounds (each round times every policy once), and
 medians are reported, because a shared machine's speed drifts. The same run measures the machine's limits
 (fp32 matmul rate; read bandwidth over a buffer the size of the weights) and prints each figure's floor:
-the FLOP floor for training, and for batch-1 inference the weight-streaming floor (all weights read once per
-denoiser call, ten calls per chunk).
+the FLOP floor for training, and for batch-1 inference the weight-streaming floor: the bytes of weights the
+fast path must read per chunk (the encoder and the FiLM projections once, each denoiser step's weights ten
+times, counted by :func:`model_stats.weight_bytes_read`) over the measured read bandwidth.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ def matmul_gflops(n: int = 2048, repeats: int = 5, device: str = "cpu") -> float
         a @ b
         _sync(device)
         times.append(time.perf_counter() - t0)
-    return 2 * n**3 / statistics.median(times[1:]) / 1e9
+    return 2 * n**3 / min(times[1:]) / 1e9  # the best repeat: a limit, not a typical speed
 
 
 def read_bandwidth_gbs(nbytes: int, repeats: int = 5, device: str = "cpu") -> float:
@@ -47,7 +48,7 @@ def read_bandwidth_gbs(nbytes: int, repeats: int = 5, device: str = "cpu") -> fl
         buf.sum()
         _sync(device)
         times.append(time.perf_counter() - t0)
-    return buf.numel() * 4 / statistics.median(times[1:]) / 1e9
+    return buf.numel() * 4 / min(times[1:]) / 1e9
 
 
 def cpu_name() -> str:
@@ -170,13 +171,15 @@ class TrainStep:
         return {"train_peak_mem_mb": peak - base, "memory_kind": "peak resident-set growth over one training step"}
 
 
-def chunk_timer(policy, batch: int, fast: bool, device: str):
+def chunk_timer(policy, batch: int, mode: str, device: str):
+    """A zero-argument timer of one action chunk; ``mode`` is eager, fast (FastSampler) or onnx."""
     c = policy.config
     g = torch.Generator().manual_seed(1)
     obs = {"point_cloud": torch.rand(batch, c.n_obs_steps, c.num_points, 3, generator=g).to(device),
            "agent_pos": torch.rand(batch, c.n_obs_steps, c.state_dim, generator=g).to(device)}
     noise = torch.randn(batch, c.horizon, c.action_dim, generator=g).to(device)
-    runner = policy.fast_inference() if fast else policy
+    runner = {"eager": lambda: policy, "fast": lambda: policy.compile_for_inference("torch"),
+              "onnx": lambda: policy.compile_for_inference("onnx")}[mode]()
 
     def run() -> float:
         _sync(device)
@@ -189,13 +192,19 @@ def chunk_timer(policy, batch: int, fast: bool, device: str):
     return run
 
 
+def onnx_available() -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in ("onnx", "onnxruntime"))
+
+
 # ------------------------------------------------------------------------------------------------ the bench
 
 
 def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int = 512, train_batch: int = 128,
               rounds: int = 5, train_rounds: int = 3, device: str | None = None, threads: int | None = None,
               progress: bool = True) -> dict:
-    from .model_stats import count_flops, count_params
+    from .model_stats import chunk_weight_bytes, count_flops, count_params
 
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     if threads:
@@ -216,6 +225,7 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
                      "bandwidth_buffer_mb": max(weight_bytes.values()) / 2**20}
     say(f"machine: {gflops:.0f} GFLOP/s fp32 matmul, {bandwidth:.1f} GB/s read")
 
+    modes = ["eager", "fast"] + (["onnx"] if device == "cpu" and onnx_available() else [])
     for name, pol in built.items():
         entry = out["policies"][name] = {}
         entry["params"] = count_params(pol)
@@ -225,18 +235,21 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         # forward + backward (taps over padding excluded); every counted op is linear in the batch
         entry["flops_per_train_step"] = 3 * train_batch * (fl["flops_encoder"] + fl["flops_computed_per_denoiser_call"])
         entry["train_step_floor_ms"] = entry["flops_per_train_step"] / (gflops * 1e9) * 1e3
-        entry["chunk_floor_ms"] = pol.config.num_inference_steps * weight_bytes[name] / (bandwidth * 1e9) * 1e3
+        wb = entry["weight_bytes"] = chunk_weight_bytes(pol.eval())
+        entry["chunk_floor_ms"] = wb["per_chunk"] / (bandwidth * 1e9) * 1e3
+        entry["chunk_floor_all_weights_ms"] = wb["per_chunk_all_weights"] / (bandwidth * 1e9) * 1e3
         entry["chunk_flop_floor_ms"] = fl["flops_computed_per_chunk"] / (gflops * 1e9) * 1e3
 
-    # inference: interleaved rounds over policies × {eager, fast} × batch sizes
+    # inference: interleaved rounds over policies × {eager, fast, onnx} × batch sizes
     timers = {}
     for name, pol in built.items():
         pol.eval()
-        for mode in ("eager", "fast"):
+        for mode in modes:
             for b in (1, 8, 32):
-                if mode == "fast" and b != 1:
+                if mode != "eager" and b != 1:
                     continue
-                timers[name, mode, b] = chunk_timer(pol, b, mode == "fast", device)
+                say(f"preparing {mode} inference: {name}, batch {b}")
+                timers[name, mode, b] = chunk_timer(pol, b, mode, device)
     samples = {k: [] for k in timers}
     say("warming up inference")
     for k, run in timers.items():
@@ -247,14 +260,21 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
             samples[k].append(run() * 1e3)
     for name in built:
         e = out["policies"][name]
-        fast = sorted(samples[name, "fast", 1])
-        e["chunk_ms"] = {"eager_p50": statistics.median(samples[name, "eager", 1]),
-                         "eager_p95": _p95(samples[name, "eager", 1]),
-                         "fast_p50": statistics.median(fast), "fast_p95": _p95(fast),
-                         "per_env_b8": statistics.median(samples[name, "eager", 8]) / 8,
-                         "per_env_b32": statistics.median(samples[name, "eager", 32]) / 32}
-        e["chunk_fast_over_floor"] = e["chunk_ms"]["fast_p50"] / e["chunk_floor_ms"]
-        e["chunk_fast_speedup"] = e["chunk_ms"]["eager_p50"] / e["chunk_ms"]["fast_p50"]
+        cm = e["chunk_ms"] = {"eager_p50": statistics.median(samples[name, "eager", 1]),
+                              "eager_p95": _p95(samples[name, "eager", 1]),
+                              "per_env_b8": statistics.median(samples[name, "eager", 8]) / 8,
+                              "per_env_b32": statistics.median(samples[name, "eager", 32]) / 32}
+        for mode in modes[1:]:
+            cm[f"{mode}_p50"], cm[f"{mode}_p95"] = statistics.median(samples[name, mode, 1]), _p95(samples[name, mode, 1])
+        best = min(modes[1:], key=lambda m: cm[f"{m}_p50"])  # the fast path is the better of the two samplers
+        cm["fast_backend"] = {"fast": "torch", "onnx": "onnx"}[best]
+        cm["fast_torch_p50"], cm["fast_torch_p95"] = cm.pop("fast_p50"), cm.pop("fast_p95")
+        if best == "fast":
+            cm["fast_p50"], cm["fast_p95"] = cm["fast_torch_p50"], cm["fast_torch_p95"]
+        else:
+            cm["fast_p50"], cm["fast_p95"] = cm["onnx_p50"], cm["onnx_p95"]
+        e["chunk_fast_over_floor"] = cm["fast_p50"] / e["chunk_floor_ms"]
+        e["chunk_fast_speedup"] = cm["eager_p50"] / cm["fast_p50"]
 
     # training: one policy's optimizer state at a time (DP3 alone needs ~3 GB), rounds interleaved
     for name, pol in built.items():
@@ -273,16 +293,23 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         e.update(mem)
         del step
         pol.zero_grad(set_to_none=True)
-    if "dp3" in built:
-        ref = out["policies"]["dp3"]
+    ref_name = "dp3" if "dp3" in built else next((n for n in built if n.startswith("dp3")), None)
+    if ref_name is not None:
+        out["reference"] = ref_name
+        ref = out["policies"][ref_name]
         for name, e in out["policies"].items():
-            e["vs_dp3"] = {"params": e["params"]["denoiser"] / ref["params"]["denoiser"],
-                           "macs": e["macs_per_denoiser_call"] / ref["macs_per_denoiser_call"],
-                           "train_step": e["train_step_ms"] / ref["train_step_ms"],
-                           "train_peak_mem": e["train_peak_mem_mb"] / ref["train_peak_mem_mb"],
-                           "chunk_eager": e["chunk_ms"]["eager_p50"] / ref["chunk_ms"]["eager_p50"]}
+            e["vs_dp3"] = {"params": _ratio(e["params"]["denoiser"], ref["params"]["denoiser"]),
+                           "macs": _ratio(e["macs_per_denoiser_call"], ref["macs_per_denoiser_call"]),
+                           "train_step": _ratio(e["train_step_ms"], ref["train_step_ms"]),
+                           "train_peak_mem": _ratio(e["train_peak_mem_mb"], ref["train_peak_mem_mb"]),
+                           "chunk_eager": _ratio(e["chunk_ms"]["eager_p50"], ref["chunk_ms"]["eager_p50"]),
+                           "chunk_fast": _ratio(e["chunk_ms"]["fast_p50"], ref["chunk_ms"]["fast_p50"])}
     out["seconds"] = time.perf_counter() - t_start
     return out
+
+
+def _ratio(a: float, b: float) -> float | None:
+    return a / b if b else None  # e.g. no measurable memory growth at a tiny size
 
 
 def _p95(values) -> float:
@@ -296,15 +323,15 @@ def markdown_table(res: dict) -> str:
              f"task {res['task']}, {res['points']} points; fp32 matmul {lim['matmul_gflops_fp32']:.0f} GFLOP/s, "
              f"read bandwidth {lim['read_bandwidth_gbs']:.1f} GB/s.", "",
              "| policy | denoiser params | GMACs / call | train step ms (floor) | encoder share | train peak MB | "
-             "chunk ms eager p50 | fast p50 / p95 (floor) | per env b8 / b32 |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "chunk ms eager p50 | fast p50 / p95 (floor) | fast backend | per env b8 / b32 |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, e in res["policies"].items():
         c = e["chunk_ms"]
         lines.append(
             f"| `{name}` | {e['params']['denoiser'] / 1e6:.2f} M | {e['macs_per_denoiser_call'] / 1e9:.4f} | "
             f"{e['train_step_ms']:.0f} ({e['train_step_floor_ms']:.0f}) | {e['train_encoder_share']:.0%} | "
             f"{e['train_peak_mem_mb']:.0f} | {c['eager_p50']:.1f} | {c['fast_p50']:.1f} / {c['fast_p95']:.1f} "
-            f"({e['chunk_floor_ms']:.1f}) | {c['per_env_b8']:.1f} / {c['per_env_b32']:.1f} |")
+            f"({e['chunk_floor_ms']:.1f}) | {c['fast_backend']} | {c['per_env_b8']:.1f} / {c['per_env_b32']:.1f} |")
     return "\n".join(lines)
 
 

@@ -10,6 +10,8 @@ taps that only meet padding at the UNet's 1–2-step levels; ``*_computed`` figu
 from __future__ import annotations
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils._pytree import tree_leaves
 from torch.utils.flop_counter import FlopCounterMode
 
 from .config import PolicyConfig
@@ -60,3 +62,51 @@ def build_on_meta(config: PolicyConfig) -> DiffusionPolicy:
     """Build a policy without allocating weights (fast even for DP3's 255 M parameters)."""
     with torch.device("meta"):
         return DiffusionPolicy(config)
+
+
+class _WeightReads(TorchDispatchMode):
+    """Adds up the bytes of parameter tensors that non-view ops take as inputs."""
+
+    def __init__(self, params) -> None:
+        super().__init__()
+        self.storages = {p.untyped_storage().data_ptr() for p in params}
+        self.bytes = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        kwargs = kwargs or {}
+        if not func.is_view:
+            for a in tree_leaves((args, kwargs)):
+                if isinstance(a, torch.Tensor) and a.untyped_storage().data_ptr() in self.storages:
+                    self.bytes += a.numel() * a.element_size()
+        return func(*args, **kwargs)
+
+
+def weight_bytes_read(module: torch.nn.Module, fn) -> int:
+    """Bytes of ``module``'s parameters that ``fn()`` reads: each op's parameter inputs at their size as used
+    (a conv's centre tap counts its slice, attention's value rows only theirs), once per op call."""
+    counter = _WeightReads(module.parameters())
+    with torch.no_grad(), counter:
+        fn()
+    return counter.bytes
+
+
+def chunk_weight_bytes(policy: DiffusionPolicy) -> dict[str, int]:
+    """Weight bytes one batch-1 action chunk of the fast sampler reads, and those of reading every denoiser
+    weight at every step (the naive figure)."""
+    from .policy import FastSampler
+
+    c = policy.config
+    sampler = FastSampler(policy)
+    dev = policy.device
+    feats = torch.zeros(1, policy.encoder.output_dim * c.n_obs_steps, device=dev)
+    pc = torch.zeros(c.n_obs_steps, c.num_points, 6 if c.use_pc_color else 3, device=dev)
+    pos = torch.zeros(c.n_obs_steps, c.state_dim, device=dev)
+    films = sampler.film_table(feats)
+    x = torch.zeros(1, c.horizon, c.action_dim, device=dev)
+    steps = len(sampler.timesteps)
+    encoder = weight_bytes_read(policy, lambda: policy.encoder(pc, pos))
+    film = weight_bytes_read(policy, lambda: sampler.film_table(feats))
+    step = weight_bytes_read(policy, lambda: sampler.denoise_step(x, films[0]))
+    all_weights = sum(p.numel() * p.element_size() for p in policy.model.parameters())
+    return {"encoder": encoder, "film_table": film, "per_step": step, "steps": steps,
+            "per_chunk": encoder + film + steps * step, "per_chunk_all_weights": encoder + steps * all_weights}

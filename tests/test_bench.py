@@ -1,0 +1,28 @@
+import json
+
+import pytest
+
+from mamba_policy.bench import markdown_table, plot, run_bench
+
+
+@pytest.mark.slow
+def test_bench_reports_every_figure_with_its_floor(tmp_path):
+    res = run_bench(["mamba_policy_small", "dp3_small"], task="metaworld/drawer-open", points=64, train_batch=4,
+                    rounds=1, train_rounds=1, progress=False)
+    assert res["limits"]["matmul_gflops_fp32"] > 0 and res["limits"]["read_bandwidth_gbs"] > 0
+    for name, e in res["policies"].items():
+        for key in ("params", "macs_per_denoiser_call", "train_step_ms", "train_step_floor_ms", "train_peak_mem_mb",
+                    "chunk_ms", "chunk_floor_ms", "vs_dp3"):
+            assert key in e, (name, key)
+        c = e["chunk_ms"]
+        assert c["eager_p50"] > 0 and c["fast_p50"] > 0 and c["fast_p95"] >= c["fast_p50"]
+        wb = e["weight_bytes"]
+        # the fast path reads the FiLM projections once per chunk and skips conv taps over padding
+        assert wb["per_chunk"] < wb["per_chunk_all_weights"]
+        assert 0 < e["train_encoder_share"] < 1
+    assert res["reference"] == "dp3_small" and res["policies"]["dp3_small"]["vs_dp3"]["params"] == 1.0
+    table = markdown_table(res)
+    assert "`mamba_policy_small`" in table and "`dp3_small`" in table
+    plot(res, str(tmp_path / "b.png"))
+    assert (tmp_path / "b.png").stat().st_size > 10_000
+    json.dumps(res)  # everything is JSON-serialisable
