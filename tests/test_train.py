@@ -130,3 +130,24 @@ def test_bad_overrides_and_missing_demos_are_clear_errors(tmp_path):
     run = load_run_config("adroit/door", "mamba_policy_small", "cpu", data=str(tmp_path / "none.zarr"))
     with pytest.raises(FileNotFoundError, match="mamba-policy collect adroit/door"):
         ensure_demos(run)
+
+
+def test_lerp_ema_follows_diffusers_ema():
+    """The one-pass EMA update gives diffusers' EMAModel weights (its schedule, a frozen parameter copied)."""
+    from diffusers.training_utils import EMAModel
+
+    from mamba_policy.train import make_ema
+
+    torch.manual_seed(0)
+    params = [torch.nn.Parameter(torch.randn(50)) for _ in range(3)]
+    params[2].requires_grad_(False)
+    kw = dict(decay=0.9999, use_ema_warmup=True, power=0.75)
+    ours, ref = make_ema(params, **kw), EMAModel(params, **kw)
+    for _ in range(6):
+        with torch.no_grad():
+            for p in params:
+                p.add_(torch.randn_like(p))
+        ours.step(params), ref.step(params)
+    for a, b in zip(ours.shadow_params, ref.shadow_params):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+    assert not torch.equal(ours.shadow_params[0], params[0])  # it averages, it does not copy

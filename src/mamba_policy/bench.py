@@ -114,14 +114,12 @@ class TrainStep:
     """One optimizer step as in training: forward, backward, AdamW, EMA — each part timed."""
 
     def __init__(self, policy, batch: int, device: str) -> None:
-        from diffusers.training_utils import EMAModel
-
-        from .train import make_optimizer
+        from .train import make_ema, make_optimizer
 
         self.policy, self.device = policy.train(), device
         self.batch = _batch(policy.config, batch, device)
         self.opt = make_optimizer(policy.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
-        self.ema = EMAModel(policy.parameters(), decay=0.9999, use_ema_warmup=True, power=0.75, foreach=True)
+        self.ema = make_ema(policy.parameters(), decay=0.9999, use_ema_warmup=True, power=0.75)
 
     def __call__(self) -> dict[str, float]:
         d = self.device

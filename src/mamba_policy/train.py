@@ -225,6 +225,29 @@ def make_optimizer(params, **kwargs) -> torch.optim.AdamW:
         return torch.optim.AdamW(params, **kwargs)
 
 
+def make_ema(parameters, **kwargs):
+    """diffusers' EMAModel (its decay schedule and state dict), updating the shadow weights with one fused
+    lerp, s ← s + (1 − decay)(p − s): one pass over the weights instead of the three of its foreach update."""
+    from diffusers.training_utils import EMAModel
+
+    class LerpEMA(EMAModel):
+        @torch.no_grad()
+        def step(self, parameters) -> None:
+            parameters = list(parameters)
+            self.optimization_step += 1
+            decay = self.get_decay(self.optimization_step)
+            self.cur_decay_value = decay
+            pairs = [(s, p) for s, p in zip(self.shadow_params, parameters)]
+            moving = [(s, p) for s, p in pairs if p.requires_grad]
+            if moving:
+                torch._foreach_lerp_([s for s, _ in moving], [p for _, p in moving], 1 - decay)
+            for s, p in pairs:
+                if not p.requires_grad:
+                    s.copy_(p)
+
+    return LerpEMA(parameters, **kwargs)
+
+
 def ensure_demos(run: RunConfig, log=print) -> Path:
     path = Path(run.data) if run.data else default_data_path(run.task, run.policy.num_points)
     if path.exists():
@@ -278,7 +301,6 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     """Train (or resume) a run; returns a summary. ``stop_after_epochs`` ends early (tests, budgets)."""
     from accelerate import Accelerator, DistributedDataParallelKwargs
     from diffusers.optimization import get_scheduler
-    from diffusers.training_utils import EMAModel
     from tqdm.auto import tqdm
 
     from .data.dataset import WindowSpec, make_datasets
@@ -334,8 +356,8 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
         floor = cfg.lr_min_ratio
         base = scheduler.lr_lambdas[0]
         scheduler.lr_lambdas[0] = lambda s: max(base(s), floor) if s >= cfg.warmup_steps else base(s)
-    ema = (EMAModel(policy.parameters(), decay=cfg.ema_max, min_decay=0.0, update_after_step=0,
-                    use_ema_warmup=True, inv_gamma=cfg.ema_inv_gamma, power=cfg.ema_power, foreach=True)
+    ema = (make_ema(policy.parameters(), decay=cfg.ema_max, min_decay=0.0, update_after_step=0,
+                    use_ema_warmup=True, inv_gamma=cfg.ema_inv_gamma, power=cfg.ema_power)
            if cfg.use_ema else None)
 
     progress = Progress()
