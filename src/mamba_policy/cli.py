@@ -15,6 +15,7 @@ import sys
 COMMAND_MODULES = (
     "mamba_policy.info",
     "mamba_policy.collect",
+    "mamba_policy.expert",
     "mamba_policy.show",
     "mamba_policy.train",
     "mamba_policy.evaluate",

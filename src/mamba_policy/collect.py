@@ -1,9 +1,11 @@
 """`mamba-policy collect`: expert demonstrations as point clouds, written to a zarr replay buffer.
 
-The scripted expert runs seeded episodes; an episode is kept when it succeeded on at least
-`success_steps` steps (DP3's rule, default 5). By default an episode ends as soon as that count is
-reached, so demos end a few steps after the task is done instead of idling to step 200 (DP3 runs the
-full 200 steps; `full_episodes=True` does the same). Attempt ``i`` always uses seed
+The expert runs seeded episodes. MetaWorld: the scripted expert; an episode is kept when it succeeded on
+at least `success_steps` steps (DP3's rule, default 5). By default an episode ends as soon as that count
+is reached, so demos end a few steps after the task is done instead of idling to step 200 (DP3 runs the
+full 200 steps; `full_episodes=True` does the same). Adroit: the MPPI expert of `sim.adroit_expert`;
+episodes always run their full length (the success rule looks at the last two steps) and are kept when
+they succeed by that rule (docs/adroit.md). Attempt ``i`` always uses seed
 ``episode_seed(seed, i)`` and episodes are kept in attempt order, so ``--workers K`` writes the same file
 as ``--workers 1``.
 """
@@ -11,6 +13,7 @@ as ``--workers 1``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from dataclasses import dataclass, field
@@ -40,10 +43,12 @@ class Episode:
 
     seed: int
     point_cloud: np.ndarray  # (L, P, 3|6)
-    state: np.ndarray  # (L, 9)
-    full_state: np.ndarray  # (L, 39)
-    action: np.ndarray  # (L, 4)
+    state: np.ndarray  # (L, 9) MetaWorld, (L, 24) Adroit
+    full_state: np.ndarray  # (L, 39) MetaWorld, the suite's observation vector for Adroit
+    action: np.ndarray  # (L, action_dim)
     success_steps: int  # steps on which info["success"] was true
+    success: bool = False  # the suite's keep rule (see the module docstring)
+    seconds: float = 0.0  # wall time of the episode, expert included
 
     @property
     def length(self) -> int:
@@ -60,6 +65,11 @@ class CollectSettings:
     full_episodes: bool = False
     use_rgb: bool = False
     fps: str = "bucket"
+    observe_point_cloud: bool = True  # False: zeros instead of clouds, to measure the expert alone
+
+    @property
+    def suite(self) -> str:
+        return self.task.split("/", 1)[0]
 
 
 @dataclass
@@ -88,16 +98,30 @@ class EpisodeRunner:
     """Owns an env and an expert; runs seeded attempts."""
 
     def __init__(self, settings: CollectSettings) -> None:
+        self.settings = settings
+        if settings.suite == "adroit":
+            from .sim.adroit import AdroitEnv
+            from .sim.adroit_expert import AdroitExpert
+
+            self.env = AdroitEnv(
+                settings.task, settings.points, use_rgb=settings.use_rgb, fps=settings.fps,  # type: ignore[arg-type]
+                observe_point_cloud=settings.observe_point_cloud, render_mode=None,
+            )
+            self.expert = AdroitExpert(self.env)
+            return
         from .sim.metaworld import MetaWorldEnv, ScriptedExpert
 
-        self.settings = settings
         self.env = MetaWorldEnv(
-            settings.task, settings.points, use_rgb=settings.use_rgb, fps=settings.fps  # type: ignore[arg-type]
+            settings.task, settings.points, use_rgb=settings.use_rgb, fps=settings.fps,  # type: ignore[arg-type]
+            observe_point_cloud=settings.observe_point_cloud,
         )
         self.expert = ScriptedExpert(settings.task)
 
     def run(self, seed: int) -> Episode:
-        """Roll the expert out from ``reset(seed=seed)`` until the stop rule or step 200."""
+        """Roll the expert out from ``reset(seed=seed)`` until the stop rule or the episode's end."""
+        if self.settings.suite == "adroit":
+            return self._run_adroit(seed)
+        t0 = time.perf_counter()
         env, s = self.env, self.settings
         obs, _ = env.reset(seed=seed)
         pcs, states, fulls, actions = [], [], [], []
@@ -113,7 +137,29 @@ class EpisodeRunner:
             successes += int(info["success"])
             if terminated or truncated or (not s.full_episodes and successes >= s.success_steps):
                 break
-        return Episode(seed, np.stack(pcs), np.stack(states), np.stack(fulls), np.stack(actions), successes)
+        return Episode(seed, np.stack(pcs), np.stack(states), np.stack(fulls), np.stack(actions), successes,
+                       successes >= s.success_steps, time.perf_counter() - t0)
+
+    def _run_adroit(self, seed: int) -> Episode:
+        """A full-length Adroit episode; kept when the env's end-of-episode success rule holds."""
+        t0 = time.perf_counter()
+        env = self.env
+        obs, _ = env.reset(seed=seed)
+        self.expert.reset(seed)
+        pcs, states, fulls, actions = [], [], [], []
+        successes = 0
+        while True:
+            action = self.expert()
+            pcs.append(obs["point_cloud"])
+            states.append(obs["agent_pos"])
+            fulls.append(obs["full_state"])
+            actions.append(np.clip(action, -1.0, 1.0).astype(np.float32))
+            obs, _, terminated, truncated, info = env.step(action)
+            successes += int(info["success"])
+            if terminated or truncated:
+                break
+        return Episode(seed, np.stack(pcs), np.stack(states), np.stack(fulls), np.stack(actions), successes,
+                       bool(info["episode_success"]), time.perf_counter() - t0)
 
     def close(self) -> None:
         self.env.close()
@@ -185,7 +231,7 @@ def collect_episodes(
     try:
         for ep in gen:
             attempts += 1
-            ok = ep.success_steps >= settings.success_steps
+            ok = ep.success
             if ok:
                 kept.append(ep)
             bar.set_postfix(attempts=attempts, steps=sum(e.length for e in kept), refresh=False)
@@ -196,8 +242,9 @@ def collect_episodes(
         gen.close()
         bar.close()
     if len(kept) < episodes:
+        rule = f">= {settings.success_steps} success steps" if settings.suite == "metaworld" else "success at the end"
         raise CollectError(
-            f"the expert for {settings.task} succeeded (>= {settings.success_steps} success steps) in only "
+            f"the expert for {settings.task} succeeded ({rule}) in only "
             f"{len(kept)} of {attempts} attempts, fewer than the {episodes} demos wanted; "
             f"raise --max-attempts"
         )
@@ -209,6 +256,8 @@ def collect_episodes(
 
 def dataset_attrs(settings: CollectSettings, kept: list[Episode], attempts: int, seed: int) -> dict[str, Any]:
     """Everything needed to reproduce or check the file; written as the zarr group's attributes."""
+    if settings.suite == "adroit":
+        return _adroit_attrs(settings, kept, attempts, seed)
     from .sim import metaworld as mw
 
     return {
@@ -236,6 +285,39 @@ def dataset_attrs(settings: CollectSettings, kept: list[Episode], attempts: int,
     }
 
 
+def _adroit_attrs(settings: CollectSettings, kept: list[Episode], attempts: int, seed: int) -> dict[str, Any]:
+    from .sim import adroit
+    from .sim.adroit_expert import CONFIGS
+
+    name = adroit.task_name(settings.task)
+    return {
+        "format": "mamba-policy demonstrations v1",
+        "suite": adroit.SUITE,
+        "task": name,
+        "task_id": f"{adroit.SUITE}/{name}",
+        "frame": "world",
+        "camera": {"name": adroit.CAMERA, "image_size": adroit.IMAGE_SIZE},
+        "crop_box": adroit.DEFAULT_CROP.to_list(),
+        "num_points": settings.points,
+        "point_cloud_channels": "xyzrgb" if settings.use_rgb else "xyz",
+        "fps": settings.fps,
+        "state": "24 hand joint positions (WRJ1 .. THJ0)",
+        "full_state": f"gymnasium-robotics {adroit.TASKS[name].env_id} observation vector",
+        "action_repeat": adroit.ACTION_REPEAT,
+        "expert": "MPPI on privileged MuJoCo state (mamba_policy.sim.adroit_expert)",
+        "expert_config": dataclasses.asdict(CONFIGS[name]),
+        "keep_rule": "goal achieved on both of the last two steps (env info['episode_success'])",
+        "episode_end": f"full episode ({adroit.TASKS[name].episode_steps} steps) or pen drop",
+        "base_seed": seed,
+        "seeds": [e.seed for e in kept],
+        "attempts": attempts,
+        "expert_success_rate": len(kept) / attempts,
+        "expert_seconds_per_episode": float(np.mean([e.seconds for e in kept])),
+        "episode_lengths": [e.length for e in kept],
+        "versions": package_versions(),
+    }
+
+
 def collect_demos(
     task: str,
     episodes: int,
@@ -258,11 +340,15 @@ def collect_demos(
     expert fails too often.
     """
     from .data.replay_buffer import write_zarr
-    from .sim.metaworld import task_name
 
     t0 = time.perf_counter()
-    if not task.startswith("metaworld/"):
-        raise ValueError(f"collect supports MetaWorld tasks (metaworld/<task>) so far, got {task!r}")
+    suite = task.split("/", 1)[0] if "/" in task else ""
+    if suite == "metaworld":
+        from .sim.metaworld import task_name
+    elif suite == "adroit":
+        from .sim.adroit import task_name  # type: ignore[assignment]
+    else:
+        raise ValueError(f"collect supports metaworld/<task> and adroit/<door|hammer|pen>, got {task!r}")
     name = task_name(task)
     if points <= 0:
         raise ValueError(f"--points must be positive, got {points}")
@@ -273,7 +359,7 @@ def collect_demos(
     target = Path(out)
     if target.exists() and not overwrite:
         raise ValueError(f"{target} already exists; pass --overwrite to replace it")
-    settings = CollectSettings(f"metaworld/{name}", points, success_steps, full_episodes, use_rgb, fps)
+    settings = CollectSettings(f"{suite}/{name}", points, success_steps, full_episodes, use_rgb, fps)
     kept, attempts = collect_episodes(settings, episodes, seed, workers, max_attempts, progress)
     data = {
         "point_cloud": np.concatenate([e.point_cloud for e in kept]),
@@ -294,12 +380,13 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "collect",
         help="collect expert demonstrations as point clouds into a zarr file",
-        description="Run the task's scripted expert on seeded random variations, keep the successful "
-        "episodes (success on >= 5 steps, as DP3) and write them atomically to a zarr replay buffer "
+        description="Run the task's expert on seeded random variations (MetaWorld: its scripted policy; "
+        "Adroit: MPPI on simulator state), keep the successful episodes (MetaWorld: success on >= 5 steps, "
+        "as DP3; Adroit: success on the last two steps) and write them atomically to a zarr replay buffer "
         "(data/point_cloud, data/state, data/action, data/full_state, meta/episode_ends).",
         epilog="example: mamba-policy collect metaworld/assembly --episodes 10 --out data/assembly.zarr",
     )
-    p.add_argument("task", help="task id, e.g. metaworld/assembly (see `mamba-policy info`)")
+    p.add_argument("task", help="task id, e.g. metaworld/assembly or adroit/door (see `mamba-policy info`)")
     p.add_argument("--episodes", type=int, default=10, help="successful demos to keep (default 10)")
     p.add_argument("--out", required=True, help="output directory, e.g. data/assembly.zarr")
     p.add_argument("--points", type=int, default=512, help="points per cloud after FPS (default 512)")

@@ -75,8 +75,10 @@ def test_episode_seeds_do_not_overlap_between_base_seeds():
 def test_bad_arguments_and_existing_output(tmp_path):
     with pytest.raises(ValueError, match="unknown MetaWorld task"):
         collect_demos("metaworld/nope", 1, tmp_path / "x.zarr", progress=False)
-    with pytest.raises(ValueError, match="MetaWorld tasks"):
-        collect_demos("adroit/door", 1, tmp_path / "x.zarr", progress=False)
+    with pytest.raises(ValueError, match="collect supports metaworld"):
+        collect_demos("dexart/laptop", 1, tmp_path / "x.zarr", progress=False)
+    with pytest.raises(ValueError, match="unknown Adroit task"):
+        collect_demos("adroit/relocate", 1, tmp_path / "x.zarr", progress=False)
     with pytest.raises(ValueError, match="episodes must be positive"):
         collect_demos("metaworld/reach", 0, tmp_path / "x.zarr", progress=False)
     (tmp_path / "exists.zarr").mkdir()

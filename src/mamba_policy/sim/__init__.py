@@ -22,7 +22,11 @@ def make_env(task_id: str, **kwargs: Any):  # noqa: ANN201 - a gymnasium.Env of 
         from .metaworld import MetaWorldEnv
 
         return MetaWorldEnv(task_id, **kwargs)
-    raise ValueError(f"no simulator for task {task_id!r} yet; supported suites: metaworld")
+    if suite == "adroit":
+        from .adroit import AdroitEnv
+
+        return AdroitEnv(task_id, **kwargs)
+    raise ValueError(f"no simulator for task {task_id!r} yet; supported suites: metaworld, adroit")
 
 
 def env_factory(task_id: str, **kwargs: Any) -> Callable[[], Any]:
@@ -32,4 +36,8 @@ def env_factory(task_id: str, **kwargs: Any) -> Callable[[], Any]:
         from .metaworld import env_factory as mw_factory
 
         return mw_factory(task_id, **kwargs)
-    raise ValueError(f"no simulator for task {task_id!r} yet; supported suites: metaworld")
+    if suite == "adroit":
+        from .adroit import env_factory as adroit_factory
+
+        return adroit_factory(task_id, **kwargs)
+    raise ValueError(f"no simulator for task {task_id!r} yet; supported suites: metaworld, adroit")
