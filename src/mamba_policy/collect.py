@@ -189,22 +189,21 @@ def _attempts(settings: CollectSettings, seeds: Iterator[int], workers: int) -> 
             runner.close()
         return
     import multiprocessing as mp
-    from collections import deque
-    from concurrent.futures import ProcessPoolExecutor
 
     # spawn, not fork: the caller (e.g. a training job) may hold torch threads or GL contexts.
-    with ProcessPoolExecutor(workers, mp.get_context("spawn"), _worker_init, (settings,)) as pool:
-        pending: deque = deque()
-        try:
-            for seed in seeds:
-                pending.append(pool.submit(_worker_run, seed))
-                if len(pending) >= 2 * workers:
-                    yield pending.popleft().result()
-            while pending:
-                yield pending.popleft().result()
-        finally:
-            for f in pending:
-                f.cancel()
+    pool = mp.get_context("spawn").Pool(workers, _worker_init, (settings,))
+    finished = False
+    try:
+        yield from pool.imap(_worker_run, seeds, chunksize=1)  # in attempt order, workers run ahead
+        finished = True
+    finally:
+        if finished:
+            pool.close()
+        else:
+            # Enough demos: stop the episodes still running instead of waiting for them (an Adroit
+            # episode takes up to a minute).
+            pool.terminate()
+        pool.join()
 
 
 def collect_episodes(

@@ -187,7 +187,7 @@ def add_cli(sub) -> None:
         "action, and write report.md, report.json and plots.",
     )
     p.add_argument("--out", default="outputs/quickstart", help="output folder (default outputs/quickstart)")
-    p.add_argument("--task", default=DEFAULT_TASK, help=f"MetaWorld task id (default {DEFAULT_TASK})")
+    p.add_argument("--task", default=DEFAULT_TASK, help=f"task id, MetaWorld or Adroit (default {DEFAULT_TASK})")
     p.add_argument("--policy", default=DEFAULT_POLICY, help=f"policy preset (default {DEFAULT_POLICY})")
     p.add_argument("--train-preset", default=DEFAULT_TRAIN_PRESET, help="training preset (default quickstart)")
     p.add_argument("--seed", type=int, default=0, help="seed of demos, training and evaluation (default 0)")

@@ -220,7 +220,7 @@ def ensure_demos(run: RunConfig, log=print) -> Path:
     path = Path(run.data) if run.data else default_data_path(run.task, run.policy.num_points)
     if path.exists():
         return path
-    if not run.task.startswith("metaworld/"):
+    if not run.task.startswith(("metaworld/", "adroit/")):
         raise FileNotFoundError(f"no demonstrations at {path}; collect them first with "
                                 f"`mamba-policy collect {run.task} --episodes 10 --out {path}`")
     from .collect import collect_demos
@@ -469,12 +469,12 @@ def add_cli(sub) -> None:
 
     p = sub.add_parser(
         "train", help="train a policy on a task's demonstrations",
-        description="Train a policy preset on a task. Missing MetaWorld demonstrations are collected first. "
+        description="Train a policy preset on a task. Missing MetaWorld and Adroit demonstrations are collected first. "
         "Overrides address the policy (policy.down_dims=[64,128,256]) or the training loop (train.lr=3e-4, "
         "train.epochs=100, train.max_steps=2000, train.batch_size=64, train.eval_every=50).",
     )
     p.add_argument("--policy", default="mamba_policy", help=f"policy preset: {', '.join(list_presets())}")
-    p.add_argument("--task", help="task id, e.g. metaworld/assembly")
+    p.add_argument("--task", help="task id, e.g. metaworld/assembly or adroit/door")
     p.add_argument("--train-preset", default="paper", help="training preset: paper (3000 epochs), cpu, quickstart")
     p.add_argument("--data", help="demonstrations (zarr); default data/<suite>_<task>_<P>pts.zarr")
     p.add_argument("--out", help="run directory (default runs/<task>_<policy>_seed<seed>)")

@@ -89,7 +89,8 @@ def test_a_dropped_pen_ends_the_episode_as_a_failure():
     try:
         env.reset(seed=0)
         m = env.model
-        env.data.qpos[m.jnt_qposadr[m.joint("OBJTz").id]] = -0.2  # below the drop height
+        # the pen's slide joints live in a rotated frame: OBJTx moves it along world -z
+        env.data.qpos[m.jnt_qposadr[m.joint("OBJTx").id]] = 0.2  # to z = 0.05, below the drop height
         _, _, terminated, truncated, info = env.step(np.zeros(24))
         assert terminated and not truncated and info["dropped"] and info["episode_success"] is False
     finally:

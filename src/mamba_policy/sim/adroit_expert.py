@@ -31,6 +31,9 @@ class MPPIConfig:
     horizon: int = 12
     sigma: float = 0.5  # perturbation scale in the [-1, 1] action space
     temperature: float = 0.1  # relative to the spread of the sample costs
+    # Spread the temperature is relative to: "range" (max - min) or "median" (median - min). One dropped
+    # pen makes the range huge and every other sample equally good; the median is robust to that.
+    spread: str = "range"
     smoothing: float = 0.8  # AR(1) coefficient of the perturbations along the horizon
     eval_points: int = 3  # states along the horizon the task cost is evaluated at (evenly spaced)
     action_cost: float = 0.01
@@ -41,6 +44,8 @@ class MPPIConfig:
             raise ValueError(f"bad MPPI settings: {self}")
         if self.eval_points > self.horizon:
             raise ValueError(f"eval_points ({self.eval_points}) cannot exceed the horizon ({self.horizon})")
+        if self.spread not in ("range", "median"):
+            raise ValueError(f"spread must be 'range' or 'median', got {self.spread!r}")
         if not (self.sigma > 0 and self.temperature > 0 and 0 <= self.smoothing < 1):
             raise ValueError(f"sigma and temperature must be positive and 0 <= smoothing < 1: {self}")
 
@@ -62,18 +67,21 @@ class DoorCost:
 class HammerCost:
     """Grasp the handle, lift the hammer, bring its head onto the nail, drive the nail to its goal."""
 
+    weights = {"reach": 4.0, "head": 2.0, "nail": 100.0, "lift": 10.0}
+
     def __init__(self, suite: Any) -> None:
         self.palm, self.hammer = suite.S_grasp_site_id, suite.obj_body_id
         self.head, self.nail, self.goal = suite.tool_site_id, suite.target_obj_site_id, suite.goal_site_id
 
     def __call__(self, d: Any) -> float:
+        w = self.weights
         palm = d.site_xpos[self.palm]
         hammer = d.xpos[self.hammer]
         head, nail = d.site_xpos[self.head], d.site_xpos[self.nail]
         depth = np.linalg.norm(nail - d.site_xpos[self.goal])
         lift = min(hammer[2], 0.1)
-        return float(2.0 * np.linalg.norm(palm - hammer) + 2.0 * np.linalg.norm(head - nail) + 100.0 * depth
-                     - 2.0 * lift)
+        return float(w["reach"] * np.linalg.norm(palm - hammer) + w["head"] * np.linalg.norm(head - nail)
+                     + w["nail"] * depth - w["lift"] * lift)
 
 
 class PenCost:
@@ -108,7 +116,7 @@ COSTS: dict[str, Callable[[Any], Callable[[Any], float]]] = {"door": DoorCost, "
 # Per-task planner settings (measured in docs/adroit.md).
 CONFIGS: dict[str, MPPIConfig] = {
     "door": MPPIConfig(samples=32, horizon=12),
-    "hammer": MPPIConfig(samples=32, horizon=12),
+    "hammer": MPPIConfig(samples=32, horizon=12, spread="median"),
     "pen": MPPIConfig(samples=32, horizon=16, sigma=0.25, eval_points=4),
 }
 
@@ -195,7 +203,8 @@ class MPPIPlanner:
                 mujoco.mj_kinematics(self.model, kin)
                 total += self.cost(kin)
             costs[k] += total / len(self._eval_idx)
-        spread = float(costs.max() - costs.min())
+        top = costs.max() if c.spread == "range" else np.median(costs)
+        spread = float(top - costs.min())
         w = np.exp(-(costs - costs.min()) / (c.temperature * spread + 1e-12))
         w /= w.sum()
         self.plan = np.einsum("k,khu->hu", w, actions)
