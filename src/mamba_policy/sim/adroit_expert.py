@@ -117,7 +117,7 @@ COSTS: dict[str, Callable[[Any], Callable[[Any], float]]] = {"door": DoorCost, "
 CONFIGS: dict[str, MPPIConfig] = {
     "door": MPPIConfig(samples=32, horizon=12),
     "hammer": MPPIConfig(samples=32, horizon=12, spread="median"),
-    "pen": MPPIConfig(samples=32, horizon=16, sigma=0.25, eval_points=4),
+    "pen": MPPIConfig(samples=48, horizon=12, sigma=0.3, smoothing=0.9, spread="median"),
 }
 
 
