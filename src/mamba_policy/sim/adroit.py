@@ -15,7 +15,7 @@ bindings). Settings follow the reference (reference-spec §6.3, §7.1) where thi
   the episode (reference: early termination on a drop);
 * camera: the reference's ``top`` camera (door, hammer) is not in these models; all three use the
   models' ``fixed`` camera (0, -0.7, 0.7), 45 degrees down, at 84 x 84 as the reference. ``vil_camera``
-  (the reference's pen camera) sits 1.7 m away and leaves about 150 pixels on hand and pen at 84 x 84.
+  (the reference's pen camera) sits 1.7 m away, where hand and pen fill a small patch of an 84 x 84 image.
   The cloud is in the true world frame, cropped to the space above the table, 512 points by FPS.
 
 ``reset(seed=s)`` reproduces an episode exactly: the suites draw their variation (door position, nail

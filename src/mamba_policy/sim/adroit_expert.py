@@ -20,7 +20,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .adroit import ACTION_REPEAT, AdroitEnv, pen_dropped, task_name  # noqa: F401 - pen_dropped re-exported
+from .adroit import ACTION_REPEAT, AdroitEnv
 
 
 @dataclass(frozen=True)
