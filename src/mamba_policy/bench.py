@@ -11,6 +11,7 @@ times, counted by :func:`model_stats.weight_bytes_read`) over the measured read 
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import platform
 import statistics
@@ -77,6 +78,28 @@ def _peak_rss_reset() -> bool:
         return True
     except OSError:
         return False
+
+
+class _HonestRss:
+    """While active, glibc mmaps every block of 128 KiB or more and the heap's free memory is handed back
+    first, so the peak resident set measures the step's own allocations. (Otherwise glibc raises its mmap
+    threshold after large frees and keeps freed tensors in the heap: a second policy's step then reuses
+    the first one's memory and shows no growth.) Afterwards the threshold stays at glibc's dynamic maximum."""
+
+    M_MMAP_THRESHOLD = -3
+
+    def __enter__(self):
+        try:
+            self.libc = ctypes.CDLL("libc.so.6")
+            self.libc.mallopt(self.M_MMAP_THRESHOLD, 128 * 1024)
+            self.libc.malloc_trim(0)
+        except (OSError, AttributeError):
+            self.libc = None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self.libc is not None:
+            self.libc.mallopt(self.M_MMAP_THRESHOLD, 32 * 1024 * 1024)
 
 
 def _rss_mb(field: str) -> float:
@@ -162,10 +185,11 @@ class TrainStep:
             return {"train_peak_mem_mb": peak / 2**20, "backward_extra_mem_mb": (peak - before) / 2**20,
                     "memory_kind": "torch.cuda.max_memory_allocated during loss.backward"}
         self.opt.zero_grad(set_to_none=True)
-        base = _rss_mb("VmRSS:")
-        ok = _peak_rss_reset()
-        self()
-        peak = _rss_mb("VmHWM:") if ok else float("nan")
+        with _HonestRss():
+            base = _rss_mb("VmRSS:")
+            ok = _peak_rss_reset()
+            self()
+            peak = _rss_mb("VmHWM:") if ok else float("nan")
         return {"train_peak_mem_mb": peak - base, "memory_kind": "peak resident-set growth over one training step"}
 
 

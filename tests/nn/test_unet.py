@@ -126,3 +126,18 @@ def test_same_conv_skips_only_padding_taps(L):
     for a, b in zip(torch.autograd.grad(got, [x, conv.weight, conv.bias], g),
                     torch.autograd.grad(ref, [x, conv.weight, conv.bias], g)):
         torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_same_conv_inference_copy_follows_weight_updates():
+    """The contiguous tap copy used without autograd is refreshed when the kernel changes in place."""
+    from mamba_policy.nn.blocks import SameConv1d
+
+    conv = SameConv1d(3, 4, 5, padding=2)
+    x = torch.randn(2, 3, 1)
+    with torch.no_grad():
+        first = conv(x)
+        conv.weight.mul_(2.0)  # an optimizer step or load_state_dict
+        conv.bias.zero_()
+        second = conv(x)
+    torch.testing.assert_close(second, torch.nn.functional.conv1d(x, conv.weight, conv.bias, padding=2))
+    assert not torch.allclose(first, second)

@@ -43,15 +43,33 @@ class SameConv1d(nn.Conv1d):
 
     trim = True
 
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._tap_cache: dict[int, tuple[tuple, Tensor]] = {}
+
     def forward(self, x: Tensor) -> Tensor:
         L, p = x.shape[-1], self.padding[0]
         if not SameConv1d.trim or L > p or self.groups != 1 or self.stride[0] != 1 or self.dilation[0] != 1 or isinstance(self.padding, str):
             return super().forward(x)
         if L == 1:
-            return F.linear(x.squeeze(-1), self.weight[:, :, p], self.bias).unsqueeze(-1)
+            return F.linear(x.squeeze(-1), self._taps(1), self.bias).unsqueeze(-1)
         if torch.onnx.is_in_onnx_export():
             return super().forward(x)  # the TorchScript exporter cannot type a conv over a sliced kernel
-        return F.conv1d(x, self.weight[:, :, p - L + 1: p + L], self.bias, padding=L - 1)
+        return F.conv1d(x, self._taps(L), self.bias, padding=L - 1)
+
+    def _taps(self, L: int) -> Tensor:
+        """The taps a length-L input meets. A slice is strided: under autograd it is taken afresh (its
+        gradient flows to the kernel); for inference a contiguous copy is kept until the weights change, so
+        each call streams only those taps instead of re-copying or striding over the whole kernel."""
+        p = self.padding[0]
+        w = self.weight[:, :, p] if L == 1 else self.weight[:, :, p - L + 1: p + L]
+        if torch.is_grad_enabled() and self.weight.requires_grad:
+            return w
+        key = (self.weight.data_ptr(), self.weight._version, self.weight.dtype)
+        hit = self._tap_cache.get(L)
+        if hit is None or hit[0] != key:
+            hit = self._tap_cache[L] = (key, w.contiguous())
+        return hit[1]
 
 
 @contextlib.contextmanager
