@@ -67,9 +67,9 @@ def build_on_meta(config: PolicyConfig) -> DiffusionPolicy:
 class _WeightReads(TorchDispatchMode):
     """Adds up the bytes of parameter tensors that non-view ops take as inputs."""
 
-    def __init__(self, params) -> None:
+    def __init__(self, tensors) -> None:
         super().__init__()
-        self.storages = {p.untyped_storage().data_ptr() for p in params}
+        self.storages = {t.untyped_storage().data_ptr() for t in tensors}
         self.bytes = 0
 
     def __torch_dispatch__(self, func, types, args=(), kwargs=None):
@@ -82,12 +82,19 @@ class _WeightReads(TorchDispatchMode):
 
 
 def weight_bytes_read(module: torch.nn.Module, fn) -> int:
-    """Bytes of ``module``'s parameters that ``fn()`` reads: each op's parameter inputs at their size as used
-    (a conv's centre tap counts its slice, attention's value rows only theirs), once per op call."""
-    counter = _WeightReads(module.parameters())
-    with torch.no_grad(), counter:
-        fn()
+    """Bytes of ``module``'s weights that ``fn()`` reads: each op's weight inputs at their size as used
+    (a conv's centre tap counts its slice, attention's value rows only theirs), once per op call. Weights
+    are the parameters and the inference copies derived from them (SameConv1d's contiguous taps)."""
+    with torch.no_grad():
+        fn()  # fills the inference copies, so their reads are counted below
+        counter = _WeightReads([*module.parameters(), *_derived_weights(module)])
+        with counter:
+            fn()
     return counter.bytes
+
+
+def _derived_weights(module: torch.nn.Module) -> list[torch.Tensor]:
+    return [t for m in module.modules() for _, t in getattr(m, "_tap_cache", {}).values()]
 
 
 def chunk_weight_bytes(policy: DiffusionPolicy) -> dict[str, int]:
