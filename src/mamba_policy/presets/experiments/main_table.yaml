@@ -18,7 +18,7 @@ final_eval_envs: 4
 slurm: {timeout_min: 2880, cpus_per_task: 8, gpus_per_node: 1}
 budgets:
   cpu:
-    description: "2-core CPU, about 5 min a cell: both UNets at down_dims [64,128,256] (= mamba_policy_small / dp3_small), train preset cpu (batch 64, lr 1e-3) cut to 400 optimizer steps, 10 evaluation episodes every 9 epochs, 100 final episodes"
+    description: "2-core CPU (14–46 min a cell there, two cells at a time under load): both UNets at down_dims [64,128,256] (= mamba_policy_small / dp3_small), train preset cpu (batch 64, lr 1e-3) cut to 400 optimizer steps, 10 evaluation episodes every 9 epochs, 100 final episodes"
     train_preset: cpu
     overrides: ["policy.down_dims=[64,128,256]", "train.max_steps=400", "train.eval_every=9", "train.eval_episodes=10"]
     final_eval_episodes: 100
