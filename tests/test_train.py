@@ -121,16 +121,16 @@ def test_training_reduces_the_loss_and_writes_the_run_layout(tmp_path):
     assert (tmp_path / "run" / "tb").is_dir() and (tmp_path / "run" / "run.json").is_file()
 
 
-def test_bad_overrides_and_missing_demos_are_clear_errors(tmp_path):
-    from mamba_policy.train import ensure_demos, load_run_config
+def test_bad_overrides_and_unknown_tasks_are_clear_errors():
+    # (missing demos are collected by the suite's expert: MetaWorld's scripted one, Adroit's MPPI)
+    from mamba_policy.train import load_run_config
 
     with pytest.raises(ValueError, match="policy. or train."):
         load_run_config("metaworld/reach", "mamba_policy_small", "cpu", ["lr=1"])
     with pytest.raises(ValueError, match="unknown train preset"):
         load_run_config("metaworld/reach", "mamba_policy_small", "nope")
-    run = load_run_config("adroit/door", "mamba_policy_small", "cpu", data=str(tmp_path / "none.zarr"))
-    with pytest.raises(FileNotFoundError, match="mamba-policy collect adroit/door"):
-        ensure_demos(run)
+    with pytest.raises(ValueError, match="unknown task 'dexart/laptop'"):
+        load_run_config("dexart/laptop", "mamba_policy_small", "cpu")
 
 
 def test_lerp_ema_follows_diffusers_ema():

@@ -85,17 +85,23 @@ class OnnxSampler:
         self.config = policy.config
         self.fast = FastSampler(self.policy)
         self.threads = threads or torch.get_num_threads()
-        self._dir = Path(cache_dir) if cache_dir else Path(tempfile.mkdtemp(prefix="mamba_policy_onnx_"))
+        self._keep = cache_dir is not None  # without a cache folder the graph file is deleted once loaded
+        self._dir = Path(cache_dir) if cache_dir else Path(tempfile.gettempdir())
         self._sessions: dict[int, Any] = {}
 
     def session(self, batch: int):
         if batch not in self._sessions:
-            path = export_onnx(self.policy, self._dir / f"step_b{batch}.onnx", batch)
+            name = f"step_b{batch}.onnx" if self._keep else f"mamba_policy_{os.getpid()}_{id(self)}_b{batch}.onnx"
+            path = export_onnx(self.policy, self._dir / name, batch)
             opts = self.ort.SessionOptions()
             opts.intra_op_num_threads = self.threads
             opts.inter_op_num_threads = 1
             opts.graph_optimization_level = self.ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-            self._sessions[batch] = self.ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+            try:
+                self._sessions[batch] = self.ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+            finally:
+                if not self._keep:
+                    path.unlink(missing_ok=True)
         return self._sessions[batch]
 
     @torch.no_grad()
