@@ -319,16 +319,15 @@ class FastSampler:
         x = pol.initial_noise(obs["point_cloud"].shape[0], noise, generator)
         return self.sample(obs["point_cloud"], obs["agent_pos"], x)
 
-    def sample(self, point_cloud: Tensor, agent_pos: Tensor, noise: Tensor, step=None) -> Tensor:
+    def sample(self, point_cloud: Tensor, agent_pos: Tensor, noise: Tensor) -> Tensor:
         """Checked observations (B, To, P, C), (B, To, Ds) and noise (B, T, Da) → unnormalised trajectory.
-        ``step`` replaces :meth:`denoise_step` (the ONNX sampler runs it in onnxruntime)."""
+        Subclasses may run :meth:`denoise_step` elsewhere (the ONNX sampler runs it in onnxruntime)."""
         pol = self.policy
         feats = pol.encode_obs({"point_cloud": point_cloud, "agent_pos": agent_pos})  # (B, F)
         films = self.film_table(feats)
-        step = step or self.denoise_step
         x = noise
         for i, t in enumerate(self.timesteps):
-            x = pol._ddim_step(step(x, films[i]), t, x)
+            x = pol._ddim_step(self.denoise_step(x, films[i]), t, x)
         return pol.normalizer.unnormalize("action", x)
 
     def film_table(self, feats: Tensor) -> Tensor:

@@ -15,12 +15,13 @@ from __future__ import annotations
 import os
 import tempfile
 import warnings
-from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor, nn
+
+from ..policy import FastSampler
 
 OPSET = 17
 
@@ -42,14 +43,12 @@ class _StepGraph(nn.Module):
         self.sampler = sampler
 
     def forward(self, x: Tensor, film: Tensor) -> Tensor:
-        return self.sampler.denoise_step(x, film)
+        return FastSampler.denoise_step(self.sampler, x, film)
 
 
 def export_onnx(policy, path: str | os.PathLike, batch: int = 1) -> Path:
     """Write the denoiser step of ``policy`` for ``batch`` samples to ``path`` (atomically)."""
     import onnx  # noqa: F401 - the exporter needs it; fail early with the extra's name
-
-    from ..policy import FastSampler
 
     c = policy.config
     if policy.device.type != "cpu":
@@ -74,16 +73,12 @@ def export_onnx(policy, path: str | os.PathLike, batch: int = 1) -> Path:
     return path
 
 
-class OnnxSampler:
-    """Same interface as FastSampler (predict_trajectory / predict_action_chunk), run by onnxruntime."""
+class OnnxSampler(FastSampler):
+    """A FastSampler whose denoiser steps run in onnxruntime (encoder and FiLM table stay in PyTorch)."""
 
     def __init__(self, policy, threads: int | None = None, cache_dir: str | os.PathLike | None = None) -> None:
-        from ..policy import FastSampler
-
         self.ort = _require_onnxruntime()
-        self.policy = policy.to("cpu").eval()
-        self.config = policy.config
-        self.fast = FastSampler(self.policy)
+        super().__init__(policy.to("cpu").eval())
         self.threads = threads or torch.get_num_threads()
         self._keep = cache_dir is not None  # without a cache folder the graph file is deleted once loaded
         self._dir = Path(cache_dir) if cache_dir else Path(tempfile.gettempdir())
@@ -104,20 +99,6 @@ class OnnxSampler:
                     path.unlink(missing_ok=True)
         return self._sessions[batch]
 
-    @torch.no_grad()
-    def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,
-                           generator: torch.Generator | None = None) -> Tensor:
-        pol = self.policy
-        obs = pol._check_obs(obs, self.config.n_obs_steps, exact=True)
-        x = pol.initial_noise(obs["point_cloud"].shape[0], noise, generator)
-        run = self.session(x.shape[0]).run
-
-        def step(x: Tensor, film: Tensor) -> Tensor:
-            (out,) = run(None, {"x": x.contiguous().numpy(), "film": film.contiguous().numpy()})
-            return torch.from_numpy(out)
-
-        return self.fast.sample(obs["point_cloud"], obs["agent_pos"], x, step=step)
-
-    def predict_action_chunk(self, obs, noise=None, generator=None) -> Tensor:
-        start = self.config.n_obs_steps - 1
-        return self.predict_trajectory(obs, noise, generator)[:, start:start + self.config.n_action_steps]
+    def denoise_step(self, x: Tensor, film: Tensor) -> Tensor:
+        (out,) = self.session(x.shape[0]).run(None, {"x": x.contiguous().numpy(), "film": film.contiguous().numpy()})
+        return torch.from_numpy(out)

@@ -33,7 +33,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .pointcloud import CameraSpec, CropBox, FpsMethod, PointCloudCamera, ensure_gl_backend
+from .pointcloud import CameraSpec, CropBox, camera_kwargs_from_attrs, FpsMethod, PointCloudCamera, ensure_gl_backend
 
 ensure_gl_backend()  # before gymnasium imports mujoco anywhere below
 
@@ -326,14 +326,7 @@ class AdroitEnv(gym.Env):
 
 def env_kwargs_from_attrs(attrs: dict[str, Any]) -> dict[str, Any]:
     """Env keyword arguments that reproduce the observations of a demo file (from its attributes)."""
-    if attrs.get("suite") != SUITE or "crop_box" not in attrs:
-        raise ValueError("these attributes are not from an Adroit demo file written by `mamba-policy collect`")
-    return {
-        "num_points": int(attrs["num_points"]),
-        "use_rgb": attrs.get("point_cloud_channels") == "xyzrgb",
-        "fps": attrs.get("fps", "bucket"),
-        "crop": CropBox.from_list(attrs["crop_box"]),
-    }
+    return camera_kwargs_from_attrs(attrs, SUITE, "an Adroit")
 
 
 def make_env(task: str, **kwargs: Any) -> AdroitEnv:

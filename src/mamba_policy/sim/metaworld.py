@@ -16,7 +16,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .pointcloud import CameraSpec, CropBox, FpsMethod, PointCloudCamera, ensure_gl_backend
+from .pointcloud import CameraSpec, CropBox, camera_kwargs_from_attrs, FpsMethod, PointCloudCamera, ensure_gl_backend
 
 ensure_gl_backend()  # before gymnasium/metaworld import mujoco anywhere below
 
@@ -287,14 +287,7 @@ def env_kwargs_from_attrs(attrs: dict[str, Any]) -> dict[str, Any]:
     Evaluate a policy with the same point count, colour channels, FPS method and crop box as its demos:
     ``MetaWorldEnv(attrs["task_id"], **env_kwargs_from_attrs(attrs))``.
     """
-    if attrs.get("suite") != SUITE or "crop_box" not in attrs:
-        raise ValueError("these attributes are not from a MetaWorld demo file written by `mamba-policy collect`")
-    return {
-        "num_points": int(attrs["num_points"]),
-        "use_rgb": attrs.get("point_cloud_channels") == "xyzrgb",
-        "fps": attrs.get("fps", "bucket"),
-        "crop": CropBox.from_list(attrs["crop_box"]),
-    }
+    return camera_kwargs_from_attrs(attrs, SUITE, "a MetaWorld")
 
 
 def make_env(task: str, **kwargs: Any) -> MetaWorldEnv:

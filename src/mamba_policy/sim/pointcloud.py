@@ -68,6 +68,19 @@ class CropBox:
         return np.where(idx == 0, lo, hi)
 
 
+def camera_kwargs_from_attrs(attrs: dict, suite: str, label: str) -> dict:
+    """Env keyword arguments that reproduce the observations of a demo file of ``suite`` (from its attributes):
+    the same point count, colour channels, FPS method and crop box as its demos."""
+    if attrs.get("suite") != suite or "crop_box" not in attrs:
+        raise ValueError(f"these attributes are not from {label} demo file written by `mamba-policy collect`")
+    return {
+        "num_points": int(attrs["num_points"]),
+        "use_rgb": attrs.get("point_cloud_channels") == "xyzrgb",
+        "fps": attrs.get("fps", "bucket"),
+        "crop": CropBox.from_list(attrs["crop_box"]),
+    }
+
+
 def focal_length_px(fovy_deg: float, height: int) -> float:
     """Focal length in pixels of a MuJoCo camera: fovy is the vertical field of view, pixels are square."""
     if not 0.0 < fovy_deg < 180.0:
