@@ -286,7 +286,7 @@ def dataset_attrs(settings: CollectSettings, kept: list[Episode], attempts: int,
 
 def _adroit_attrs(settings: CollectSettings, kept: list[Episode], attempts: int, seed: int) -> dict[str, Any]:
     from .sim import adroit
-    from .sim.adroit_expert import CONFIGS
+    from .sim.adroit_expert import CONFIGS, describe
 
     name = adroit.task_name(settings.task)
     return {
@@ -303,7 +303,7 @@ def _adroit_attrs(settings: CollectSettings, kept: list[Episode], attempts: int,
         "state": "24 hand joint positions (WRJ1 .. THJ0)",
         "full_state": f"gymnasium-robotics {adroit.TASKS[name].env_id} observation vector",
         "action_repeat": adroit.ACTION_REPEAT,
-        "expert": "MPPI on privileged MuJoCo state (mamba_policy.sim.adroit_expert)",
+        "expert": describe(name, CONFIGS[name]),
         "expert_config": dataclasses.asdict(CONFIGS[name]),
         "keep_rule": "goal achieved on both of the last two steps (env info['episode_success'])",
         "episode_end": f"full episode ({adroit.TASKS[name].episode_steps} steps) or pen drop",

@@ -1,4 +1,4 @@
-"""The Adroit point-cloud envs (shapes, seeding, success rule) and the MPPI expert at a tiny size."""
+"""The Adroit point-cloud envs (shapes, seeding, success rule) and the experts (MPPI, shooting) at a tiny size."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 
 from mamba_policy.sim import adroit, make_env
 from mamba_policy.sim.adroit import AdroitEnv, env_factory, task_name
-from mamba_policy.sim.adroit_expert import CONFIGS, AdroitExpert, MPPIConfig
+from mamba_policy.sim.adroit_expert import CONFIGS, AdroitExpert, MPPIConfig, ShootingConfig
 from mamba_policy.tasks import get_task
 
 TINY = MPPIConfig(samples=8, horizon=4, eval_points=2)
@@ -133,11 +133,50 @@ def test_mppi_expert_is_deterministic_and_reaches_for_the_handle():
         env.close()
 
 
+def test_shooting_expert_knows_the_outcome_of_its_plan():
+    """The pen plan is made on rollouts of the episode's own state: playing it back lands where it predicted."""
+    tiny = ShootingConfig(samples=6, knots=3, min_iterations=2, max_iterations=2)
+    env = AdroitEnv("adroit/pen", num_points=64, observe_point_cloud=False, episode_steps=6)
+    try:
+        plans = []
+        for _ in range(2):
+            env.reset(seed=4)
+            expert = AdroitExpert(env, tiny)
+            expert.reset(4)
+            planner = expert.planner
+            assert planner.iterations == 2  # no success in 6 steps, so it runs to max_iterations
+            actions = [expert() for _ in range(6)]
+            for a in actions:
+                *_, info = env.step(a)
+            plans.append(np.stack(actions))
+            import mujoco
+
+            state = np.empty(planner.nstate)
+            mujoco.mj_getState(env.model, env.data, state, planner.spec)
+            assert np.array_equal(state, planner.predicted_final_state)  # bit for bit, float32 actions included
+            assert adroit.pen_orientation_similarity(env.suite) == pytest.approx(planner.predicted_cosine, abs=1e-12)
+            assert info["episode_success"] == planner.predicted_success
+        assert np.array_equal(plans[0], plans[1])  # same seed, same plan
+        # piecewise linear between 3 knots: constant increments on each half of the episode
+        step = np.diff(plans[0], axis=0)
+        assert np.allclose(step[0], step[1], atol=1e-6) and np.allclose(step[3], step[4], atol=1e-6)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="pen only"):
+        door = AdroitEnv("adroit/door", num_points=64, observe_point_cloud=False)
+        try:
+            AdroitExpert(door, tiny)
+        finally:
+            door.close()
+
+
 def test_mppi_settings_are_checked():
     with pytest.raises(ValueError, match="eval_points"):
         MPPIConfig(horizon=2, eval_points=3)
     with pytest.raises(ValueError, match="bad MPPI"):
         MPPIConfig(samples=1)
+    with pytest.raises(ValueError, match="max_iterations"):
+        ShootingConfig(min_iterations=5, max_iterations=4)
     assert set(CONFIGS) == set(adroit.TASKS)
 
 

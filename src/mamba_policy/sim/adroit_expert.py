@@ -1,16 +1,24 @@
-"""Experts for the Adroit tasks: sampling-based model-predictive control (MPPI) on privileged simulator state.
+"""Experts for the Adroit tasks: planners that use privileged simulator state.
 
-No Adroit demos or policies can be fetched here (feasibility-sim §4), so the expert plans with the
-simulator itself. Every policy step it copies the full MuJoCo state, rolls out K perturbed copies of its
-current action plan for H policy steps with ``mujoco.rollout`` (the same model, so the same door position,
-nail height or pen goal as the episode), scores them with a shaped task cost and moves the plan towards
-the low-cost samples (weights ``exp(-(cost - min) / (temperature * spread))``). It then executes the
-plan's first action and shifts the plan by one step (warm start).
+No Adroit demos or policies can be fetched here (feasibility-sim §4), so the experts plan with the
+simulator itself, over copies of the episode's MuJoCo state rolled out by ``mujoco.rollout`` (the same
+model, so the same door position, nail height or pen goal as the episode).
 
-Demos must be imitable (DP3 notes that noisy demos hurt): the perturbations are low-pass filtered along
+* Door and hammer: sampling-based model-predictive control (MPPI). Every policy step it rolls out K
+  perturbed copies of its current action plan for H policy steps, scores them with a shaped task cost and
+  moves the plan towards the low-cost samples (weights ``exp(-(cost - min) / (temperature * spread))``).
+  It executes the plan's first action and shifts the plan by one step (warm start).
+* Pen: the episode is one second long (50 policy steps) and the pen must be turned by up to ~120°; a
+  short receding horizon tilts the pen until it slides off the fingers. The physics is deterministic, so
+  :class:`ShootingPlanner` optimises the whole episode's action sequence at reset instead (a few knots,
+  linearly interpolated; the same sample-and-reweight update as MPPI, iterated) and plays it back. It
+  knows from its own rollout whether the plan ends in success and keeps iterating until it does.
+
+Demos must be imitable (DP3 notes that noisy demos hurt): MPPI's perturbations are low-pass filtered along
 the horizon (AR(1) noise), the zero-noise plan is always one of the samples, and the executed action is
-the plan's mean, never a raw sample. The costs use simulator state the policy never sees (site
-positions, joint angles of the door, nail and pen); success is still judged by the env's own rule.
+the plan's mean, never a raw sample; the shooting plans are piecewise linear between knots. The costs use
+simulator state the policy never sees (site positions, joint angles of the door, nail and pen); success is
+still judged by the env's own rule.
 """
 
 from __future__ import annotations
@@ -48,6 +56,31 @@ class MPPIConfig:
             raise ValueError(f"spread must be 'range' or 'median', got {self.spread!r}")
         if not (self.sigma > 0 and self.temperature > 0 and 0 <= self.smoothing < 1):
             raise ValueError(f"sigma and temperature must be positive and 0 <= smoothing < 1: {self}")
+
+
+@dataclass(frozen=True)
+class ShootingConfig:
+    """Whole-episode plan optimised at reset: knots of the action sequence, iterated sample-and-reweight."""
+
+    samples: int = 64
+    knots: int = 11  # evenly spaced over the episode (every 5 policy steps), actions linear in between
+    min_iterations: int = 8
+    max_iterations: int = 60  # stop earlier once the best plan's own rollout ends in success
+    restart_every: int = 15  # no success yet after this many iterations: start again from the held pose
+    sigma: float = 0.5  # initial perturbation of the knots in the [-1, 1] action space ...
+    sigma_decay: float = 0.85  # ... times this per iteration ...
+    sigma_min: float = 0.05  # ... down to this
+    temperature: float = 0.05  # relative to median - min of the sample costs
+    threads: int = 1  # MjData threads for mujoco.rollout
+
+    def __post_init__(self) -> None:
+        if (self.samples < 2 or self.knots < 2 or self.threads < 1 or self.min_iterations < 1
+                or self.restart_every < 1):
+            raise ValueError(f"bad shooting settings: {self}")
+        if self.max_iterations < self.min_iterations:
+            raise ValueError(f"max_iterations ({self.max_iterations}) < min_iterations ({self.min_iterations})")
+        if not (self.sigma > 0 and self.sigma_min > 0 and 0 < self.sigma_decay <= 1 and self.temperature > 0):
+            raise ValueError(f"sigma, sigma_min, temperature must be positive and 0 < sigma_decay <= 1: {self}")
 
 
 # -- task costs: functions of an MjData whose kinematics are up to date ---------------------------------------
@@ -111,46 +144,76 @@ class PenCost:
                      + w["stray"] * max(0.0, offset - self.margin) + w["drop"] * drop + w["speed"] * speed)
 
 
+class PenEpisodeCost:
+    """Cost of a whole pen episode, from the states after each env step (two per policy step).
+
+    The goal only counts on the last two policy steps, so the orientation term grows towards the end and
+    is heaviest there; the pen may leave its resting point a little (turning it needs that) but not fall.
+    """
+
+    offset_weight, margin = 5.0, 0.03
+    sag_weight, sag_height = 50.0, 0.15  # the pen sinking towards the drop height (0.075)
+    drop_penalty = 100.0
+
+    def __init__(self, suite: Any, policy_steps: int) -> None:
+        self.top, self.bottom = suite.obj_t_site_id, suite.obj_b_site_id
+        self.goal_top, self.goal_bottom = suite.tar_t_site_id, suite.tar_b_site_id
+        self.pen, self.ball = suite.obj_body_id, suite.eps_ball_site_id
+        w = np.linspace(0.1, 1.0, policy_steps) ** 4
+        w[-2:] = 5.0
+        self.orientation_weights = w
+
+    def cosine(self, d: Any) -> float:
+        axis = d.site_xpos[self.top] - d.site_xpos[self.bottom]
+        goal = d.site_xpos[self.goal_top] - d.site_xpos[self.goal_bottom]
+        return float(np.dot(axis, goal) / (np.linalg.norm(axis) * np.linalg.norm(goal)))
+
+    def step(self, d: Any, policy_step: int | None) -> tuple[float, bool]:
+        """Cost of one env step's state (`policy_step` set when it ends a policy step) and whether it dropped."""
+        from .adroit import PEN_DROP_HEIGHT
+
+        z = float(d.xpos[self.pen][2])
+        dropped = z < PEN_DROP_HEIGHT
+        cost = self.sag_weight * max(0.0, self.sag_height - z) + (self.drop_penalty if dropped else 0.0)
+        if policy_step is not None:
+            offset = float(np.linalg.norm(d.xpos[self.pen] - d.site_xpos[self.ball]))
+            cost += self.orientation_weights[policy_step] * (1.0 - self.cosine(d))
+            cost += self.offset_weight * max(0.0, offset - self.margin)
+        return cost, dropped
+
+
 COSTS: dict[str, Callable[[Any], Callable[[Any], float]]] = {"door": DoorCost, "hammer": HammerCost, "pen": PenCost}
 
 # Per-task planner settings (measured in docs/adroit.md).
-CONFIGS: dict[str, MPPIConfig] = {
+CONFIGS: dict[str, MPPIConfig | ShootingConfig] = {
     "door": MPPIConfig(samples=32, horizon=12),
     "hammer": MPPIConfig(samples=32, horizon=12, spread="median"),
-    "pen": MPPIConfig(samples=48, horizon=12, sigma=0.3, smoothing=0.9, spread="median"),
+    "pen": ShootingConfig(),
 }
 
 
-class MPPIPlanner:
-    """MPPI over copies of one env's MuJoCo state; call :meth:`reset` at every episode start."""
+class _SimPlanner:
+    """What both planners share: the episode's model, action <-> servo-target mapping, batched rollouts."""
 
-    def __init__(self, env: AdroitEnv, config: MPPIConfig | None = None, seed: int = 0) -> None:
+    def __init__(self, env: AdroitEnv, threads: int) -> None:
         import mujoco
 
         self.env = env
         self.name = env.name
-        self.config = config or CONFIGS[self.name]
         suite = env.suite
         self.model = suite.model
-        self.cost = COSTS[self.name](suite)
         self.act_mean = np.asarray(suite.act_mean, dtype=np.float64)
         self.act_rng = np.asarray(suite.act_rng, dtype=np.float64)
-        self.frame_skip = int(suite.frame_skip) * ACTION_REPEAT  # physics steps per policy step
+        self.substeps = int(suite.frame_skip)  # physics steps per env step
+        self.frame_skip = self.substeps * ACTION_REPEAT  # physics steps per policy step
         self.nu = self.model.nu
         self.spec = mujoco.mjtState.mjSTATE_FULLPHYSICS
         self.nstate = mujoco.mj_stateSize(self.model, self.spec)
-        self._datas = [mujoco.MjData(self.model) for _ in range(self.config.threads)]
+        self._datas = [mujoco.MjData(self.model) for _ in range(threads)]
         self._kin = mujoco.MjData(self.model)
-        c = self.config
-        n_phys = c.horizon * self.frame_skip
-        self._state_out = np.empty((c.samples, n_phys, self.nstate))
-        self._sensor_out = np.empty((c.samples, n_phys, self.model.nsensordata))
-        at = np.linspace(0, c.horizon, c.eval_points + 1)[1:].round().astype(int)
-        self._eval_idx = at * self.frame_skip - 1  # physics-step index of each evaluated state
         # Adroit's actuators are position servos on single joints: ctrl = target joint angle.
         self._act_qpos = np.asarray(self.model.jnt_qposadr[self.model.actuator_trnid[:, 0]])
-        self.plan = np.zeros((c.horizon, self.nu))
-        self.rng = np.random.default_rng(seed)
+        self.rng = np.random.default_rng(0)
         self.plan_seconds = 0.0
 
     def hold_action(self) -> np.ndarray:
@@ -158,11 +221,50 @@ class MPPIPlanner:
         q = np.asarray(self.env.data.qpos)[self._act_qpos]
         return np.clip((q - self.act_mean) / self.act_rng, -1.0, 1.0)
 
+    def _seed(self, seed: int) -> None:
+        self.rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xAD201]))
+        self.plan_seconds = 0.0
+
+    def _rollout(self, actions: np.ndarray, out: np.ndarray) -> None:
+        """Roll (K, steps, nu) policy actions out from the env's current state into `out` (K, physics steps, state)."""
+        import mujoco
+        from mujoco import rollout
+
+        d = self.env.data
+        state0 = np.empty(self.nstate)
+        mujoco.mj_getState(self.model, d, state0, self.spec)
+        ctrl = np.repeat(self.act_mean + actions * self.act_rng, self.frame_skip, axis=1)  # piecewise constant
+        rollout.rollout(
+            self.model, self._datas if len(self._datas) > 1 else self._datas[0], state0[None],
+            np.ascontiguousarray(ctrl), initial_warmstart=np.asarray(d.qacc_warmstart)[None].copy(), state=out,
+        )
+
+    def _load(self, state: np.ndarray) -> Any:
+        """An MjData holding `state` with its kinematics (site and body positions) up to date."""
+        import mujoco
+
+        mujoco.mj_setState(self.model, self._kin, state, self.spec)
+        mujoco.mj_kinematics(self.model, self._kin)
+        return self._kin
+
+
+class MPPIPlanner(_SimPlanner):
+    """MPPI over copies of one env's MuJoCo state; call :meth:`reset` at every episode start."""
+
+    def __init__(self, env: AdroitEnv, config: MPPIConfig | None = None, seed: int = 0) -> None:
+        self.config = c = config or CONFIGS[env.name]  # type: ignore[assignment]
+        super().__init__(env, c.threads)
+        self.cost = COSTS[self.name](env.suite)
+        self._state_out = np.empty((c.samples, c.horizon * self.frame_skip, self.nstate))
+        at = np.linspace(0, c.horizon, c.eval_points + 1)[1:].round().astype(int)
+        self._eval_idx = at * self.frame_skip - 1  # physics-step index of each evaluated state
+        self.plan = np.zeros((c.horizon, self.nu))
+        self._seed(seed)
+
     def reset(self, seed: int) -> None:
         """Fresh plan (hold the initial pose) and a noise stream that depends on `seed` only."""
         self.plan = np.tile(self.hold_action(), (self.config.horizon, 1))
-        self.rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xAD201]))
-        self.plan_seconds = 0.0
+        self._seed(seed)
 
     def _noise(self) -> np.ndarray:
         c = self.config
@@ -179,29 +281,13 @@ class MPPIPlanner:
         """Plan from the env's current state and return the action to take now, in [-1, 1]."""
         import time
 
-        import mujoco
-        from mujoco import rollout
-
         t0 = time.perf_counter()
-        c, d = self.config, self.env.data
-        state0 = np.empty(self.nstate)
-        mujoco.mj_getState(self.model, d, state0, self.spec)
+        c = self.config
         actions = np.clip(self.plan[None] + self._noise(), -1.0, 1.0)  # (K, H, nu)
-        ctrl = self.act_mean + actions * self.act_rng
-        ctrl = np.repeat(ctrl, self.frame_skip, axis=1)  # (K, H * frame_skip, nu), piecewise constant
-        rollout.rollout(
-            self.model, self._datas if c.threads > 1 else self._datas[0], state0[None],
-            np.ascontiguousarray(ctrl), initial_warmstart=np.asarray(d.qacc_warmstart)[None].copy(),
-            state=self._state_out, sensordata=self._sensor_out,
-        )
+        self._rollout(actions, self._state_out)
         costs = c.action_cost * np.mean(np.sum(actions**2, axis=2), axis=1)
-        kin = self._kin
         for k in range(c.samples):
-            total = 0.0
-            for idx in self._eval_idx:
-                mujoco.mj_setState(self.model, kin, self._state_out[k, idx], self.spec)
-                mujoco.mj_kinematics(self.model, kin)
-                total += self.cost(kin)
+            total = sum(self.cost(self._load(self._state_out[k, idx])) for idx in self._eval_idx)
             costs[k] += total / len(self._eval_idx)
         top = costs.max() if c.spread == "range" else np.median(costs)
         spread = float(top - costs.min())
@@ -214,17 +300,110 @@ class MPPIPlanner:
         return action.astype(np.float32)
 
 
+class ShootingPlanner(_SimPlanner):
+    """Optimises a whole episode's actions at :meth:`reset`, then plays them back one per call."""
+
+    def __init__(self, env: AdroitEnv, config: ShootingConfig | None = None, seed: int = 0) -> None:
+        self.config = c = config or CONFIGS[env.name]  # type: ignore[assignment]
+        if env.name != "pen":
+            raise ValueError(f"the shooting planner has an episode cost for pen only, not {env.name!r}")
+        super().__init__(env, c.threads)
+        if self.substeps < 2:
+            raise ValueError("the shooting planner scores the state before each env step's last physics step")
+        self.steps = env.episode_steps
+        self.cost = PenEpisodeCost(env.suite, self.steps)
+        knots = np.linspace(0, self.steps - 1, c.knots)
+        # (steps, knots) linear interpolation weights: actions = interp @ knot values
+        self.interp = np.stack([np.interp(np.arange(self.steps), knots, np.eye(c.knots)[k])
+                                for k in range(c.knots)], axis=1)
+        self._state_out = np.empty((c.samples, self.steps * self.frame_skip, self.nstate))
+        self.plan = np.zeros((self.steps, self.nu))
+        self._t = 0
+        self.iterations = 0  # of the last reset, restarts included
+        self.predicted_success = False
+        self.predicted_cosine = float("nan")
+        self.predicted_final_state = np.full(self.nstate, np.nan)  # full physics state after the last step
+        self._seed(seed)
+
+    def _score(self, k: int) -> tuple[float, bool, float]:
+        """Cost of sample k's rollout, whether it ends in success by the env's rule, its final cosine."""
+        from .adroit import PEN_ORIENTATION_GOAL
+
+        total, ok, dropped, cos = 0.0, True, False, float("nan")
+        env_steps = self.steps * ACTION_REPEAT
+        for e in range(env_steps):
+            # The env judges an env step by the site positions mj_step leaves behind, which are those of the
+            # state before its last physics step: score that state, so the prediction is the env's verdict.
+            d = self._load(self._state_out[k, (e + 1) * self.substeps - 2])
+            ends_policy_step = (e + 1) % ACTION_REPEAT == 0
+            p = (e + 1) // ACTION_REPEAT - 1 if ends_policy_step else None
+            cost, drop = self.cost.step(d, p)
+            total += cost
+            dropped |= drop
+            if p is not None and p >= self.steps - 2:
+                cos = self.cost.cosine(d)
+                ok &= cos > PEN_ORIENTATION_GOAL
+        return total, ok and not dropped, cos
+
+    def reset(self, seed: int) -> None:
+        """Plan the episode from the env's current (just reset) state; the noise depends on `seed` only."""
+        import time
+
+        t0 = time.perf_counter()
+        self._seed(seed)
+        c = self.config
+        hold = np.tile(self.hold_action(), (c.knots, 1))
+        knots, sigma = hold, c.sigma
+        best: tuple[float, np.ndarray, bool, float] | None = None
+        for it in range(c.max_iterations):
+            if it > 0 and it % c.restart_every == 0:  # stuck short of the goal: another basin
+                knots, sigma = hold, c.sigma
+            eps = sigma * self.rng.standard_normal((c.samples, c.knots, self.nu))
+            eps[0] = 0.0  # the current mean plan is always a candidate
+            samples = np.clip(knots[None] + eps, -1.0, 1.0)
+            # float32 as the env receives them (collect stores float32): the rollout is then the episode, bit for bit
+            actions = np.einsum("tk,skn->stn", self.interp, samples).astype(np.float32).astype(np.float64)
+            self._rollout(actions, self._state_out)
+            scores = [self._score(k) for k in range(c.samples)]
+            costs = np.array([sc[0] for sc in scores])
+            kb = int(np.argmin(costs))
+            if best is None or costs[kb] < best[0]:
+                best = (float(costs[kb]), actions[kb].copy(), scores[kb][1], scores[kb][2])
+                self.predicted_final_state = self._state_out[kb, -1].copy()
+            spread = float(np.median(costs) - costs.min())
+            w = np.exp(-(costs - costs.min()) / (c.temperature * spread + 1e-12))
+            knots = np.einsum("s,skn->kn", w / w.sum(), samples)
+            sigma = max(c.sigma_min, sigma * c.sigma_decay)
+            self.iterations = it + 1
+            if self.iterations >= c.min_iterations and best[2]:
+                break
+        assert best is not None
+        self.plan = best[1]
+        self.predicted_success, self.predicted_cosine = best[2], best[3]
+        self._t = 0
+        self.plan_seconds = time.perf_counter() - t0
+
+    def __call__(self) -> np.ndarray:
+        """The plan's next action (its last one again past the planned length)."""
+        action = self.plan[min(self._t, self.steps - 1)]
+        self._t += 1
+        return action.astype(np.float32)
+
+
 class AdroitExpert:
     """The expert of one Adroit task, bound to the env it acts in (it reads that env's simulator state)."""
 
-    def __init__(self, env: AdroitEnv, config: MPPIConfig | None = None, **overrides: Any) -> None:
+    def __init__(self, env: AdroitEnv, config: MPPIConfig | ShootingConfig | None = None,
+                 **overrides: Any) -> None:
         cfg = config or CONFIGS[env.name]
         if overrides:
             cfg = replace(cfg, **overrides)
-        self.planner = MPPIPlanner(env, cfg)
+        self.planner: MPPIPlanner | ShootingPlanner = (
+            ShootingPlanner(env, cfg) if isinstance(cfg, ShootingConfig) else MPPIPlanner(env, cfg)
+        )
 
     @property
-    def config(self) -> MPPIConfig:
+    def config(self) -> MPPIConfig | ShootingConfig:
         return self.planner.config
 
     def reset(self, seed: int) -> None:
@@ -237,7 +416,16 @@ class AdroitExpert:
 
     def describe(self) -> str:
         """One line for dataset attributes."""
-        c = self.config
-        return (f"MPPI on privileged MuJoCo state (mamba_policy.sim.adroit_expert, {type(self.planner.cost).__name__}): "
-                f"{c.samples} samples, horizon {c.horizon} policy steps, sigma {c.sigma}, temperature {c.temperature} "
-                f"x cost spread, AR(1) noise {c.smoothing}, cost at {c.eval_points} points, action cost {c.action_cost}")
+        return describe(self.planner.name, self.config)
+
+
+def describe(task: str, c: MPPIConfig | ShootingConfig) -> str:
+    """One line saying which planner, cost and settings a task's expert uses."""
+    if isinstance(c, ShootingConfig):
+        return (f"whole-episode shooting on privileged MuJoCo state (mamba_policy.sim.adroit_expert, "
+                f"PenEpisodeCost): {c.samples} samples, {c.knots} knots, {c.min_iterations}-{c.max_iterations} "
+                f"iterations, sigma {c.sigma} x {c.sigma_decay}/iteration (min {c.sigma_min}), temperature "
+                f"{c.temperature} x cost spread")
+    return (f"MPPI on privileged MuJoCo state (mamba_policy.sim.adroit_expert, {COSTS[task].__name__}): "
+            f"{c.samples} samples, horizon {c.horizon} policy steps, sigma {c.sigma}, temperature {c.temperature} "
+            f"x cost spread, AR(1) noise {c.smoothing}, cost at {c.eval_points} points, action cost {c.action_cost}")
