@@ -11,7 +11,6 @@ times, counted by :func:`model_stats.weight_bytes_read`) over the measured read 
 from __future__ import annotations
 
 import argparse
-import ctypes
 import json
 import platform
 import statistics
@@ -20,6 +19,8 @@ import time
 from pathlib import Path
 
 import torch
+
+from .allocator import honest_rss, keep_freed_memory
 
 DEFAULT_POLICIES = ("mamba_policy", "mamba_policy_released", "dp3", "simple_dp3")
 
@@ -78,28 +79,6 @@ def _peak_rss_reset() -> bool:
         return True
     except OSError:
         return False
-
-
-class _HonestRss:
-    """While active, glibc mmaps every block of 128 KiB or more and the heap's free memory is handed back
-    first, so the peak resident set measures the step's own allocations. (Otherwise glibc raises its mmap
-    threshold after large frees and keeps freed tensors in the heap: a second policy's step then reuses
-    the first one's memory and shows no growth.) Afterwards the threshold stays at glibc's dynamic maximum."""
-
-    M_MMAP_THRESHOLD = -3
-
-    def __enter__(self):
-        try:
-            self.libc = ctypes.CDLL("libc.so.6")
-            self.libc.mallopt(self.M_MMAP_THRESHOLD, 128 * 1024)
-            self.libc.malloc_trim(0)
-        except (OSError, AttributeError):
-            self.libc = None
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self.libc is not None:
-            self.libc.mallopt(self.M_MMAP_THRESHOLD, 32 * 1024 * 1024)
 
 
 def _rss_mb(field: str) -> float:
@@ -185,7 +164,7 @@ class TrainStep:
             return {"train_peak_mem_mb": peak / 2**20, "backward_extra_mem_mb": (peak - before) / 2**20,
                     "memory_kind": "torch.cuda.max_memory_allocated during loss.backward"}
         self.opt.zero_grad(set_to_none=True)
-        with _HonestRss():
+        with honest_rss():
             base = _rss_mb("VmRSS:")
             ok = _peak_rss_reset()
             self()
@@ -233,9 +212,12 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         torch.set_num_threads(threads)
     say = (lambda *a: print(*a, file=sys.stderr, flush=True)) if progress else (lambda *a: None)
     t_start = time.perf_counter()
+    kept = keep_freed_memory()  # as `train` does, so the step is timed as training runs it
     out: dict = {"task": task, "points": points, "train_batch": train_batch, "device": device,
                  "device_name": torch.cuda.get_device_name() if device.startswith("cuda") else cpu_name(),
-                 "threads": torch.get_num_threads(), "torch": torch.__version__, "policies": {}}
+                 "threads": torch.get_num_threads(), "torch": torch.__version__,
+                 "allocator": "glibc, freed memory kept (allocator.keep_freed_memory)" if kept else "default",
+                 "policies": {}}
     built = {}
     for name in policies:
         say(f"building {name}")

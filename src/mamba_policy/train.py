@@ -303,6 +303,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     from diffusers.optimization import get_scheduler
     from tqdm.auto import tqdm
 
+    from .allocator import keep_freed_memory
     from .data.dataset import WindowSpec, make_datasets
     from .policy import DiffusionPolicy
 
@@ -310,6 +311,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     cfg = run.train
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    keep_freed_memory()  # no page faults on every step's activations (allocator.py)
     # At sequence length 1 a scan never uses its decay A (the state starts at zero), so the mid blocks'
     # A_log get no gradient; DDP must be told that some parameters may be unused.
     acc = Accelerator(cpu=not torch.cuda.is_available(),
