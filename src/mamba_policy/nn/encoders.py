@@ -19,17 +19,36 @@ def max_pool_points(mlp: nn.Module, points: Tensor) -> Tensor:
     plain ``mlp(points).amax(1)``; gradients equal its gradients up to float rounding (a tie between points
     with identical features sends the whole gradient through one of them instead of splitting it).
     """
-    N, P, _ = points.shape
-    # a few thousand points at a time keep each layer's activations in cache: ~2× faster than one pass
-    clouds = points.split(max(1, CACHE_POINTS // P))
+    N, P, C = points.shape
+    # ReLU commutes with the max and passes no gradient where it clips, so a trailing ReLU is applied once
+    # to the pooled (N, F) values, and the winners are those of its input (for a channel that is ≤ 0
+    # everywhere any point wins with value 0 and zero gradient).
+    relu_last = isinstance(mlp, nn.Sequential) and len(mlp) > 1 and isinstance(mlp[-1], nn.ReLU)
+    body = mlp[:-1] if relu_last else mlp
+    # a few thousand points at a time keep each layer's activations in cache: ~2× faster than one pass;
+    # 2-D rows, so no layer copies a 3-D view
+    flat = points.reshape(N * P, C)
+    rows = max(1, CACHE_POINTS // P) * P
+    chunks = flat.split(rows)
     if not torch.is_grad_enabled() or not (points.requires_grad or any(p.requires_grad for p in mlp.parameters())):
-        return torch.cat([mlp(c).amax(dim=1) for c in clouds])
+        pooled = torch.cat([_pool(body, c, P) for c in chunks])
+        return torch.relu(pooled) if relu_last else pooled
     with torch.no_grad():
-        winner = torch.cat([mlp(c).max(dim=1).indices for c in clouds])  # (N, F): the point that wins each channel
+        winner = torch.cat([_winners(body, c, P) for c in chunks])  # (N, F): the point that wins each channel
     chosen = torch.zeros(N, P, dtype=torch.bool, device=points.device).scatter_(1, winner, True).view(-1)
     row = (chosen.cumsum(0) - 1).view(N, P).gather(1, winner)  # winner's row among the chosen points
-    feats = mlp(points.reshape(N * P, -1)[chosen])  # (M, F), M ≪ N·P
+    feats = mlp(flat[chosen])  # (M, F), M ≪ N·P
     return feats.gather(0, row)
+
+
+def _pool(body: nn.Module, rows: Tensor, P: int) -> Tensor:
+    out = body(rows)
+    return out.view(-1, P, out.shape[-1]).amax(dim=1)
+
+
+def _winners(body: nn.Module, rows: Tensor, P: int) -> Tensor:
+    out = body(rows)
+    return out.view(-1, P, out.shape[-1]).max(dim=1).indices
 
 
 class PointNetXYZ(nn.Module):
