@@ -203,7 +203,7 @@ def onnx_available() -> bool:
 
 
 def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int = 512, train_batch: int = 128,
-              rounds: int = 5, train_rounds: int = 3, device: str | None = None, threads: int | None = None,
+              rounds: int = 5, train_rounds: int = 5, device: str | None = None, threads: int | None = None,
               progress: bool = True) -> dict:
     from .model_stats import chunk_weight_bytes, count_flops, count_params
 
@@ -284,7 +284,7 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
     for name, pol in built.items():
         say(f"training step: {name}")
         step = TrainStep(pol, train_batch, device)
-        step()  # warm-up
+        step(), step()  # warm-up: the first steps also grow the heap and the optimizer state
         parts = [step() for _ in range(train_rounds)]
         enc = statistics.median(step.encoder_seconds() for _ in range(train_rounds))
         mem = step.peak_memory_mb()
@@ -395,7 +395,7 @@ def add_cli(sub) -> None:
     p.add_argument("--points", type=int, default=512, help="points per cloud (default 512)")
     p.add_argument("--batch", type=int, default=128, help="training batch (default 128)")
     p.add_argument("--rounds", type=int, default=5, help="interleaved inference rounds (default 5)")
-    p.add_argument("--train-rounds", type=int, default=3, help="timed training steps per policy (default 3)")
+    p.add_argument("--train-rounds", type=int, default=5, help="timed training steps per policy (default 5)")
     p.add_argument("--device", help="cpu or cuda (default: cuda if available)")
     p.add_argument("--threads", type=int, help="torch threads")
     p.add_argument("--json", help="write all figures to this JSON file")

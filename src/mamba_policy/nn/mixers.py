@@ -50,6 +50,9 @@ def selective_scan(
     if L == 1 and state is None and not return_state:
         # One step from a zero state: h = dt·x⊗B, so y = dt·x·(B·C) without building h.
         y = dtx * (B * C).sum(-1, keepdim=True)
+    elif state is None and not return_state and torch.is_grad_enabled() and any(
+            t.requires_grad for t in (x, dt, A, B, C)):
+        y = _ZeroStateScan.apply(dtx, dt, A, B, C)  # training: the same scan with a hand-written backward
     else:
         h = state
         ys = []
@@ -61,6 +64,57 @@ def selective_scan(
     if D is not None:
         y = y + x * D
     return (y, h) if return_state else y
+
+
+class _ZeroStateScan(torch.autograd.Function):
+    """The selective scan from a zero state, with its backward written out.
+
+    Autograd would record ~6 ops per step and, in the backward, reduce every broadcast product over its
+    broadcast dimensions; here the forward keeps each step's state h_t and decay exp(dt_t·A), and the
+    backward walks the steps once in reverse with the adjoint of h. Checked against autograd by gradcheck.
+    Inputs: u = dt·x and dt (b, L, c), A (c, n), B and C (b, L, n); output y (b, L, c) without the D term.
+    """
+
+    @staticmethod
+    def forward(ctx, u: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
+        hs, decays, ys = [], [], []
+        h = None
+        for t, (u_t, dt_t, b_t, c_t) in enumerate(zip(u.unbind(1), dt.unbind(1), B.unbind(1), C.unbind(1))):
+            inc = u_t.unsqueeze(-1) * b_t.unsqueeze(1)  # (b, c, n)
+            if h is None:
+                h = inc
+            else:
+                decay = torch.exp(dt_t.unsqueeze(-1) * A)
+                decays.append(decay)
+                h = torch.addcmul(inc, decay, h)
+            hs.append(h)
+            ys.append(torch.bmm(h, c_t.unsqueeze(-1)).squeeze(-1))
+        ctx.save_for_backward(u, dt, A, B, C, *hs, *decays)
+        return torch.stack(ys, dim=1)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gy: Tensor):
+        u, dt, A, B, C, *saved = ctx.saved_tensors
+        L = u.shape[1]
+        hs, decays = saved[:L], saved[L:]
+        gu, gB, gC = torch.empty_like(u), torch.empty_like(B), torch.empty_like(C)
+        gdt, gA = torch.zeros_like(dt), torch.zeros_like(A)
+        gh = None  # adjoint of h_t
+        for t in reversed(range(L)):
+            g_t = gy[:, t]
+            gC[:, t] = torch.bmm(g_t.unsqueeze(1), hs[t]).squeeze(1)
+            contrib = g_t.unsqueeze(-1) * C[:, t].unsqueeze(1)
+            gh = contrib if gh is None else gh.add_(contrib)
+            gu[:, t] = torch.bmm(gh, B[:, t].unsqueeze(-1)).squeeze(-1)
+            gB[:, t] = torch.bmm(u[:, t].unsqueeze(1), gh).squeeze(1)
+            if t > 0:
+                decay = decays[t - 1]
+                g_arg = gh * hs[t - 1] * decay  # adjoint of dt_t·A
+                gdt[:, t] = (g_arg * A).sum(-1)
+                gA += (g_arg * dt[:, t].unsqueeze(-1)).sum(0)
+                gh = gh * decay
+        return gu, gdt, gA, gB, gC
 
 
 def naive_selective_scan(x, dt, A, B, C, D=None):
