@@ -1,37 +1,30 @@
-"""glibc settings: a step's freed activations are reused without page faults; the honest-RSS mode hands them back."""
+"""glibc settings: in training freed activations stay in the heap for reuse; the honest-RSS mode hands them back."""
 
 from __future__ import annotations
-
-import resource
 
 import pytest
 import torch
 
 from mamba_policy import allocator
+from mamba_policy.bench import _rss_mb
 
 pytestmark = pytest.mark.skipif(allocator._libc() is None, reason="needs glibc")
 
-BLOCK_MB, BLOCKS = 4, 8
-PAGES = BLOCKS * BLOCK_MB * 2**20 // 4096  # pages one "step" touches
+MB = 16
 
 
-def _faults_per_step(steps: int = 3) -> float:
-    """Minor page faults of a step that allocates, fills and frees a few activation-sized tensors."""
-    def step():
-        held = [torch.ones(BLOCK_MB * 2**18) for _ in range(BLOCKS)]
-        del held
-
-    step(), step()  # warm-up: the heap grows once
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-    for _ in range(steps):
-        step()
-    return (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / steps
+def _returned_on_free() -> float:
+    """MB of resident memory handed back to the OS when a freshly written 16 MB tensor is freed."""
+    t = torch.ones(MB * 2**18)
+    held = _rss_mb("VmRSS:")
+    del t
+    return held - _rss_mb("VmRSS:")
 
 
-def test_kept_memory_is_reused_and_honest_mode_returns_it():
+def test_kept_memory_stays_resident_and_honest_mode_returns_it():
     with allocator.honest_rss() as ok:
         assert ok
-        assert _faults_per_step() > PAGES // 2  # handed back every time, so faulted in again
-    assert _faults_per_step() < PAGES // 10  # leaving the honest mode restores the training settings
+        assert _returned_on_free() > 0.75 * MB  # handed back at once: the next step's peak is its own
+    assert _returned_on_free() < 0.25 * MB  # leaving the honest mode restores the training settings
     assert allocator.keep_freed_memory()
-    assert _faults_per_step() < PAGES // 10
+    assert _returned_on_free() < 0.25 * MB  # kept for the next step: no page faults to get it back
