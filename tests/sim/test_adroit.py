@@ -135,6 +135,8 @@ def test_mppi_expert_is_deterministic_and_reaches_for_the_handle():
 
 def test_shooting_expert_knows_the_outcome_of_its_plan():
     """The pen plan is made on rollouts of the episode's own state: playing it back lands where it predicted."""
+    import mujoco
+
     tiny = ShootingConfig(samples=6, knots=3, min_iterations=2, max_iterations=2)
     env = AdroitEnv("adroit/pen", num_points=64, observe_point_cloud=False, episode_steps=6)
     try:
@@ -149,8 +151,6 @@ def test_shooting_expert_knows_the_outcome_of_its_plan():
             for a in actions:
                 *_, info = env.step(a)
             plans.append(np.stack(actions))
-            import mujoco
-
             state = np.empty(planner.nstate)
             mujoco.mj_getState(env.model, env.data, state, planner.spec)
             assert np.array_equal(state, planner.predicted_final_state)  # bit for bit, float32 actions included

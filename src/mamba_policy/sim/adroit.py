@@ -109,17 +109,18 @@ def goal_achieved(name: str, suite_env: Any) -> bool:
     return bool(pen_orientation_similarity(suite_env) > PEN_ORIENTATION_GOAL)
 
 
-def pen_orientation_similarity(suite_env: Any) -> float:
-    """Cosine between the pen's axis and the goal pen's axis."""
-    d = suite_env.data
+def pen_orientation_similarity(suite_env: Any, data: Any = None) -> float:
+    """Cosine between the pen's axis and the goal pen's axis (in `data`, default the env's own state)."""
+    d = suite_env.data if data is None else data
     obj = d.site_xpos[suite_env.obj_t_site_id] - d.site_xpos[suite_env.obj_b_site_id]
     tar = d.site_xpos[suite_env.tar_t_site_id] - d.site_xpos[suite_env.tar_b_site_id]
     return float(np.dot(obj, tar) / (np.linalg.norm(obj) * np.linalg.norm(tar)))
 
 
-def pen_dropped(suite_env: Any) -> bool:
-    """Whether the pen fell out of the hand."""
-    return bool(suite_env.data.xpos[suite_env.obj_body_id][2] < PEN_DROP_HEIGHT)
+def pen_dropped(suite_env: Any, data: Any = None) -> bool:
+    """Whether the pen fell out of the hand (in `data`, default the env's own state)."""
+    d = suite_env.data if data is None else data
+    return bool(d.xpos[suite_env.obj_body_id][2] < PEN_DROP_HEIGHT)
 
 
 @dataclass(frozen=True)

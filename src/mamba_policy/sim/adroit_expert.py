@@ -28,7 +28,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .adroit import ACTION_REPEAT, AdroitEnv
+from .adroit import ACTION_REPEAT, PEN_ORIENTATION_GOAL, AdroitEnv, pen_dropped, pen_orientation_similarity
 
 
 @dataclass(frozen=True)
@@ -124,17 +124,14 @@ class PenCost:
     margin = 0.04  # the pen's centre may move this far from its resting point freely
 
     def __init__(self, suite: Any) -> None:
-        self.top, self.bottom = suite.obj_t_site_id, suite.obj_b_site_id
-        self.goal_top, self.goal_bottom = suite.tar_t_site_id, suite.tar_b_site_id
+        self.suite = suite
         self.pen, self.ball = suite.obj_body_id, suite.eps_ball_site_id
         m = suite.model
         first = m.jnt_dofadr[m.joint("OBJTx").id]
         self.pen_vel = slice(int(first), int(first) + 3)
 
     def __call__(self, d: Any) -> float:
-        axis = d.site_xpos[self.top] - d.site_xpos[self.bottom]
-        goal = d.site_xpos[self.goal_top] - d.site_xpos[self.goal_bottom]
-        cos = float(np.dot(axis, goal) / (np.linalg.norm(axis) * np.linalg.norm(goal)))
+        cos = pen_orientation_similarity(self.suite, d)
         pos = d.xpos[self.pen]
         offset = np.linalg.norm(pos - d.site_xpos[self.ball])
         drop = max(0.0, 0.21 - pos[2])
@@ -156,30 +153,25 @@ class PenEpisodeCost:
     drop_penalty = 100.0
 
     def __init__(self, suite: Any, policy_steps: int) -> None:
-        self.top, self.bottom = suite.obj_t_site_id, suite.obj_b_site_id
-        self.goal_top, self.goal_bottom = suite.tar_t_site_id, suite.tar_b_site_id
+        self.suite = suite
         self.pen, self.ball = suite.obj_body_id, suite.eps_ball_site_id
         w = np.linspace(0.1, 1.0, policy_steps) ** 4
         w[-2:] = 5.0
         self.orientation_weights = w
 
-    def cosine(self, d: Any) -> float:
-        axis = d.site_xpos[self.top] - d.site_xpos[self.bottom]
-        goal = d.site_xpos[self.goal_top] - d.site_xpos[self.goal_bottom]
-        return float(np.dot(axis, goal) / (np.linalg.norm(axis) * np.linalg.norm(goal)))
-
-    def step(self, d: Any, policy_step: int | None) -> tuple[float, bool]:
-        """Cost of one env step's state (`policy_step` set when it ends a policy step) and whether it dropped."""
-        from .adroit import PEN_DROP_HEIGHT
-
+    def step(self, d: Any, policy_step: int | None) -> tuple[float, bool, float | None]:
+        """Cost of one env step's state, whether the pen dropped, and (when the state ends policy step
+        `policy_step`) the pen's orientation cosine."""
         z = float(d.xpos[self.pen][2])
-        dropped = z < PEN_DROP_HEIGHT
+        dropped = pen_dropped(self.suite, d)
         cost = self.sag_weight * max(0.0, self.sag_height - z) + (self.drop_penalty if dropped else 0.0)
-        if policy_step is not None:
-            offset = float(np.linalg.norm(d.xpos[self.pen] - d.site_xpos[self.ball]))
-            cost += self.orientation_weights[policy_step] * (1.0 - self.cosine(d))
-            cost += self.offset_weight * max(0.0, offset - self.margin)
-        return cost, dropped
+        if policy_step is None:
+            return cost, dropped, None
+        cos = pen_orientation_similarity(self.suite, d)
+        offset = float(np.linalg.norm(d.xpos[self.pen] - d.site_xpos[self.ball]))
+        cost += self.orientation_weights[policy_step] * (1.0 - cos)
+        cost += self.offset_weight * max(0.0, offset - self.margin)
+        return cost, dropped, cos
 
 
 COSTS: dict[str, Callable[[Any], Callable[[Any], float]]] = {"door": DoorCost, "hammer": HammerCost, "pen": PenCost}
@@ -239,6 +231,13 @@ class _SimPlanner:
             np.ascontiguousarray(ctrl), initial_warmstart=np.asarray(d.qacc_warmstart)[None].copy(), state=out,
         )
 
+    @staticmethod
+    def _weights(costs: np.ndarray, temperature: float, top: float) -> np.ndarray:
+        """MPPI's sample weights exp(-(cost - min) / (temperature * (top - min))), normalised."""
+        spread = float(top - costs.min())
+        w = np.exp(-(costs - costs.min()) / (temperature * spread + 1e-12))
+        return w / w.sum()
+
     def _load(self, state: np.ndarray) -> Any:
         """An MjData holding `state` with its kinematics (site and body positions) up to date."""
         import mujoco
@@ -289,10 +288,7 @@ class MPPIPlanner(_SimPlanner):
         for k in range(c.samples):
             total = sum(self.cost(self._load(self._state_out[k, idx])) for idx in self._eval_idx)
             costs[k] += total / len(self._eval_idx)
-        top = costs.max() if c.spread == "range" else np.median(costs)
-        spread = float(top - costs.min())
-        w = np.exp(-(costs - costs.min()) / (c.temperature * spread + 1e-12))
-        w /= w.sum()
+        w = self._weights(costs, c.temperature, costs.max() if c.spread == "range" else np.median(costs))
         self.plan = np.einsum("k,khu->hu", w, actions)
         action = self.plan[0].copy()
         self.plan = np.concatenate([self.plan[1:], self.plan[-1:]], axis=0)  # warm start for the next step
@@ -327,8 +323,6 @@ class ShootingPlanner(_SimPlanner):
 
     def _score(self, k: int) -> tuple[float, bool, float]:
         """Cost of sample k's rollout, whether it ends in success by the env's rule, its final cosine."""
-        from .adroit import PEN_ORIENTATION_GOAL
-
         total, ok, dropped, cos = 0.0, True, False, float("nan")
         env_steps = self.steps * ACTION_REPEAT
         for e in range(env_steps):
@@ -337,11 +331,11 @@ class ShootingPlanner(_SimPlanner):
             d = self._load(self._state_out[k, (e + 1) * self.substeps - 2])
             ends_policy_step = (e + 1) % ACTION_REPEAT == 0
             p = (e + 1) // ACTION_REPEAT - 1 if ends_policy_step else None
-            cost, drop = self.cost.step(d, p)
+            cost, drop, step_cos = self.cost.step(d, p)
             total += cost
             dropped |= drop
             if p is not None and p >= self.steps - 2:
-                cos = self.cost.cosine(d)
+                cos = step_cos
                 ok &= cos > PEN_ORIENTATION_GOAL
         return total, ok and not dropped, cos
 
@@ -370,9 +364,7 @@ class ShootingPlanner(_SimPlanner):
             if best is None or costs[kb] < best[0]:
                 best = (float(costs[kb]), actions[kb].copy(), scores[kb][1], scores[kb][2])
                 self.predicted_final_state = self._state_out[kb, -1].copy()
-            spread = float(np.median(costs) - costs.min())
-            w = np.exp(-(costs - costs.min()) / (c.temperature * spread + 1e-12))
-            knots = np.einsum("s,skn->kn", w / w.sum(), samples)
+            knots = np.einsum("s,skn->kn", self._weights(costs, c.temperature, np.median(costs)), samples)
             sigma = max(c.sigma_min, sigma * c.sigma_decay)
             self.iterations = it + 1
             if self.iterations >= c.min_iterations and best[2]:
