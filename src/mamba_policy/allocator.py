@@ -3,7 +3,8 @@
 A training step allocates and frees hundreds of MB of activations. With glibc's defaults the top of the
 heap is handed back to the OS as soon as 128 KiB are free (and after any ``mallopt`` of the mmap threshold
 the trim threshold no longer adapts), so every step faults the same memory in again: about 100,000 page
-faults and ~10 % of a ``mamba_policy`` step on our 2-core CPU (measured with `mamba-policy bench` and a page-fault count).
+faults per ``mamba_policy`` step on our 2-core CPU, and 683 against 642 ms per step with these settings
+(`python benchmarks/allocator.py`).
 PyTorch's CPU tuning guide recommends jemalloc or tcmalloc for the same reason; these two settings get most
 of it with the allocator every Linux has. Nothing here changes what is computed. Elsewhere than glibc the
 functions do nothing and say so.
