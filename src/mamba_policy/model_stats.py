@@ -83,8 +83,9 @@ class _WeightReads(TorchDispatchMode):
 
 def weight_bytes_read(module: torch.nn.Module, fn) -> int:
     """Bytes of ``module``'s weights that ``fn()`` reads: each op's weight inputs at their size as used
-    (a conv's centre tap counts its slice, attention's value rows only theirs), once per op call. Weights
-    are the parameters and the inference copies derived from them (SameConv1d's contiguous taps)."""
+    (a conv's centre tap counts its slice), once per op call. Weights are the parameters and the inference
+    copies derived from them (:func:`nn.blocks.derived_weight`: contiguous conv taps, attention's folded
+    value-output projection at one token)."""
     with torch.no_grad():
         fn()  # fills the inference copies, so their reads are counted below
         counter = _WeightReads([*module.parameters(), *_derived_weights(module)])
@@ -94,7 +95,7 @@ def weight_bytes_read(module: torch.nn.Module, fn) -> int:
 
 
 def _derived_weights(module: torch.nn.Module) -> list[torch.Tensor]:
-    return [t for m in module.modules() for _, t in getattr(m, "_tap_cache", {}).values()]
+    return [t for m in module.modules() for _, t in getattr(m, "_inference_cache", {}).values()]
 
 
 def chunk_weight_bytes(policy: DiffusionPolicy) -> dict[str, int]:

@@ -32,6 +32,24 @@ class SinusoidalPosEmb(nn.Module):
         return torch.cat([arg.sin(), arg.cos()], dim=-1)
 
 
+def derived_weight(module: nn.Module, name: str, sources: tuple[Tensor, ...], build) -> Tensor:
+    """A weight computed from parameters for inference (a contiguous slice of taps, a product of two
+    projections), kept in ``module._inference_cache`` until a source tensor changes: in-place optimizer
+    steps bump ``_version``, ``.to()`` moves ``data_ptr``. The bench counts these as weights read."""
+    key = tuple((t.data_ptr(), t._version, t.dtype) for t in sources)
+    cache = module.__dict__.setdefault("_inference_cache", {})
+    hit = cache.get(name)
+    if hit is None or hit[0] != key:
+        with torch.no_grad():
+            hit = cache[name] = (key, build().contiguous())
+    return hit[1]
+
+
+def _inference(*params: Tensor) -> bool:
+    """True when no gradient can flow to ``params``: a derived copy may stand in for them."""
+    return not (torch.is_grad_enabled() and any(p.requires_grad for p in params))
+
+
 class SameConv1d(nn.Conv1d):
     """A 'same'-padded Conv1d that skips the taps which can only ever meet padding.
 
@@ -42,10 +60,6 @@ class SameConv1d(nn.Conv1d):
     """
 
     trim = True
-
-    def __init__(self, *args, **kwargs) -> None:
-        super().__init__(*args, **kwargs)
-        self._tap_cache: dict[int, tuple[tuple, Tensor]] = {}
 
     def forward(self, x: Tensor) -> Tensor:
         L, p = x.shape[-1], self.padding[0]
@@ -59,17 +73,14 @@ class SameConv1d(nn.Conv1d):
 
     def _taps(self, L: int) -> Tensor:
         """The taps a length-L input meets. A slice is strided: under autograd it is taken afresh (its
-        gradient flows to the kernel); for inference a contiguous copy is kept until the weights change, so
-        each call streams only those taps instead of re-copying or striding over the whole kernel."""
+        gradient flows to the kernel); for inference a contiguous copy is kept, so each call streams only
+        those taps instead of re-copying or striding over the whole kernel."""
         p = self.padding[0]
-        w = self.weight[:, :, p] if L == 1 else self.weight[:, :, p - L + 1: p + L]
-        if torch.is_grad_enabled() and self.weight.requires_grad:
-            return w
-        key = (self.weight.data_ptr(), self.weight._version, self.weight.dtype)
-        hit = self._tap_cache.get(L)
-        if hit is None or hit[0] != key:
-            hit = self._tap_cache[L] = (key, w.contiguous())
-        return hit[1]
+        w = self.weight
+        taps = (lambda: w[:, :, p]) if L == 1 else (lambda: w[:, :, p - L + 1: p + L])
+        if not _inference(w):
+            return taps()
+        return derived_weight(self, f"taps{L}", (w,), taps)
 
 
 @contextlib.contextmanager
@@ -143,9 +154,13 @@ class Attention(nn.Module):
     def forward(self, x: Tensor) -> Tensor:
         b, L, d = x.shape
         if L == 1:
-            # Softmax over a single key is 1: the output is the value projection, exactly.
-            v = F.linear(x, self.qkv.weight[2 * d:])
-            return self.proj(v)
+            # Softmax over a single key is 1: the output is the value projection, exactly. For inference
+            # the value and output projections are folded into one d×d matrix: half the weights to read.
+            w_v, w_o = self.qkv.weight, self.proj.weight
+            if _inference(w_v, w_o, self.proj.bias):
+                w = derived_weight(self, "value_out", (w_v, w_o), lambda: w_o @ w_v[2 * d:])
+                return F.linear(x, w, self.proj.bias)
+            return self.proj(F.linear(x, w_v[2 * d:]))
         q, k, v = self.qkv(x).view(b, L, 3, self.num_heads, d // self.num_heads).permute(2, 0, 3, 1, 4)
         y = F.scaled_dot_product_attention(q, k, v)
         return self.proj(y.transpose(1, 2).reshape(b, L, d))
