@@ -184,13 +184,23 @@ def test_fast_sampler_gives_the_eager_actions(preset):
     torch.testing.assert_close(fast, eager, atol=1e-4, rtol=0)
 
 
-@pytest.mark.parametrize("preset", ["mamba_policy", "dp3"])
-def test_onnx_sampler_gives_the_eager_actions(preset, tmp_path):
-    pytest.importorskip("onnxruntime")
-    from mamba_policy.deploy.onnx_sampler import OnnxSampler
+def _exported_sampler(runtime: str):
+    if runtime == "onnxruntime":
+        pytest.importorskip("onnxruntime")
+        from mamba_policy.deploy.onnx_sampler import OnnxSampler
 
+        return OnnxSampler
+    pytest.importorskip("openvino")
+    from mamba_policy.deploy.openvino_sampler import OpenVinoSampler
+
+    return OpenVinoSampler
+
+
+@pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
+@pytest.mark.parametrize("preset", ["mamba_policy", "dp3"])
+def test_exported_step_samplers_give_the_eager_actions(preset, runtime, tmp_path):
     policy = make_policy(preset).eval()
-    sampler = OnnxSampler(policy, threads=1, cache_dir=tmp_path)
+    sampler = _exported_sampler(runtime)(policy, threads=1, cache_dir=tmp_path)
     for batch in (1, 3):  # one exported graph per batch size
         obs = {k: v[:batch, :2] for k, v in make_batch().items() if k != "action"}
         noise = torch.randn(batch, 4, 4)

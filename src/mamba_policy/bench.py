@@ -173,14 +173,14 @@ class TrainStep:
 
 
 def chunk_timer(policy, batch: int, mode: str, device: str):
-    """A zero-argument timer of one action chunk; ``mode`` is eager, fast (FastSampler) or onnx."""
+    """A zero-argument timer of one action chunk; ``mode`` is eager or an inference backend (torch, onnx,
+    openvino: :meth:`DiffusionPolicy.compile_for_inference`)."""
     c = policy.config
     g = torch.Generator().manual_seed(1)
     obs = {"point_cloud": torch.rand(batch, c.n_obs_steps, c.num_points, 3, generator=g).to(device),
            "agent_pos": torch.rand(batch, c.n_obs_steps, c.state_dim, generator=g).to(device)}
     noise = torch.randn(batch, c.horizon, c.action_dim, generator=g).to(device)
-    runner = {"eager": lambda: policy, "fast": lambda: policy.compile_for_inference("torch"),
-              "onnx": lambda: policy.compile_for_inference("onnx")}[mode]()
+    runner = policy if mode == "eager" else policy.compile_for_inference(mode)
 
     def run() -> float:
         _sync(device)
@@ -193,10 +193,17 @@ def chunk_timer(policy, batch: int, mode: str, device: str):
     return run
 
 
-def onnx_available() -> bool:
+def fast_backends(device: str) -> list[str]:
+    """The inference backends this install can time: torch always; on CPU, onnx and openvino when their
+    extras are installed."""
     import importlib.util
 
-    return all(importlib.util.find_spec(m) is not None for m in ("onnx", "onnxruntime"))
+    def have(*mods):
+        return all(importlib.util.find_spec(m) is not None for m in mods)
+
+    if device != "cpu":
+        return ["torch"]
+    return ["torch"] + (["onnx"] if have("onnx", "onnxruntime") else []) + (["openvino"] if have("onnx", "openvino") else [])
 
 
 # ------------------------------------------------------------------------------------------------ the bench
@@ -229,7 +236,7 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
                      "bandwidth_buffer_mb": max(weight_bytes.values()) / 2**20}
     say(f"machine: {gflops:.0f} GFLOP/s fp32 matmul, {bandwidth:.1f} GB/s read")
 
-    modes = ["eager", "fast"] + (["onnx"] if device == "cpu" and onnx_available() else [])
+    modes = ["eager", *fast_backends(device)]
     for name, pol in built.items():
         entry = out["policies"][name] = {}
         entry["params"] = count_params(pol)
@@ -270,13 +277,9 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
                               "per_env_b32": statistics.median(samples[name, "eager", 32]) / 32}
         for mode in modes[1:]:
             cm[f"{mode}_p50"], cm[f"{mode}_p95"] = statistics.median(samples[name, mode, 1]), _p95(samples[name, mode, 1])
-        best = min(modes[1:], key=lambda m: cm[f"{m}_p50"])  # the fast path is the better of the two samplers
-        cm["fast_backend"] = {"fast": "torch", "onnx": "onnx"}[best]
-        cm["fast_torch_p50"], cm["fast_torch_p95"] = cm.pop("fast_p50"), cm.pop("fast_p95")
-        if best == "fast":
-            cm["fast_p50"], cm["fast_p95"] = cm["fast_torch_p50"], cm["fast_torch_p95"]
-        else:
-            cm["fast_p50"], cm["fast_p95"] = cm["onnx_p50"], cm["onnx_p95"]
+        best = min(modes[1:], key=lambda m: cm[f"{m}_p50"])  # the fast path is the best of the backends
+        cm["fast_backend"] = best
+        cm["fast_p50"], cm["fast_p95"] = cm[f"{best}_p50"], cm[f"{best}_p95"]
         e["chunk_fast_over_floor"] = cm["fast_p50"] / e["chunk_floor_ms"]
         e["chunk_fast_speedup"] = cm["eager_p50"] / cm["fast_p50"]
 

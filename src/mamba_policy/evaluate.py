@@ -347,7 +347,8 @@ def add_cli(sub) -> None:
     p.add_argument("--out", help="output folder (default: CHECKPOINT/eval)")
     p.add_argument("--task", help="task id (default: the checkpoint's)")
     p.add_argument("--points", type=int, help="points per cloud (default: the checkpoint's)")
-    p.add_argument("--inference", choices=("torch", "onnx"), default="torch",
-                   help="sampler: torch (FastSampler) or onnx (denoiser steps in onnxruntime, needs the onnx extra; "
-                        "exports the graph at start, a few seconds); same actions within 1e-4")
+    p.add_argument("--inference", choices=("torch", "onnx", "openvino"), default="torch",
+                   help="sampler: torch (FastSampler), onnx (denoiser steps in onnxruntime; the onnx extra) or "
+                        "openvino (the same graph in OpenVINO; the openvino extra, fastest on Intel CPUs); the "
+                        "graph is exported at start, a few seconds; same actions within 1e-4")
     p.set_defaults(func=_run)

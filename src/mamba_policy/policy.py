@@ -40,6 +40,9 @@ def _as_float_tensor(name: str, value: Any, device: torch.device) -> Tensor:
     return value.to(device=device, dtype=torch.float32)
 
 
+INFERENCE_BACKENDS = ("torch", "onnx", "openvino")
+
+
 class DiffusionPolicy(nn.Module):
     def __init__(self, config: PolicyConfig, normalizer: LinearNormalizer | None = None) -> None:
         super().__init__()
@@ -194,15 +197,20 @@ class DiffusionPolicy(nn.Module):
         return FastSampler(self, compile=compile)
 
     def compile_for_inference(self, backend: str = "torch", threads: int | None = None):
-        """The fastest sampler for deployment: ``"torch"`` (FastSampler) or ``"onnx"`` (the whole chunk as one
-        ONNX Runtime graph; needs the ``onnx`` extra). Both return the eager policy's actions within 1e-4."""
+        """The fastest sampler for deployment: ``"torch"`` (FastSampler), ``"onnx"`` (denoiser steps in ONNX
+        Runtime; the ``onnx`` extra) or ``"openvino"`` (the same graph in OpenVINO; the ``openvino`` extra,
+        fastest on Intel CPUs). All return the eager policy's actions within 1e-4."""
         if backend == "torch":
             return FastSampler(self)
         if backend == "onnx":
             from .deploy.onnx_sampler import OnnxSampler
 
             return OnnxSampler(self, threads=threads)
-        raise ValueError(f"unknown inference backend {backend!r}; choose 'torch' or 'onnx'")
+        if backend == "openvino":
+            from .deploy.openvino_sampler import OpenVinoSampler
+
+            return OpenVinoSampler(self, threads=threads)
+        raise ValueError(f"unknown inference backend {backend!r}; choose one of {INFERENCE_BACKENDS}")
 
     # ------------------------------------------------------------------ closed-loop use
 
@@ -321,7 +329,7 @@ class FastSampler:
 
     def sample(self, point_cloud: Tensor, agent_pos: Tensor, noise: Tensor) -> Tensor:
         """Checked observations (B, To, P, C), (B, To, Ds) and noise (B, T, Da) → unnormalised trajectory.
-        Subclasses may run :meth:`denoise_step` elsewhere (the ONNX sampler runs it in onnxruntime)."""
+        Subclasses may run :meth:`denoise_step` elsewhere (in onnxruntime or OpenVINO: deploy/)."""
         pol = self.policy
         feats = pol.encode_obs({"point_cloud": point_cloud, "agent_pos": agent_pos})  # (B, F)
         films = self.film_table(feats)

@@ -73,11 +73,11 @@ def export_onnx(policy, path: str | os.PathLike, batch: int = 1) -> Path:
     return path
 
 
-class OnnxSampler(FastSampler):
-    """A FastSampler whose denoiser steps run in onnxruntime (encoder and FiLM table stay in PyTorch)."""
+class ExportedStepSampler(FastSampler):
+    """A FastSampler whose denoiser steps run in a runtime that loads the exported step graph (encoder and
+    FiLM table stay in PyTorch). One graph per batch size; subclasses say how to load and run one."""
 
     def __init__(self, policy, threads: int | None = None, cache_dir: str | os.PathLike | None = None) -> None:
-        self.ort = _require_onnxruntime()
         super().__init__(policy.to("cpu").eval())
         self.threads = threads or torch.get_num_threads()
         self._keep = cache_dir is not None  # without a cache folder the graph file is deleted once loaded
@@ -88,17 +88,38 @@ class OnnxSampler(FastSampler):
         if batch not in self._sessions:
             name = f"step_b{batch}.onnx" if self._keep else f"mamba_policy_{os.getpid()}_{id(self)}_b{batch}.onnx"
             path = export_onnx(self.policy, self._dir / name, batch)
-            opts = self.ort.SessionOptions()
-            opts.intra_op_num_threads = self.threads
-            opts.inter_op_num_threads = 1
-            opts.graph_optimization_level = self.ort.GraphOptimizationLevel.ORT_ENABLE_ALL
             try:
-                self._sessions[batch] = self.ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+                self._sessions[batch] = self._load(path)
             finally:
                 if not self._keep:
                     path.unlink(missing_ok=True)
         return self._sessions[batch]
 
+    def _load(self, path: Path) -> Any:
+        raise NotImplementedError
+
+    def _run(self, session: Any, x, film):
+        raise NotImplementedError
+
     def denoise_step(self, x: Tensor, film: Tensor) -> Tensor:
-        (out,) = self.session(x.shape[0]).run(None, {"x": x.contiguous().numpy(), "film": film.contiguous().numpy()})
+        out = self._run(self.session(x.shape[0]), x.contiguous().numpy(), film.contiguous().numpy())
         return torch.from_numpy(out)
+
+
+class OnnxSampler(ExportedStepSampler):
+    """Denoiser steps in onnxruntime's CPU provider."""
+
+    def __init__(self, policy, threads: int | None = None, cache_dir: str | os.PathLike | None = None) -> None:
+        self.ort = _require_onnxruntime()
+        super().__init__(policy, threads, cache_dir)
+
+    def _load(self, path: Path):
+        opts = self.ort.SessionOptions()
+        opts.intra_op_num_threads = self.threads
+        opts.inter_op_num_threads = 1
+        opts.graph_optimization_level = self.ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        return self.ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+    def _run(self, session, x, film):
+        (out,) = session.run(None, {"x": x, "film": film})
+        return out

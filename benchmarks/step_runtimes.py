@@ -1,0 +1,145 @@
+"""Which runtime runs a batch-1 denoiser step fastest: PyTorch, onnxruntime or OpenVINO, and why.
+
+At batch 1 a denoiser step is a chain of matrix-vector products over weights far larger than the cache,
+plus a few hundred small elementwise operators between them. Part 1 runs chains of distinct matrices
+(~200 MB each, so every product reads from DRAM) and reports the read bandwidth each runtime's kernels
+reach per matrix size; part 2 times one ``mamba_policy`` denoiser step (the exported graph of the fast
+sampler) in each runtime.
+Runtimes are timed one after the other, not interleaved call by call: each runtime's worker threads
+spin after a call and would slow whichever runs next on a 2-core machine.
+
+    python benchmarks/step_runtimes.py [--threads 2] [--blocks 6]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+SHAPES = [(512, 128), (1024, 256), (512, 512), (2048, 512), (1024, 1024)]  # (out, in), as nn.Linear
+
+
+def _median_ms(fn, blocks: int, per_block: int = 10) -> float:
+    times = []
+    for _ in range(blocks):
+        fn(), fn()
+        for _ in range(per_block):
+            t0 = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times) * 1e3
+
+
+def _chain_onnx(weights: list[np.ndarray], path: Path) -> None:
+    from onnx import TensorProto, helper, numpy_helper, save
+
+    nodes, inits, prev = [], [], "x"
+    for i, w in enumerate(weights):  # y = x Wᵀ, as the exporter writes nn.Linear
+        inits.append(numpy_helper.from_array(w, f"w{i}"))
+        nodes.append(helper.make_node("Gemm", [prev, f"w{i}"], [f"y{i}"], transB=1))
+        if w.shape[0] != w.shape[1]:  # keep the next input's width: take the first `in` outputs
+            for n, v in (("s", 0), ("e", w.shape[1]), ("a", 1)):
+                inits.append(numpy_helper.from_array(np.array([v], np.int64), f"{n}{i}"))
+            nodes.append(helper.make_node("Slice", [f"y{i}", f"s{i}", f"e{i}", f"a{i}"], [f"z{i}"]))
+            prev = f"z{i}"
+        else:
+            prev = f"y{i}"
+    graph = helper.make_graph(nodes, "chain", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, weights[0].shape[1]])],
+                              [helper.make_tensor_value_info(prev, TensorProto.FLOAT, None)], inits)
+    save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+
+
+def _runners(path: Path, threads: int) -> dict:
+    """Zero-argument callables running the graph at ``path`` in each installed runtime."""
+    import onnx
+
+    model = onnx.load(str(path), load_external_data=False)
+    feeds = {i.name: np.random.default_rng(0).standard_normal(
+        [d.dim_value for d in i.type.tensor_type.shape.dim]).astype(np.float32) * 0.5 for i in model.graph.input}
+    out = {}
+    try:
+        import onnxruntime as ort
+
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+        sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        out["onnxruntime"] = lambda: sess.run(None, feeds)
+    except ImportError:
+        pass
+    try:
+        import openvino as ov
+
+        compiled = ov.Core().compile_model(str(path), "CPU", {
+            "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY",
+            "INFERENCE_NUM_THREADS": str(threads), "NUM_STREAMS": "1"})
+        req = compiled.create_infer_request()
+        out["openvino"] = lambda: req.infer(feeds)
+    except ImportError:
+        pass
+    return out
+
+
+def gemv_bandwidth(threads: int, blocks: int, tmp: Path) -> None:
+    print("| matrix (out×in) | MB | " + " | ".join(["torch GB/s", "onnxruntime GB/s", "openvino GB/s"]) + " |")
+    print("|---|---|---|---|---|")
+    for n_out, n_in in SHAPES:
+        nbytes = n_out * n_in * 4
+        count = max(8, int(200e6 / nbytes))
+        g = torch.Generator().manual_seed(0)
+        ws = [torch.randn(n_out, n_in, generator=g) * 0.01 for _ in range(count)]
+        x = torch.randn(1, n_in, generator=g)
+
+        def torch_chain():
+            for w in ws:
+                F.linear(x, w)
+
+        row = {"torch": _median_ms(torch_chain, blocks, 3)}
+        path = tmp / f"chain_{n_out}x{n_in}.onnx"
+        _chain_onnx([w.numpy() for w in ws], path)
+        for name, fn in _runners(path, threads).items():
+            row[name] = _median_ms(fn, blocks, 3)
+        cells = [f"{count * nbytes / (row[k] / 1e3) / 1e9:.1f}" if k in row else "—"
+                 for k in ("torch", "onnxruntime", "openvino")]
+        print(f"| {n_out}×{n_in} | {nbytes / 1e6:.2f} | " + " | ".join(cells) + " |")
+
+
+def denoiser_step(threads: int, blocks: int, tmp: Path) -> None:
+    from mamba_policy.bench import _make
+    from mamba_policy.deploy.onnx_sampler import export_onnx
+    from mamba_policy.policy import FastSampler
+
+    policy = _make("mamba_policy", "adroit/pen", 512, "cpu").eval()
+    sampler = FastSampler(policy)
+    films = sampler.film_table(torch.randn(1, policy.encoder.output_dim * policy.config.n_obs_steps)).detach()
+    x = torch.randn(1, policy.config.horizon, policy.config.action_dim)
+    with torch.inference_mode():
+        row = {"torch (FastSampler)": _median_ms(lambda: sampler.denoise_step(x, films[0]), blocks)}
+    path = export_onnx(policy, tmp / "step.onnx")
+    for name, fn in _runners(path, threads).items():
+        row[name] = _median_ms(fn, blocks)
+    print("\n| runtime | mamba_policy denoiser step, batch 1 (ms, median) |\n|---|---|")
+    for name, ms in row.items():
+        print(f"| {name} | {ms:.2f} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--threads", type=int, default=torch.get_num_threads())
+    ap.add_argument("--blocks", type=int, default=6, help="timing blocks per runtime (default 6)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    print(f"{args.threads} threads, torch {torch.__version__}\n")
+    with tempfile.TemporaryDirectory() as tmp:
+        gemv_bandwidth(args.threads, args.blocks, Path(tmp))
+        denoiser_step(args.threads, args.blocks, Path(tmp))
+
+
+if __name__ == "__main__":
+    main()
