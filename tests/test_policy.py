@@ -209,3 +209,19 @@ def test_exported_step_samplers_give_the_eager_actions(preset, runtime, tmp_path
     assert sorted(p.name for p in tmp_path.iterdir()) == ["step_b1.onnx", "step_b3.onnx"]
     with pytest.raises(ValueError, match="noise must have shape"):
         sampler.predict_action_chunk(obs, noise=torch.randn(batch, 5, 4))
+
+
+@pytest.mark.parametrize("overrides", [
+    [], ["clip_sample=false"], ["prediction_type=epsilon"], ["prediction_type=epsilon", "clip_sample=false"],
+    ["ddim_released_bug=true"],
+])
+def test_fast_ddim_update_is_the_schedulers_step(overrides):
+    from mamba_policy.policy import FastSampler
+
+    policy = make_policy(overrides=overrides)
+    sampler = FastSampler(policy)
+    assert sampler.alphas is not None
+    g = torch.Generator().manual_seed(0)
+    for i, t in enumerate(sampler.timesteps):
+        x, out = torch.randn(2, 4, 4, generator=g), torch.randn(2, 4, 4, generator=g) * 1.5  # some beyond the clip
+        torch.testing.assert_close(sampler.ddim_update(out, i, x), policy._ddim_step(out, t, x), atol=1e-5, rtol=1e-5)

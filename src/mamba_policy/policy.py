@@ -318,6 +318,7 @@ class FastSampler:
         self.films = [blk.film for blk in model.residual_blocks()]
         self.body = torch.compile(model.forward_with_cond, dynamic=False) if compile else model.forward_with_cond
         self.timesteps = policy.noise_scheduler.timesteps.tolist()
+        self.alphas = self._ddim_alphas()
 
     @torch.no_grad()
     def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,
@@ -335,8 +336,38 @@ class FastSampler:
         films = self.film_table(feats)
         x = noise
         for i, t in enumerate(self.timesteps):
-            x = pol._ddim_step(self.denoise_step(x, films[i]), t, x)
+            out = self.denoise_step(x, films[i])
+            x = pol._ddim_step(out, t, x) if self.alphas is None else self.ddim_update(out, i, x)
         return pol.normalizer.unnormalize("action", x)
+
+    def _ddim_alphas(self) -> list[tuple[float, float]] | None:
+        """(ᾱ_t, ᾱ_prev) for every inference step, or None where :meth:`ddim_update` does not cover the
+        scheduler's configuration (thresholding, v-prediction) and diffusers' step() is used instead."""
+        sched, c = self.policy.noise_scheduler, self.config
+        if sched.config.thresholding or c.prediction_type not in ("sample", "epsilon"):
+            return None
+        stride = sched.config.num_train_timesteps // sched.num_inference_steps
+        acp = sched.alphas_cumprod
+        return [(float(acp[t]), float(acp[t - stride]) if t - stride >= 0 else float(sched.final_alpha_cumprod))
+                for t in self.timesteps]
+
+    def ddim_update(self, model_out: Tensor, i: int, x: Tensor) -> Tensor:
+        """Step i of deterministic DDIM (η = 0) in five tensor ops: the update of diffusers' DDIMScheduler.step
+        (or of the released code's, with ``ddim_released_bug``) without its general-purpose bookkeeping,
+        which costs more per call than the rest of a step outside the denoiser. Equal within float rounding
+        (a test compares both for every prediction type and clipping setting)."""
+        c = self.config
+        a_t, a_prev = self.alphas[i]
+        clip = self.policy.noise_scheduler.config.clip_sample_range if c.clip_sample else None
+        if c.prediction_type == "epsilon":
+            eps = model_out
+            x0 = (x - (1 - a_t) ** 0.5 * model_out) / a_t ** 0.5
+        else:
+            x0 = model_out
+            eps = model_out if c.ddim_released_bug else (x - a_t ** 0.5 * model_out) / (1 - a_t) ** 0.5
+        if clip is not None:
+            x0 = x0.clamp(-clip, clip)
+        return a_prev ** 0.5 * x0 + (1 - a_prev) ** 0.5 * eps
 
     def film_table(self, feats: Tensor) -> Tensor:
         """Every block's FiLM (scale ‖ bias) for every inference step: (S, B, Σ 2·C), one matmul per block."""
