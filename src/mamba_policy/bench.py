@@ -1,7 +1,7 @@
 """`mamba-policy bench`: parameters, FLOPs, training-step time and memory, action-chunk latency — side by side.
 
-Everything is measured in one process and in interleaved rounds (each round times every policy once), and
-medians are reported, because a shared machine's speed drifts. The same run measures the machine's limits
+Everything is measured in one process and in interleaved rounds (each round times every policy once,
+after one untimed call), and medians are reported, because a shared machine's speed drifts. The same run measures the machine's limits
 (fp32 matmul rate; read bandwidth over a buffer the size of the weights) and prints each figure's floor:
 the FLOP floor for training, and for batch-1 inference the weight-streaming floor: the bytes of weights the
 fast path must read per chunk (the encoder and the FiLM projections once, each denoiser step's weights ten
@@ -268,6 +268,9 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
     for r in range(rounds):
         say(f"inference round {r + 1}/{rounds}")
         for k, run in timers.items():
+            # one untimed call first: the previous timer's runtime may still have threads spinning
+            # (onnxruntime, OpenVINO and OpenMP all spin after a call), which a deployed process never sees
+            run()
             samples[k].append(run() * 1e3)
     for name in built:
         e = out["policies"][name]

@@ -3,8 +3,9 @@
 FLOPs come from ``torch.utils.flop_counter`` (matmuls, convolutions, einsums and attention; 2 FLOPs per
 multiply-accumulate); elementwise work such as the scan's recurrence is not counted, as with the paper's
 hook-based counter. MACs are FLOPs / 2 — what the paper calls "GFLOPs". The paper's counts include the conv
-taps that only meet padding at the UNet's 1–2-step levels; ``*_computed`` figures are what our convs
-(which skip those taps, exactly) actually multiply, and are what the bench's floors use.
+taps that only meet padding at the UNet's 1–2-step levels; ``*_computed`` figures are what inference
+actually multiplies (convs skip those taps, exactly; at one token attention's value and output projections
+are one folded matrix), and are what the bench's floors use.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from torch.utils._pytree import tree_leaves
 from torch.utils.flop_counter import FlopCounterMode
 
 from .config import PolicyConfig
-from .nn.blocks import all_taps
+from .nn.blocks import reference_computation
 from .policy import DiffusionPolicy
 
 
@@ -42,8 +43,9 @@ def count_flops(policy: DiffusionPolicy, batch: int = 1, num_points: int | None 
     pc = torch.zeros(batch * c.n_obs_steps, P, 6 if c.use_pc_color else 3, device=dev)
     pos = torch.zeros(batch * c.n_obs_steps, c.state_dim, device=dev)
     with torch.no_grad():
-        with all_taps():
+        with reference_computation():
             denoiser = _flops(lambda: policy.model(x, t, cond))
+        policy.model(x, t, cond)  # builds the inference copies of weights, so that is not counted below
         computed = _flops(lambda: policy.model(x, t, cond))
         encoder = _flops(lambda: policy.encoder(pc, pos))
     steps = c.num_inference_steps

@@ -56,7 +56,7 @@ class SameConv1d(nn.Conv1d):
     At the UNet's deepest levels the horizon is 1–2 steps, shorter than the kernel: at length 1 only the
     centre tap of a 5-tap kernel touches data, so the conv is a matmul with that slice. Dropping taps that
     multiply zeros is exact, and oneDNN's conv backward at these shapes is slow. FLOP counts in the paper's
-    convention include those taps: count inside :func:`all_taps`.
+    convention include those taps: count inside :func:`reference_computation`.
     """
 
     trim = True
@@ -84,8 +84,9 @@ class SameConv1d(nn.Conv1d):
 
 
 @contextlib.contextmanager
-def all_taps():
-    """Run every SameConv1d as a plain Conv1d (the reference computation, for FLOP counts)."""
+def reference_computation():
+    """Run every SameConv1d as a plain Conv1d and attention at one token as its value then output
+    projection, without the inference fold: the reference computation, for FLOP counts."""
     before, SameConv1d.trim = SameConv1d.trim, False
     try:
         yield
@@ -157,7 +158,7 @@ class Attention(nn.Module):
             # Softmax over a single key is 1: the output is the value projection, exactly. For inference
             # the value and output projections are folded into one d×d matrix: half the weights to read.
             w_v, w_o = self.qkv.weight, self.proj.weight
-            if _inference(w_v, w_o, self.proj.bias):
+            if SameConv1d.trim and _inference(w_v, w_o, self.proj.bias):
                 w = derived_weight(self, "value_out", (w_v, w_o), lambda: w_o @ w_v[2 * d:])
                 return F.linear(x, w, self.proj.bias)
             return self.proj(F.linear(x, w_v[2 * d:]))
