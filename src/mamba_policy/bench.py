@@ -11,6 +11,7 @@ times, counted by :func:`model_stats.weight_bytes_read`) over the measured read 
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import platform
 import statistics
@@ -286,7 +287,11 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         e["chunk_fast_over_floor"] = cm["fast_p50"] / e["chunk_floor_ms"]
         e["chunk_fast_speedup"] = cm["eager_p50"] / cm["fast_p50"]
 
-    # training: one policy's optimizer state at a time (DP3 alone needs ~3 GB), rounds interleaved
+    # training as `train` runs it: in a process that holds no inference runtimes (their sessions keep
+    # copies of the weights and idle worker threads); one policy's optimizer state at a time (DP3 alone
+    # needs ~3 GB)
+    timers.clear()
+    gc.collect()
     for name, pol in built.items():
         say(f"training step: {name}")
         step = TrainStep(pol, train_batch, device)
