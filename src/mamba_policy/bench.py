@@ -1,11 +1,12 @@
 """`mamba-policy bench`: parameters, FLOPs, training-step time and memory, action-chunk latency — side by side.
 
 Everything is measured in one process and in interleaved rounds (each round times every policy once,
-after one untimed call), and medians are reported, because a shared machine's speed drifts. The same run measures the machine's limits
-(fp32 matmul rate; read bandwidth over a buffer the size of the weights) and prints each figure's floor:
-the FLOP floor for training, and for batch-1 inference the weight-streaming floor: the bytes of weights the
-fast path must read per chunk (the encoder and the FiLM projections once, each denoiser step's weights ten
-times, counted by :func:`model_stats.weight_bytes_read`) over the measured read bandwidth.
+after one untimed call), and medians are reported, because a shared machine's speed drifts. The same run
+measures the machine's limits (fp32 matmul rate; read bandwidth over a buffer the size of the weights) and
+prints each figure's floor: the FLOP floor for training, and for batch-1 inference the weight-streaming
+floor: the bytes of weights the fast path must read per chunk (the encoder and the FiLM projections once,
+each denoiser step's weights ten times, counted by :func:`model_stats.weight_bytes_read`) over the measured
+read bandwidth.
 """
 
 from __future__ import annotations
