@@ -45,6 +45,9 @@ def derived_weight(module: nn.Module, name: str, sources: tuple[Tensor, ...], bu
     return hit[1]
 
 
+_shortcuts = True  # False inside reference_computation()
+
+
 def _inference(*params: Tensor) -> bool:
     """True when no gradient can flow to ``params``: a derived copy may stand in for them."""
     return not (torch.is_grad_enabled() and any(p.requires_grad for p in params))
@@ -59,11 +62,9 @@ class SameConv1d(nn.Conv1d):
     convention include those taps: count inside :func:`reference_computation`.
     """
 
-    trim = True
-
     def forward(self, x: Tensor) -> Tensor:
         L, p = x.shape[-1], self.padding[0]
-        if not SameConv1d.trim or L > p or self.groups != 1 or self.stride[0] != 1 or self.dilation[0] != 1 or isinstance(self.padding, str):
+        if not _shortcuts or L > p or self.groups != 1 or self.stride[0] != 1 or self.dilation[0] != 1 or isinstance(self.padding, str):
             return super().forward(x)
         if L == 1:
             return F.linear(x.squeeze(-1), self._taps(1), self.bias).unsqueeze(-1)
@@ -87,11 +88,12 @@ class SameConv1d(nn.Conv1d):
 def reference_computation():
     """Run every SameConv1d as a plain Conv1d and attention at one token as its value then output
     projection, without the inference fold: the reference computation, for FLOP counts."""
-    before, SameConv1d.trim = SameConv1d.trim, False
+    global _shortcuts
+    before, _shortcuts = _shortcuts, False
     try:
         yield
     finally:
-        SameConv1d.trim = before
+        _shortcuts = before
 
 
 class Conv1dBlock(nn.Sequential):
@@ -158,7 +160,7 @@ class Attention(nn.Module):
             # Softmax over a single key is 1: the output is the value projection, exactly. For inference
             # the value and output projections are folded into one d×d matrix: half the weights to read.
             w_v, w_o = self.qkv.weight, self.proj.weight
-            if SameConv1d.trim and _inference(w_v, w_o, self.proj.bias):
+            if _shortcuts and _inference(w_v, w_o, self.proj.bias):
                 w = derived_weight(self, "value_out", (w_v, w_o), lambda: w_o @ w_v[2 * d:])
                 return F.linear(x, w, self.proj.bias)
             return self.proj(F.linear(x, w_v[2 * d:]))
