@@ -14,6 +14,7 @@ spin after a call and would slow whichever runs next on a 2-core machine.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import statistics
 import tempfile
 import time
@@ -22,6 +23,9 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+from mamba_policy.deploy.onnx_sampler import ort_session
+from mamba_policy.deploy.openvino_sampler import infer_request
 
 SHAPES = [(512, 128), (1024, 256), (512, 512), (2048, 512), (1024, 1024)]  # (out, in), as nn.Linear
 
@@ -64,25 +68,12 @@ def _runners(path: Path, threads: int) -> dict:
     feeds = {i.name: np.random.default_rng(0).standard_normal(
         [d.dim_value for d in i.type.tensor_type.shape.dim]).astype(np.float32) * 0.5 for i in model.graph.input}
     out = {}
-    try:
-        import onnxruntime as ort
-
-        opts = ort.SessionOptions()
-        opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
-        sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+    if importlib.util.find_spec("onnxruntime"):
+        sess = ort_session(path, threads)
         out["onnxruntime"] = lambda: sess.run(None, feeds)
-    except ImportError:
-        pass
-    try:
-        import openvino as ov
-
-        compiled = ov.Core().compile_model(str(path), "CPU", {
-            "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY",
-            "INFERENCE_NUM_THREADS": str(threads), "NUM_STREAMS": "1"})
-        req = compiled.create_infer_request()
+    if importlib.util.find_spec("openvino"):
+        req = infer_request(path, threads)
         out["openvino"] = lambda: req.infer(feeds)
-    except ImportError:
-        pass
     return out
 
 

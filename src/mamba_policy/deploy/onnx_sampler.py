@@ -106,19 +106,25 @@ class ExportedStepSampler(FastSampler):
         return torch.from_numpy(out)
 
 
+def ort_session(path: str | os.PathLike, threads: int):
+    """An onnxruntime CPU session for the graph at ``path`` with ``threads`` intra-op threads."""
+    ort = _require_onnxruntime()
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = threads
+    opts.inter_op_num_threads = 1
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+
+
 class OnnxSampler(ExportedStepSampler):
     """Denoiser steps in onnxruntime's CPU provider."""
 
     def __init__(self, policy, threads: int | None = None, cache_dir: str | os.PathLike | None = None) -> None:
-        self.ort = _require_onnxruntime()
+        _require_onnxruntime()  # fail before exporting, with the extra's name
         super().__init__(policy, threads, cache_dir)
 
     def _load(self, path: Path):
-        opts = self.ort.SessionOptions()
-        opts.intra_op_num_threads = self.threads
-        opts.inter_op_num_threads = 1
-        opts.graph_optimization_level = self.ort.GraphOptimizationLevel.ORT_ENABLE_ALL
-        return self.ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        return ort_session(path, self.threads)
 
     def _run(self, session, x, film):
         (out,) = session.run(None, {"x": x, "film": film})

@@ -28,20 +28,23 @@ def _require_openvino():
     return openvino
 
 
+def infer_request(path: str | os.PathLike, threads: int):
+    """An OpenVINO CPU infer request for the graph at ``path``: fp32, latency mode, one stream."""
+    compiled = _require_openvino().Core().compile_model(str(path), "CPU", {
+        "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY",
+        "INFERENCE_NUM_THREADS": str(threads), "NUM_STREAMS": "1"})
+    return compiled.create_infer_request()
+
+
 class OpenVinoSampler(ExportedStepSampler):
     """Denoiser steps in OpenVINO's CPU plugin, fp32, latency mode, ``threads`` inference threads."""
 
     def __init__(self, policy, threads: int | None = None, cache_dir: str | os.PathLike | None = None) -> None:
-        self.ov = _require_openvino()
-        self.core = self.ov.Core()
+        _require_openvino()  # fail before exporting, with the extra's name
         super().__init__(policy, threads, cache_dir)
 
     def _load(self, path: Path):
-        model = self.core.read_model(str(path))
-        compiled = self.core.compile_model(model, "CPU", {
-            "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY",
-            "INFERENCE_NUM_THREADS": str(self.threads), "NUM_STREAMS": "1"})
-        return compiled.create_infer_request()
+        return infer_request(path, self.threads)
 
     def _run(self, request, x, film):
         request.infer({"x": x, "film": film})
