@@ -3,7 +3,7 @@
 A batch-1 denoiser step is ~145 MB of matrix-vector products with a few hundred small elementwise
 operators between them. OpenVINO's CPU plugin fuses runs of those operators into single kernels and into
 its matmuls, and does reshapes in place, so the same exported graph takes less time per step than in
-onnxruntime (1166 operators after its own fusions); its matrix-vector kernels are no
+onnxruntime; its matrix-vector kernels are no
 faster than onnxruntime's on the ~1 MB matrices and a little faster on the 4 MB ones
 (``python benchmarks/step_runtimes.py`` measures both side by side). Precision is pinned to fp32 (OpenVINO
 would otherwise pick bf16 on CPUs that have it), so actions equal the eager policy's within 1e-4.
