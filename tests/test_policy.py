@@ -225,3 +225,24 @@ def test_fast_ddim_update_is_the_schedulers_step(overrides):
     for i, t in enumerate(sampler.timesteps):
         x, out = torch.randn(2, 4, 4, generator=g), torch.randn(2, 4, 4, generator=g) * 1.5  # some beyond the clip
         torch.testing.assert_close(sampler.ddim_update(out, i, x), policy._ddim_step(out, t, x), atol=1e-5, rtol=1e-5)
+
+
+def test_int8_weights_change_actions_a_little(tmp_path):
+    """int8 weights (OpenVINO + NNCF): the actions move off fp32's — so the weights really are quantized —
+    but by a small fraction of the action range [-1, 1]."""
+    pytest.importorskip("nncf")
+    policy = make_policy("mamba_policy").eval()
+    sampler = policy.compile_for_inference("openvino", threads=1, precision="int8")
+    obs = {k: v[:2, :2] for k, v in make_batch().items() if k != "action"}
+    noise = torch.randn(2, 4, 4)
+    err = (sampler.predict_action_chunk(obs, noise=noise) - policy.predict_action_chunk(obs, noise=noise)).abs().max()
+    assert 1e-5 < err < 0.05
+
+
+@pytest.mark.parametrize("backend, precision, message", [
+    ("torch", "int8", "needs the openvino backend"), ("onnx", "int8", "needs the openvino backend"),
+    ("openvino", "fp16", "unknown precision"),
+])
+def test_reduced_precision_is_refused_where_it_does_not_exist(backend, precision, message):
+    with pytest.raises(ValueError, match=message):
+        make_policy().compile_for_inference(backend, precision=precision)

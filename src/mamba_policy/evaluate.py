@@ -139,10 +139,10 @@ class ChunkPolicy(Protocol):
 class DiffusionChunkPolicy:
     """Adapter: a DiffusionPolicy as a batched chunk policy with one noise generator per episode."""
 
-    def __init__(self, policy, inference: str = "torch") -> None:
+    def __init__(self, policy, inference: str = "torch", precision: str = "fp32") -> None:
         self.policy = policy.eval()
-        # same actions as predict_action_chunk (within 1e-4), less work per chunk
-        self.sampler = policy.compile_for_inference(inference)
+        # in fp32 the same actions as predict_action_chunk (within 1e-4), less work per chunk
+        self.sampler = policy.compile_for_inference(inference, precision=precision)
         c = policy.config
         self.n_obs_steps, self.n_action_steps = c.n_obs_steps, c.n_action_steps
         self.noise_shape = (c.horizon, c.action_dim)
@@ -296,7 +296,7 @@ def write_videos(frames: dict[int, list[np.ndarray]], out_dir: Path, fps: int = 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs: int = 1, seed: int = 0,
                         video: bool = False, video_episodes: int = 3, out: str | os.PathLike | None = None,
                         task: str | None = None, num_points: int | None = None, progress: bool = True,
-                        inference: str = "torch") -> dict:
+                        inference: str = "torch", precision: str = "fp32") -> dict:
     """Evaluate a saved policy and write ``eval_info.json`` (and videos) next to it or into ``out``."""
     from .policy import DiffusionPolicy
 
@@ -304,11 +304,12 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
     task = task or policy.config.task
     if task is None:
         raise ValueError(f"{checkpoint} does not say which task it was trained on; pass --task")
-    result, frames = rollout(DiffusionChunkPolicy(policy, inference), task, episodes, envs=envs, seed=seed,
+    result, frames = rollout(DiffusionChunkPolicy(policy, inference, precision), task, episodes, envs=envs, seed=seed,
                              num_points=num_points or policy.config.num_points,
                              video_episodes=video_episodes if video else 0, progress=progress)
     out_dir = Path(out) if out else Path(checkpoint) / "eval"
     info = {"task": task, "checkpoint": str(checkpoint), "seed": seed, "envs": envs, "inference": inference,
+            "precision": precision,
             "per_episode": result.per_episode, "aggregated": result.aggregated(),
             "versions": package_versions(), "command": " ".join(sys.argv)}
     if video:
@@ -320,7 +321,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
 
 def _run(args: argparse.Namespace) -> int:
     info = evaluate_checkpoint(args.checkpoint, args.episodes, args.envs, args.seed, args.video,
-                               args.video_episodes, args.out, args.task, args.points, inference=args.inference)
+                               args.video_episodes, args.out, args.task, args.points, inference=args.inference,
+                               precision=args.precision)
     agg = info["aggregated"]
     lo, hi = agg["ci95"]
     print(f"{info['task']}: success {agg['success_rate']:.1%} over {agg['episodes']} episodes "
@@ -351,4 +353,7 @@ def add_cli(sub) -> None:
                    help="sampler: torch (FastSampler), onnx (denoiser steps in onnxruntime; the onnx extra) or "
                         "openvino (the same graph in OpenVINO; the openvino extra, fastest on Intel CPUs); the "
                         "graph is exported at start, a few seconds; same actions within 1e-4")
+    p.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
+                   help="fp32 (default), or int8 weights with --inference openvino (the int8 extra): faster "
+                        "chunks, actions no longer equal to fp32's; compare success rates of both")
     p.set_defaults(func=_run)

@@ -41,6 +41,7 @@ def _as_float_tensor(name: str, value: Any, device: torch.device) -> Tensor:
 
 
 INFERENCE_BACKENDS = ("torch", "onnx", "openvino")
+INFERENCE_PRECISIONS = ("fp32", "int8")  # int8: weights only, OpenVINO only
 
 
 class DiffusionPolicy(nn.Module):
@@ -196,10 +197,16 @@ class DiffusionPolicy(nn.Module):
         """An inference-only view that computes the same actions with less work per chunk (see FastSampler)."""
         return FastSampler(self, compile=compile)
 
-    def compile_for_inference(self, backend: str = "torch", threads: int | None = None):
+    def compile_for_inference(self, backend: str = "torch", threads: int | None = None, precision: str = "fp32"):
         """The fastest sampler for deployment: ``"torch"`` (FastSampler), ``"onnx"`` (denoiser steps in ONNX
         Runtime; the ``onnx`` extra) or ``"openvino"`` (the same graph in OpenVINO; the ``openvino`` extra,
-        fastest on Intel CPUs). All return the eager policy's actions within 1e-4."""
+        fastest on Intel CPUs). In fp32 all return the eager policy's actions within 1e-4.
+        ``precision="int8"`` (OpenVINO only, the ``int8`` extra) stores the weights as int8: faster at
+        batch 1, with actions that differ from the eager policy's (``mamba-policy bench`` reports by how much)."""
+        if precision not in INFERENCE_PRECISIONS:
+            raise ValueError(f"unknown precision {precision!r}; choose one of {INFERENCE_PRECISIONS}")
+        if precision != "fp32" and backend != "openvino":
+            raise ValueError(f"precision {precision!r} needs the openvino backend, not {backend!r}")
         if backend == "torch":
             return FastSampler(self)
         if backend == "onnx":
@@ -209,7 +216,7 @@ class DiffusionPolicy(nn.Module):
         if backend == "openvino":
             from .deploy.openvino_sampler import OpenVinoSampler
 
-            return OpenVinoSampler(self, threads=threads)
+            return OpenVinoSampler(self, threads=threads, precision=precision)
         raise ValueError(f"unknown inference backend {backend!r}; choose one of {INFERENCE_BACKENDS}")
 
     # ------------------------------------------------------------------ closed-loop use
