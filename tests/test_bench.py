@@ -1,3 +1,4 @@
+import importlib.util
 import json
 
 import pytest
@@ -20,9 +21,13 @@ def test_bench_reports_every_figure_with_its_floor(tmp_path):
         # the fast path reads the FiLM projections once per chunk and skips conv taps over padding
         assert wb["per_chunk"] < wb["per_chunk_all_weights"]
         assert 0 < e["train_encoder_share"] < 1
+        if importlib.util.find_spec("nncf"):  # the int8 extra: timed beside fp32, never the fast path
+            assert c["openvino_int8_p50"] > 0 and c["fast_backend"] in ("torch", "onnx", "openvino")
+            assert 0 < e["int8_action_err_mean"] <= e["int8_action_err_max"] < 0.1
     assert res["reference"] == "dp3_small" and res["policies"]["dp3_small"]["vs_dp3"]["params"] == 1.0
     table = markdown_table(res)
     assert "`mamba_policy_small`" in table and "`dp3_small`" in table
+    assert ("int8 p50" in table) == bool(importlib.util.find_spec("nncf"))
     plot(res, str(tmp_path / "b.png"))
     assert (tmp_path / "b.png").stat().st_size > 10_000
     json.dumps(res)  # everything is JSON-serialisable

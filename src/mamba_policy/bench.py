@@ -174,15 +174,26 @@ class TrainStep:
         return {"train_peak_mem_mb": peak - base, "memory_kind": "peak resident-set growth over one training step"}
 
 
-def chunk_timer(policy, batch: int, mode: str, device: str):
-    """A zero-argument timer of one action chunk; ``mode`` is eager or an inference backend (torch, onnx,
-    openvino: :meth:`DiffusionPolicy.compile_for_inference`)."""
-    c = policy.config
-    g = torch.Generator().manual_seed(1)
+def _chunk_inputs(c, batch: int, device: str, seed: int = 1):
+    g = torch.Generator().manual_seed(seed)
     obs = {"point_cloud": torch.rand(batch, c.n_obs_steps, c.num_points, 3, generator=g).to(device),
            "agent_pos": torch.rand(batch, c.n_obs_steps, c.state_dim, generator=g).to(device)}
-    noise = torch.randn(batch, c.horizon, c.action_dim, generator=g).to(device)
-    runner = policy if mode == "eager" else policy.compile_for_inference(mode)
+    return obs, torch.randn(batch, c.horizon, c.action_dim, generator=g).to(device)
+
+
+def chunk_runner(policy, mode: str):
+    """``eager`` (the policy itself), an inference backend (torch, onnx, openvino), or a backend with a
+    reduced precision after an underscore (openvino_int8): :meth:`DiffusionPolicy.compile_for_inference`."""
+    if mode == "eager":
+        return policy
+    backend, _, precision = mode.partition("_")
+    return policy.compile_for_inference(backend, precision=precision or "fp32")
+
+
+def chunk_timer(policy, batch: int, mode: str, device: str):
+    """A zero-argument timer of one action chunk in ``mode`` (see :func:`chunk_runner`)."""
+    obs, noise = _chunk_inputs(policy.config, batch, device)
+    runner = chunk_runner(policy, mode)
 
     def run() -> float:
         _sync(device)
@@ -192,20 +203,40 @@ def chunk_timer(policy, batch: int, mode: str, device: str):
         _sync(device)
         return time.perf_counter() - t0
 
+    run.runner = runner
     return run
+
+
+def action_error(policy, runner, draws: int = 8) -> dict[str, float]:
+    """How far ``runner``'s batch-1 actions are from the eager policy's for the same observations and noise,
+    over ``draws`` random draws, in normalized action units (each action dimension's demo range is [-1, 1])."""
+    diffs = []
+    with torch.inference_mode():
+        for k in range(draws):
+            obs, noise = _chunk_inputs(policy.config, 1, policy.device.type, seed=100 + k)
+            a, b = (policy.normalizer.normalize("action", r.predict_action_chunk(obs, noise=noise)) for r in (runner, policy))
+            diffs.append((a - b).abs().flatten())
+    d = torch.cat(diffs)
+    return {"max": d.max().item(), "mean": d.mean().item()}
 
 
 def fast_backends(device: str) -> list[str]:
     """The inference backends this install can time: torch always; on CPU, onnx and openvino when their
     extras are installed."""
-    import importlib.util
-
-    def have(*mods):
-        return all(importlib.util.find_spec(m) is not None for m in mods)
-
     if device != "cpu":
         return ["torch"]
-    return ["torch"] + (["onnx"] if have("onnx", "onnxruntime") else []) + (["openvino"] if have("onnx", "openvino") else [])
+    return ["torch"] + (["onnx"] if _have("onnx", "onnxruntime") else []) + (["openvino"] if _have("onnx", "openvino") else [])
+
+
+def reduced_precision_modes(device: str) -> list[str]:
+    """Reduced-precision samplers to time beside the fp32 ones (never the fast path: their actions differ)."""
+    return ["openvino_int8"] if device == "cpu" and _have("onnx", "openvino", "nncf") else []
+
+
+def _have(*mods) -> bool:
+    import importlib.util
+
+    return all(importlib.util.find_spec(m) is not None for m in mods)
 
 
 # ------------------------------------------------------------------------------------------------ the bench
@@ -238,7 +269,9 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
                      "bandwidth_buffer_mb": max(weight_bytes.values()) / 2**20}
     say(f"machine: {gflops:.0f} GFLOP/s fp32 matmul, {bandwidth:.1f} GB/s read")
 
-    modes = ["eager", *fast_backends(device)]
+    fast = fast_backends(device)
+    reduced = reduced_precision_modes(device)
+    modes = ["eager", *fast, *reduced]
     for name, pol in built.items():
         entry = out["policies"][name] = {}
         entry["params"] = count_params(pol)
@@ -282,11 +315,16 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
                               "per_env_b32": statistics.median(samples[name, "eager", 32]) / 32}
         for mode in modes[1:]:
             cm[f"{mode}_p50"], cm[f"{mode}_p95"] = statistics.median(samples[name, mode, 1]), _p95(samples[name, mode, 1])
-        best = min(modes[1:], key=lambda m: cm[f"{m}_p50"])  # the fast path is the best of the backends
+        best = min(fast, key=lambda m: cm[f"{m}_p50"])  # the fast path is the best of the fp32 backends
         cm["fast_backend"] = best
         cm["fast_p50"], cm["fast_p95"] = cm[f"{best}_p50"], cm[f"{best}_p95"]
         e["chunk_fast_over_floor"] = cm["fast_p50"] / e["chunk_floor_ms"]
         e["chunk_fast_speedup"] = cm["eager_p50"] / cm["fast_p50"]
+        for mode in reduced:
+            precision = mode.partition("_")[2]
+            err = action_error(built[name], timers[name, mode, 1].runner)
+            e[f"{precision}_action_err_max"], e[f"{precision}_action_err_mean"] = err["max"], err["mean"]
+            e[f"chunk_{precision}_speedup"] = cm["eager_p50"] / cm[f"{mode}_p50"]
 
     # training as `train` runs it: in a process that holds no inference runtimes (their sessions keep
     # copies of the weights and idle worker threads); one policy's optimizer state at a time (DP3 alone
@@ -335,19 +373,24 @@ def _p95(values) -> float:
 
 def markdown_table(res: dict) -> str:
     lim = res["limits"]
+    int8 = any("int8_action_err_max" in e for e in res["policies"].values())
     lines = [f"Device: {res['device_name']} ({res['device']}), {res['threads']} threads, torch {res['torch']}; "
              f"task {res['task']}, {res['points']} points; fp32 matmul {lim['matmul_gflops_fp32']:.0f} GFLOP/s, "
              f"read bandwidth {lim['read_bandwidth_gbs']:.1f} GB/s.", "",
              "| policy | denoiser params | GMACs / call | train step ms (floor) | encoder share | train peak MB | "
-             "chunk ms eager p50 | fast p50 / p95 (floor) | fast backend | per env b8 / b32 |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "chunk ms eager p50 | fast p50 / p95 (floor) | fast backend | per env b8 / b32 |"
+             + (" int8 p50 (max action error) |" if int8 else ""),
+             "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if int8 else "")]
     for name, e in res["policies"].items():
         c = e["chunk_ms"]
-        lines.append(
-            f"| `{name}` | {e['params']['denoiser'] / 1e6:.2f} M | {e['macs_per_denoiser_call'] / 1e9:.4f} | "
-            f"{e['train_step_ms']:.0f} ({e['train_step_floor_ms']:.0f}) | {e['train_encoder_share']:.0%} | "
-            f"{e['train_peak_mem_mb']:.0f} | {c['eager_p50']:.1f} | {c['fast_p50']:.1f} / {c['fast_p95']:.1f} "
-            f"({e['chunk_floor_ms']:.1f}) | {c['fast_backend']} | {c['per_env_b8']:.1f} / {c['per_env_b32']:.1f} |")
+        row = (f"| `{name}` | {e['params']['denoiser'] / 1e6:.2f} M | {e['macs_per_denoiser_call'] / 1e9:.4f} | "
+               f"{e['train_step_ms']:.0f} ({e['train_step_floor_ms']:.0f}) | {e['train_encoder_share']:.0%} | "
+               f"{e['train_peak_mem_mb']:.0f} | {c['eager_p50']:.1f} | {c['fast_p50']:.1f} / {c['fast_p95']:.1f} "
+               f"({e['chunk_floor_ms']:.1f}) | {c['fast_backend']} | {c['per_env_b8']:.1f} / {c['per_env_b32']:.1f} |")
+        if int8:
+            row += (f" {c['openvino_int8_p50']:.1f} ({e['int8_action_err_max']:.3f}) |" if "int8_action_err_max" in e
+                    else " – |")
+        lines.append(row)
     return "\n".join(lines)
 
 
@@ -367,7 +410,10 @@ def plot(res: dict, path: str) -> None:
         bars = ax.bar(range(len(names)), vals, color=[f"C{i}" for i in range(len(names))])
         if title.startswith("action"):
             ax.bar(range(len(names)), [res["policies"][n]["chunk_ms"]["fast_p50"] for n in names],
-                   width=0.4, color="k", alpha=0.5, label="fast path")
+                   width=0.4, color="k", alpha=0.5, label="fast path (fp32)")
+            if all("openvino_int8_p50" in res["policies"][n]["chunk_ms"] for n in names):
+                ax.bar(range(len(names)), [res["policies"][n]["chunk_ms"]["openvino_int8_p50"] for n in names],
+                       width=0.2, color="w", edgecolor="k", label="int8 weights")
             ax.scatter(range(len(names)), [res["policies"][n]["chunk_floor_ms"] for n in names], marker="_", s=400,
                        color="r", label="weight-streaming floor", zorder=3)
             ax.legend(fontsize=8)
@@ -400,7 +446,8 @@ def add_cli(sub) -> None:
         "bench", help="parameters, FLOPs, training speed and memory, inference latency",
         description="Measure every preset side by side in one process (interleaved rounds, medians): parameters, "
         "MACs/FLOPs, training-step time and peak memory at batch 128, action-chunk latency (batch 1, eager and "
-        "fast path; per env at batch 8 and 32), and the machine's limits with each figure's floor.",
+        "fast path; per env at batch 8 and 32; with the int8 extra also int8 weights and their action error "
+        "against eager), and the machine's limits with each figure's floor.",
     )
     p.add_argument("--policies", nargs="+", default=list(DEFAULT_POLICIES), help="presets to compare")
     p.add_argument("--task", default="adroit/pen", help="task whose sizes to use (default adroit/pen, as the paper)")
