@@ -17,8 +17,10 @@ after a call, so calls are not interleaved one by one).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import logging
 import statistics
+import sys
 import time
 
 import torch
@@ -42,10 +44,12 @@ def _int4_request(path, threads):
 
     nncf.set_log_level(logging.ERROR)
     core = ov.Core()
-    model = nncf.compress_weights(
-        core.read_model(str(path)), mode=nncf.CompressWeightsMode.INT4_SYM, group_size=64, ratio=1.0,
-        # the dt projections (8-32 inputs) are narrower than a group: they stay int8
-        advanced_parameters=nncf.AdvancedCompressionParameters(group_size_fallback_mode=nncf.GroupSizeFallbackMode.IGNORE))
+    with contextlib.redirect_stdout(sys.stderr):
+        model = nncf.compress_weights(
+            core.read_model(str(path)), mode=nncf.CompressWeightsMode.INT4_SYM, group_size=64, ratio=1.0,
+            # the dt projections (8-32 inputs) are narrower than a group: they stay fp32 (convs: int8)
+            advanced_parameters=nncf.AdvancedCompressionParameters(
+                group_size_fallback_mode=nncf.GroupSizeFallbackMode.IGNORE))
     compiled = core.compile_model(model, "CPU", {
         "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY",
         "INFERENCE_NUM_THREADS": str(threads), "NUM_STREAMS": "1"})

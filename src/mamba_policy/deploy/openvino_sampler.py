@@ -21,8 +21,10 @@ comes from :func:`onnx_sampler.export_onnx`.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
+import sys
 from pathlib import Path
 
 from ..policy import INFERENCE_PRECISIONS
@@ -60,7 +62,8 @@ def infer_request(path: str | os.PathLike, threads: int, precision: str = "fp32"
     model = core.read_model(str(path))
     if check_precision(precision) == "int8":
         nncf = _require_nncf()
-        model = nncf.compress_weights(model, mode=nncf.CompressWeightsMode.INT8_SYM)
+        with contextlib.redirect_stdout(sys.stderr):  # its progress bar is not output
+            model = nncf.compress_weights(model, mode=nncf.CompressWeightsMode.INT8_SYM)
     compiled = core.compile_model(model, "CPU", {
         "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY",
         "INFERENCE_NUM_THREADS": str(threads), "NUM_STREAMS": "1"})
