@@ -1,6 +1,6 @@
 """Regenerate the README's efficiency table and chart: every preset side by side in one process.
 
-    python benchmarks/efficiency.py            # writes benchmarks/results/efficiency.{json,md,png}
+    python benchmarks/efficiency.py    # benchmarks/results/efficiency_{cpu,gpu}.{json,md}, docs/img/efficiency_{cpu,gpu}.png
 
 Same as `mamba-policy bench --policies mamba_policy mamba_policy_released dp3 simple_dp3 --json ... --markdown
 ... --plot ...`; kept as a script so the README's numbers have one command that makes them.
@@ -15,6 +15,7 @@ from pathlib import Path
 from mamba_policy.bench import DEFAULT_POLICIES, markdown_table, plot, run_bench
 
 OUT = Path(__file__).parent / "results"
+IMG = Path(__file__).parent.parent / "docs" / "img"
 
 
 def main() -> None:
@@ -25,7 +26,8 @@ def main() -> None:
     (OUT / f"efficiency_{device}.json").write_text(json.dumps(res, indent=2))
     table = markdown_table(res)
     (OUT / f"efficiency_{device}.md").write_text(table + "\n")
-    plot(res, str(OUT / f"efficiency_{device}.png"))
+    IMG.mkdir(parents=True, exist_ok=True)
+    plot(res, str(IMG / f"efficiency_{device}.png"))
     print(table)
 
 
