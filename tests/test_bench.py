@@ -10,7 +10,10 @@ from mamba_policy.bench import markdown_table, plot, run_bench
 def test_bench_reports_every_figure_with_its_floor(tmp_path):
     res = run_bench(["mamba_policy_small", "dp3_small"], task="metaworld/drawer-open", points=64, train_batch=4,
                     rounds=1, train_rounds=1, progress=False)
-    assert res["limits"]["matmul_gflops_fp32"] > 0 and res["limits"]["read_bandwidth_gbs"] > 0
+    lim = res["limits"]
+    assert lim["matmul_gflops_fp32"] > 0 and lim["read_bandwidth_gbs"] > 0
+    for key in ("matmul_gflops_fp32", "read_bandwidth_gbs"):  # measured three times, the best one used
+        assert len(lim["samples"][key]) == 3 and lim[key] == max(lim["samples"][key])
     for name, e in res["policies"].items():
         for key in ("params", "macs_per_denoiser_call", "train_step_ms", "train_step_floor_ms", "train_peak_mem_mb",
                     "chunk_ms", "chunk_floor_ms", "vs_dp3"):

@@ -2,9 +2,10 @@
 
 Everything is measured in one process and in interleaved rounds (each round times every policy once,
 after one untimed call), and medians are reported, because a shared machine's speed drifts. The same run
-measures the machine's limits (fp32 matmul rate; read bandwidth over a buffer the size of the weights) and
-prints each figure's floor: the FLOP floor for training, and for batch-1 inference the weight-streaming
-floor: the bytes of weights the fast path must read per chunk (the encoder and the FiLM projections once,
+measures the machine's limits (fp32 matmul rate; read bandwidth over a buffer the size of the weights) at
+its start, before training and at its end, and takes the best of each for the floors (a slow moment
+cannot lower a ratio). Each figure gets its floor: the FLOP floor for training, and for batch-1 inference
+the weight-streaming floor: the bytes of weights the fast path must read per chunk (the encoder and the FiLM projections once,
 each denoiser step's weights ten times, counted by :func:`model_stats.weight_bytes_read`) over the measured
 read bandwidth.
 """
@@ -263,11 +264,17 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         say(f"building {name}")
         built[name] = _make(name, task, points, device)
     weight_bytes = {n: 4 * sum(p.numel() for p in pol.model.parameters()) for n, pol in built.items()}
-    gflops = matmul_gflops(device=device)
-    bandwidth = read_bandwidth_gbs(max(weight_bytes.values()), device=device)
-    out["limits"] = {"matmul_gflops_fp32": gflops, "read_bandwidth_gbs": bandwidth,
-                     "bandwidth_buffer_mb": max(weight_bytes.values()) / 2**20}
-    say(f"machine: {gflops:.0f} GFLOP/s fp32 matmul, {bandwidth:.1f} GB/s read")
+    limit_samples: dict[str, list[float]] = {"matmul_gflops_fp32": [], "read_bandwidth_gbs": []}
+
+    def measure_limits(when: str) -> None:
+        # at the start, before training and at the end: a shared machine's speed drifts, and the floors use
+        # the best of these, so a slow moment at the start cannot lower a ratio
+        limit_samples["matmul_gflops_fp32"].append(matmul_gflops(device=device))
+        limit_samples["read_bandwidth_gbs"].append(read_bandwidth_gbs(max(weight_bytes.values()), device=device))
+        say(f"machine ({when}): {limit_samples['matmul_gflops_fp32'][-1]:.0f} GFLOP/s fp32 matmul, "
+            f"{limit_samples['read_bandwidth_gbs'][-1]:.1f} GB/s read")
+
+    measure_limits("start")
 
     fast = fast_backends(device)
     reduced = reduced_precision_modes(device)
@@ -280,11 +287,7 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         # training FLOPs: per sample the encoder over To clouds and one denoiser call, forward ×3 for
         # forward + backward (taps over padding excluded); every counted op is linear in the batch
         entry["flops_per_train_step"] = 3 * train_batch * (fl["flops_encoder"] + fl["flops_computed_per_denoiser_call"])
-        entry["train_step_floor_ms"] = entry["flops_per_train_step"] / (gflops * 1e9) * 1e3
-        wb = entry["weight_bytes"] = chunk_weight_bytes(pol.eval())
-        entry["chunk_floor_ms"] = wb["per_chunk"] / (bandwidth * 1e9) * 1e3
-        entry["chunk_floor_all_weights_ms"] = wb["per_chunk_all_weights"] / (bandwidth * 1e9) * 1e3
-        entry["chunk_flop_floor_ms"] = fl["flops_computed_per_chunk"] / (gflops * 1e9) * 1e3
+        entry["weight_bytes"] = chunk_weight_bytes(pol.eval())
 
     # inference: interleaved rounds over policies × {eager, fast, onnx} × batch sizes
     timers = {}
@@ -318,7 +321,6 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         best = min(fast, key=lambda m: cm[f"{m}_p50"])  # the fast path is the best of the fp32 backends
         cm["fast_backend"] = best
         cm["fast_p50"], cm["fast_p95"] = cm[f"{best}_p50"], cm[f"{best}_p95"]
-        e["chunk_fast_over_floor"] = cm["fast_p50"] / e["chunk_floor_ms"]
         e["chunk_fast_speedup"] = cm["eager_p50"] / cm["fast_p50"]
         for mode in reduced:
             precision = mode.partition("_")[2]
@@ -331,6 +333,7 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
     # needs ~3 GB)
     timers.clear()
     gc.collect()
+    measure_limits("before training")
     for name, pol in built.items():
         say(f"training step: {name}")
         step = TrainStep(pol, train_batch, device)
@@ -343,10 +346,21 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         e["train_step_parts_ms"] = {k: statistics.median(p[k] for p in parts) * 1e3
                                     for k in ("forward", "backward", "optimizer", "ema")}
         e["train_encoder_share"] = enc * 1e3 / (e["train_step_parts_ms"]["forward"] + e["train_step_parts_ms"]["backward"])
-        e["train_step_over_floor"] = e["train_step_ms"] / e["train_step_floor_ms"]
         e.update(mem)
         del step
         pol.zero_grad(set_to_none=True)
+    measure_limits("end")
+    gflops, bandwidth = max(limit_samples["matmul_gflops_fp32"]), max(limit_samples["read_bandwidth_gbs"])
+    out["limits"] = {"matmul_gflops_fp32": gflops, "read_bandwidth_gbs": bandwidth,
+                     "bandwidth_buffer_mb": max(weight_bytes.values()) / 2**20, "samples": limit_samples}
+    for e in out["policies"].values():
+        wb = e["weight_bytes"]
+        e["train_step_floor_ms"] = e["flops_per_train_step"] / (gflops * 1e9) * 1e3
+        e["train_step_over_floor"] = e["train_step_ms"] / e["train_step_floor_ms"]
+        e["chunk_floor_ms"] = wb["per_chunk"] / (bandwidth * 1e9) * 1e3
+        e["chunk_floor_all_weights_ms"] = wb["per_chunk_all_weights"] / (bandwidth * 1e9) * 1e3
+        e["chunk_flop_floor_ms"] = e["flops_computed_per_chunk"] / (gflops * 1e9) * 1e3
+        e["chunk_fast_over_floor"] = e["chunk_ms"]["fast_p50"] / e["chunk_floor_ms"]
     ref_name = "dp3" if "dp3" in built else next((n for n in built if n.startswith("dp3")), None)
     if ref_name is not None:
         out["reference"] = ref_name
