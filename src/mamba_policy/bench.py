@@ -390,7 +390,9 @@ def markdown_table(res: dict) -> str:
     int8 = any("int8_action_err_max" in e for e in res["policies"].values())
     lines = [f"Device: {res['device_name']} ({res['device']}), {res['threads']} threads, torch {res['torch']}; "
              f"task {res['task']}, {res['points']} points; fp32 matmul {lim['matmul_gflops_fp32']:.0f} GFLOP/s, "
-             f"read bandwidth {lim['read_bandwidth_gbs']:.1f} GB/s.", "",
+             f"read bandwidth {lim['read_bandwidth_gbs']:.1f} GB/s"
+             + (f" (best of {len(lim['samples']['read_bandwidth_gbs'])} measurements in the run)." if "samples" in lim else "."),
+             "",
              "| policy | denoiser params | GMACs / call | train step ms (floor) | encoder share | train peak MB | "
              "chunk ms eager p50 | fast p50 / p95 (floor) | fast backend | per env b8 / b32 |"
              + (" int8 p50 (max action error) |" if int8 else ""),
