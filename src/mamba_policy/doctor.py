@@ -41,6 +41,30 @@ def _mamba_ssm():
     return "CUDA selective scan available"
 
 
+def _inference_backends():
+    """Which fast samplers this install can run (all optional: PyTorch's FastSampler always works)."""
+    import importlib.util
+
+    have = lambda m: importlib.util.find_spec(m) is not None  # noqa: E731
+    parts, missing = ["torch"], []
+    if have("onnx") and have("onnxruntime"):
+        parts.append("onnx")
+    else:
+        missing.append("onnx")
+    if have("onnx") and have("openvino"):
+        import openvino
+
+        devices = openvino.Core().available_devices
+        if "CPU" not in devices:
+            raise RuntimeError(f"openvino is installed but has no CPU plugin (devices: {devices})")
+        parts.append("openvino (+ int8 weights)" if have("nncf") else "openvino")
+        missing += [] if have("nncf") else ["int8"]
+    else:
+        missing += ["openvino", "int8"]
+    hint = f"; pip install 'mamba-policy[{','.join(missing)}]' for the others" if missing else ""
+    return "eval --inference " + " | ".join(parts) + hint
+
+
 def _render():
     os.environ.setdefault("MUJOCO_GL", "egl")
     import mujoco
@@ -92,6 +116,7 @@ def run_doctor() -> int:
         ("diffusers", _module("diffusers")),
         ("safetensors", _module("safetensors")),
         ("mamba_ssm (optional)", _mamba_ssm),
+        ("inference backends", _inference_backends),
         ("mujoco", _module("mujoco")),
         ("headless rendering", _render),
         ("metaworld", _metaworld),
@@ -113,6 +138,6 @@ def run_doctor() -> int:
 
 def add_cli(sub) -> None:
     p = sub.add_parser("doctor", help="diagnose the install and headless rendering",
-                       description="Check torch, the optional CUDA kernels, MuJoCo headless rendering (EGL), "
+                       description="Check torch, the optional CUDA kernels and inference backends, MuJoCo headless rendering (EGL), "
                        "MetaWorld, fpsample, zarr and video encoding, and print a fix for each failure.")
     p.set_defaults(func=lambda args: run_doctor())
