@@ -74,3 +74,22 @@ def test_second_backward_through_the_encoder_is_refused_clearly():
     out.backward(retain_graph=True)
     with pytest.raises(RuntimeError, match="backward ran twice"):
         out.backward()
+
+
+def test_encoder_trains_under_mixed_precision():
+    """Under autocast the PointNet's training path stays in fp32 (its backward multiplies the saved fp32
+    activations with the weights): the same values and gradients as without autocast."""
+    torch.manual_seed(0)
+    mlp = DP3Encoder(9).point_encoder.mlp
+    pc = torch.rand(3, 100, 3)
+    ref = encoders.max_pool_points(mlp, pc)
+    ref.square().sum().backward()
+    want = [p.grad.clone() for p in mlp.parameters()]
+    mlp.zero_grad()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert mlp(pc).dtype == torch.bfloat16  # autocast is on for the plain layers
+        out = encoders.max_pool_points(mlp, pc)
+    out.square().sum().backward()
+    torch.testing.assert_close(out, ref)
+    for p, w in zip(mlp.parameters(), want):
+        torch.testing.assert_close(p.grad, w)

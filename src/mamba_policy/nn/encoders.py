@@ -81,6 +81,31 @@ def _per_layer(spec: list, flat, with_norm: int, without: int) -> list[tuple]:
     return out
 
 
+def _forward_chunks(flat: Tensor, P: int, rows: int, spec: list, layers: list):
+    """The pooled values of each chunk of ``rows`` points, and per chunk the kept rows, each winner's row
+    among them, and the kept rows' activations (per layer: input[, LayerNorm input, mean, rstd])."""
+    pooled, chunks = [], []
+    for start in range(0, flat.shape[0], rows):
+        a, acts = flat[start:start + rows], []
+        for (eps, relu), w in zip(spec, layers):
+            h = F.linear(a, w[0], w[1])
+            if eps is None:
+                acts.append((a,))
+            else:  # the backward needs the LayerNorm's input and statistics
+                z = h
+                h, mean, rstd = torch.native_layer_norm(z, (z.shape[-1],), w[2], w[3], eps)
+                acts.append((a, z, mean, rstd))
+            a = torch.relu_(h) if relu else h
+        best, winner = a.view(-1, P, a.shape[-1]).max(dim=1)  # (n, F): each channel's value and point
+        n = best.shape[0]
+        chosen = torch.zeros(n, P, dtype=torch.bool, device=a.device).scatter_(1, winner, True).view(-1)
+        idx = chosen.nonzero().squeeze(1)
+        row = (chosen.cumsum(0) - 1).view(n, P).gather(1, winner)  # each winner's row among the kept
+        chunks.append((idx + start, row, [tuple(t.index_select(0, idx) for t in act) for act in acts]))
+        pooled.append(best)
+    return pooled, chunks
+
+
 class _WinnersMaxPool(torch.autograd.Function):
     """max over points of a Linear [→ LayerNorm] [→ ReLU] chain (``spec``: per layer the LayerNorm's eps
     or None, and whether a ReLU follows), in chunks of ``rows`` points. Each chunk keeps the activations
@@ -90,25 +115,10 @@ class _WinnersMaxPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, flat: Tensor, P: int, rows: int, spec: list, *params: Tensor) -> Tensor:
         layers = _per_layer(spec, params, 4, 2)  # weight, bias[, LayerNorm weight, bias]
-        pooled, chunks = [], []
-        for start in range(0, flat.shape[0], rows):
-            a, acts = flat[start:start + rows], []
-            for (eps, relu), w in zip(spec, layers):
-                h = F.linear(a, w[0], w[1])
-                if eps is None:
-                    acts.append((a,))
-                else:  # the backward needs the LayerNorm's input and statistics
-                    z = h
-                    h, mean, rstd = torch.native_layer_norm(z, (z.shape[-1],), w[2], w[3], eps)
-                    acts.append((a, z, mean, rstd))
-                a = torch.relu_(h) if relu else h
-            best, winner = a.view(-1, P, a.shape[-1]).max(dim=1)  # (n, F): each channel's value and point
-            n = best.shape[0]
-            chosen = torch.zeros(n, P, dtype=torch.bool, device=a.device).scatter_(1, winner, True).view(-1)
-            idx = chosen.nonzero().squeeze(1)
-            row = (chosen.cumsum(0) - 1).view(n, P).gather(1, winner)  # each winner's row among the kept
-            chunks.append((idx + start, row, [tuple(t.index_select(0, idx) for t in act) for act in acts]))
-            pooled.append(best)
+        # under mixed precision (autocast) the encoder stays in its weights' dtype: the hand-written
+        # backward multiplies the saved activations with those weights
+        with torch.autocast(flat.device.type, enabled=False):
+            pooled, chunks = _forward_chunks(flat.to(params[0].dtype), P, rows, spec, layers)
         ctx.spec, ctx.chunks, ctx.n_rows = spec, chunks, flat.shape[0]
         ctx.save_for_backward(*params)
         return torch.cat(pooled)
