@@ -289,7 +289,7 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         entry["flops_per_train_step"] = 3 * train_batch * (fl["flops_encoder"] + fl["flops_computed_per_denoiser_call"])
         entry["weight_bytes"] = chunk_weight_bytes(pol.eval())
 
-    # inference: interleaved rounds over policies × {eager, fast, onnx} × batch sizes
+    # inference: interleaved rounds over policies × {eager, each backend, int8} × batch sizes (eager only at 8, 32)
     timers = {}
     for name, pol in built.items():
         pol.eval()
