@@ -21,20 +21,18 @@ import contextlib
 import logging
 import statistics
 import sys
-import time
 
 import torch
 
 from mamba_policy.bench import _chunk_inputs, _make, action_error
-from mamba_policy.deploy.openvino_sampler import OpenVinoSampler, infer_request
+from mamba_policy.deploy.openvino_sampler import OpenVinoSampler, compile_cpu
+from step_runtimes import block_ms  # this folder is on sys.path when the script runs
 
 
 def _bf16_request(path, threads):
     import openvino as ov
 
-    compiled = ov.Core().compile_model(str(path), "CPU", {
-        "INFERENCE_PRECISION_HINT": "bf16", "PERFORMANCE_HINT": "LATENCY",
-        "INFERENCE_NUM_THREADS": str(threads), "NUM_STREAMS": "1"})
+    compiled = compile_cpu(ov.Core(), str(path), threads, arithmetic="bf16")
     return compiled, compiled.create_infer_request()
 
 
@@ -50,9 +48,7 @@ def _int4_request(path, threads):
             # the dt projections (8-32 inputs) are narrower than a group: they stay fp32 (convs: int8)
             advanced_parameters=nncf.AdvancedCompressionParameters(
                 group_size_fallback_mode=nncf.GroupSizeFallbackMode.IGNORE))
-    compiled = core.compile_model(model, "CPU", {
-        "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY",
-        "INFERENCE_NUM_THREADS": str(threads), "NUM_STREAMS": "1"})
+    compiled = compile_cpu(core, model, threads)
     return compiled, compiled.create_infer_request()
 
 
@@ -68,17 +64,6 @@ class _Variant(OpenVinoSampler):
         compiled, request = self._make(path, self.threads)
         self.effective_precision = compiled.get_property("INFERENCE_PRECISION_HINT").to_string()
         return request
-
-
-def _block_ms(fn, per_block: int = 8) -> list[float]:
-    """Times of ``per_block`` calls after two untimed ones (the previous variant's threads may still spin)."""
-    fn(), fn()
-    times = []
-    for _ in range(per_block):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return times
 
 
 def main() -> None:
@@ -103,7 +88,7 @@ def main() -> None:
         samples = {name: [] for name in variants}
         for _ in range(args.blocks):  # blocks interleaved across variants, so drift hits all alike
             for name, call in calls.items():
-                samples[name].append(_block_ms(call))
+                samples[name].append(block_ms(call, 8))
     rows = []
     for name, runner in variants.items():
         err = action_error(policy, runner) if runner is not policy else {"max": 0.0, "mean": 0.0}

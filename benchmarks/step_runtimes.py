@@ -30,15 +30,19 @@ from mamba_policy.deploy.openvino_sampler import infer_request
 SHAPES = [(512, 128), (1024, 256), (512, 512), (2048, 512), (1024, 1024)]  # (out, in), as nn.Linear
 
 
-def _median_ms(fn, blocks: int, per_block: int = 10) -> float:
+def block_ms(fn, per_block: int = 10) -> list[float]:
+    """Times (ms) of ``per_block`` calls after two untimed ones (the previous runtime's threads may still spin)."""
+    fn(), fn()
     times = []
-    for _ in range(blocks):
-        fn(), fn()
-        for _ in range(per_block):
-            t0 = time.perf_counter()
-            fn()
-            times.append(time.perf_counter() - t0)
-    return statistics.median(times) * 1e3
+    for _ in range(per_block):
+        t0 = time.perf_counter()
+        fn()
+        times.append((time.perf_counter() - t0) * 1e3)
+    return times
+
+
+def _median_ms(fn, blocks: int, per_block: int = 10) -> float:
+    return statistics.median(t for _ in range(blocks) for t in block_ms(fn, per_block))
 
 
 def _chain_onnx(weights: list[np.ndarray], path: Path) -> None:

@@ -64,10 +64,15 @@ def infer_request(path: str | os.PathLike, threads: int, precision: str = "fp32"
         nncf = _require_nncf()
         with contextlib.redirect_stdout(sys.stderr):  # its progress bar is not output
             model = nncf.compress_weights(model, mode=nncf.CompressWeightsMode.INT8_SYM)
-    compiled = core.compile_model(model, "CPU", {
-        "INFERENCE_PRECISION_HINT": "f32", "PERFORMANCE_HINT": "LATENCY",
+    return compile_cpu(core, model, threads).create_infer_request()
+
+
+def compile_cpu(core, model, threads: int, arithmetic: str = "f32"):
+    """``model`` compiled for OpenVINO's CPU plugin in latency mode, one stream, ``threads`` threads, with
+    ``arithmetic`` pinned ("f32"; OpenVINO would pick bf16 on CPUs that have it)."""
+    return core.compile_model(model, "CPU", {
+        "INFERENCE_PRECISION_HINT": arithmetic, "PERFORMANCE_HINT": "LATENCY",
         "INFERENCE_NUM_THREADS": str(threads), "NUM_STREAMS": "1"})
-    return compiled.create_infer_request()
 
 
 class OpenVinoSampler(ExportedStepSampler):
