@@ -44,6 +44,12 @@ INFERENCE_BACKENDS = ("torch", "onnx", "openvino")
 INFERENCE_PRECISIONS = ("fp32", "int8")  # int8: weights only, OpenVINO only
 
 
+def check_precision(precision: str) -> str:
+    if precision not in INFERENCE_PRECISIONS:
+        raise ValueError(f"unknown precision {precision!r}; choose one of {INFERENCE_PRECISIONS}")
+    return precision
+
+
 class DiffusionPolicy(nn.Module):
     def __init__(self, config: PolicyConfig, normalizer: LinearNormalizer | None = None) -> None:
         super().__init__()
@@ -203,9 +209,7 @@ class DiffusionPolicy(nn.Module):
         fastest on Intel CPUs). In fp32 all return the eager policy's actions within 1e-4.
         ``precision="int8"`` (OpenVINO only, the ``int8`` extra) stores the weights as int8: faster at
         batch 1, with actions that differ from the eager policy's (``mamba-policy bench`` reports by how much)."""
-        if precision not in INFERENCE_PRECISIONS:
-            raise ValueError(f"unknown precision {precision!r}; choose one of {INFERENCE_PRECISIONS}")
-        if precision != "fp32" and backend != "openvino":
+        if check_precision(precision) != "fp32" and backend != "openvino":
             raise ValueError(f"precision {precision!r} needs the openvino backend, not {backend!r}")
         if backend == "torch":
             return FastSampler(self)

@@ -27,7 +27,7 @@ import os
 import sys
 from pathlib import Path
 
-from ..policy import INFERENCE_PRECISIONS
+from ..policy import check_precision
 from .onnx_sampler import ExportedStepSampler
 
 
@@ -46,12 +46,6 @@ def _require_nncf():
         raise ImportError("int8 weights need the int8 extra (NNCF): pip install 'mamba-policy[int8]'") from e
     nncf.set_log_level(logging.ERROR)  # keep its progress bar, drop the per-layer statistics table
     return nncf
-
-
-def check_precision(precision: str) -> str:
-    if precision not in INFERENCE_PRECISIONS:
-        raise ValueError(f"unknown precision {precision!r}; choose one of {INFERENCE_PRECISIONS}")
-    return precision
 
 
 def infer_request(path: str | os.PathLike, threads: int, precision: str = "fp32"):
