@@ -43,26 +43,19 @@ def _mamba_ssm():
 
 def _inference_backends():
     """Which fast samplers this install can run (all optional: PyTorch's FastSampler always works)."""
-    import importlib.util
+    from .bench import fast_backends, reduced_precision_modes
 
-    have = lambda m: importlib.util.find_spec(m) is not None  # noqa: E731
-    parts, missing = ["torch"], []
-    if have("onnx") and have("onnxruntime"):
-        parts.append("onnx")
-    else:
-        missing.append("onnx")
-    if have("onnx") and have("openvino"):
+    backends, int8 = fast_backends("cpu"), bool(reduced_precision_modes("cpu"))
+    if "openvino" in backends:
         import openvino
 
         devices = openvino.Core().available_devices
         if "CPU" not in devices:
             raise RuntimeError(f"openvino is installed but has no CPU plugin (devices: {devices})")
-        parts.append("openvino (+ int8 weights)" if have("nncf") else "openvino")
-        missing += [] if have("nncf") else ["int8"]
-    else:
-        missing += ["openvino", "int8"]
+    missing = [b for b in ("onnx", "openvino") if b not in backends] + ([] if int8 else ["int8"])
+    shown = [b + (" (+ int8 weights)" if b == "openvino" and int8 else "") for b in backends]
     hint = f"; pip install 'mamba-policy[{','.join(missing)}]' for the others" if missing else ""
-    return "eval --inference " + " | ".join(parts) + hint
+    return "eval --inference " + " | ".join(shown) + hint
 
 
 def _render():
