@@ -59,7 +59,7 @@ def _scan_inputs(b=2, L=5, c=3, n=4, dtype=torch.float64):
     return [t.requires_grad_() for t in (x, dt, A, B, C, D)]
 
 
-@pytest.mark.parametrize("L", [1, 5])
+@pytest.mark.parametrize("L", [1, 2, 5])  # one step, the two-step closed form, the loop
 def test_selective_scan_gradcheck(L):
     assert torch.autograd.gradcheck(lambda *a: selective_scan(*a), _scan_inputs(L=L))
 
@@ -133,9 +133,28 @@ def test_mamba1_equals_independent_reference(L):
         torch.testing.assert_close(m(u), _naive_mamba(m, u), atol=1e-5, rtol=1e-4)
 
 
-def test_unbind_scan_equals_naive_indexing_scan():
-    x, dt, A, B, C, D = [t.detach() for t in _scan_inputs(L=16, dtype=torch.float32)]
+@pytest.mark.parametrize("L", [2, 16])
+def test_scan_equals_naive_indexing_scan(L):
+    x, dt, A, B, C, D = [t.detach() for t in _scan_inputs(L=L, dtype=torch.float32)]
     torch.testing.assert_close(selective_scan(x, dt, A, B, C, D), naive_selective_scan(x, dt, A, B, C, D))
+
+
+@pytest.mark.parametrize("L", [2, 4])
+def test_training_scan_gradients_equal_autograd_of_naive_scan(L):
+    """The hand-written backwards (two-step closed form, loop) against autograd through the textbook scan,
+    at float32 and the widths the UNet uses, where a wrong index would not hide in gradcheck's tiny sizes."""
+    g = torch.Generator().manual_seed(3)
+    b, c, n = 4, 64, 16
+    x, B, C = (torch.randn(b, L, k, generator=g) for k in (c, n, n))
+    dt = torch.rand(b, L, c, generator=g) * 0.2 + 0.01
+    A = -torch.rand(c, n, generator=g) * 16
+    D = torch.randn(c, generator=g)
+    ins = [t.requires_grad_() for t in (x, dt, A, B, C, D)]
+    gy = torch.randn(b, L, c, generator=g)
+    ours = torch.autograd.grad(selective_scan(*ins), ins, gy)
+    ref = torch.autograd.grad(naive_selective_scan(*ins), ins, gy)
+    for name, a, r in zip("x dt A B C D".split(), ours, ref):
+        torch.testing.assert_close(a, r, rtol=1e-4, atol=1e-4 * r.abs().max().item(), msg=name)
 
 
 def test_mamba1_parameters_match_mamba_ssm_layout():

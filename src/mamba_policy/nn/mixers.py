@@ -50,8 +50,10 @@ def selective_scan(
     if L == 1 and state is None and not return_state:
         # One step from a zero state: h = dt·x⊗B, so y = dt·x·(B·C) without building h.
         y = dtx * (B * C).sum(-1, keepdim=True)
-    elif state is None and not return_state and torch.is_grad_enabled() and any(
-            t.requires_grad for t in (x, dt, A, B, C)):
+    elif L == 2 and state is None and not return_state:
+        # two steps from a zero state in closed form: one (b, c, n) decay tensor instead of four states
+        y = _TwoStepScan.apply(dtx, dt, A, B, C) if _needs_grad(dtx, dt, A, B, C) else _two_steps(dtx, dt, A, B, C)[0]
+    elif state is None and not return_state and _needs_grad(dtx, dt, A, B, C):
         y = _ZeroStateScan.apply(dtx, dt, A, B, C)  # training: the same scan with a hand-written backward
     else:
         h = state
@@ -64,6 +66,64 @@ def selective_scan(
     if D is not None:
         y = y + x * D
     return (y, h) if return_state else y
+
+
+def _needs_grad(*tensors: Tensor) -> bool:
+    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
+
+
+def _two_steps(u: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor):
+    """The scan over two steps from a zero state, written out: with E = exp(dt₁·A) (b, c, n),
+    y₀ = u₀·(B₀·C₀) and y₁ = u₁·(B₁·C₁) + u₀·(E @ (C₁⊙B₀)). Returns y and what the backward needs."""
+    u0, u1 = u.unbind(1)
+    B0, B1 = B.unbind(1)
+    C0, C1 = C.unbind(1)
+    s0, s1 = (B0 * C0).sum(-1, keepdim=True), (B1 * C1).sum(-1, keepdim=True)
+    v = C1 * B0
+    E = torch.mul(dt[:, 1].unsqueeze(-1), A).exp_()
+    q = torch.bmm(E, v.unsqueeze(-1)).squeeze(-1)
+    y = torch.stack([u0 * s0, torch.addcmul(u1 * s1, u0, q)], dim=1)
+    return y, (E, q, s0, s1, v)
+
+
+class _TwoStepScan(torch.autograd.Function):
+    """:func:`_two_steps` with its backward: about half the time of the general loop's at the UNet's
+    length-2 level, where the state tensors are largest (the widest channels with L > 1). Checked
+    against autograd by gradcheck."""
+
+    @staticmethod
+    def forward(ctx, u: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
+        y, saved = _two_steps(u, dt, A, B, C)
+        ctx.save_for_backward(u, dt[:, 1], A, B, C, *saved)
+        return y
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, gy: Tensor):
+        u, dt1, A, B, C, E, q, s0, s1, v = ctx.saved_tensors
+        u0, u1 = u.unbind(1)
+        B0, B1 = B.unbind(1)
+        C0, C1 = C.unbind(1)
+        g0, g1 = gy.unbind(1)
+        gu = torch.stack([torch.addcmul(g0 * s0, g1, q), g1 * s1], dim=1)
+        gs0, gs1 = (g0 * u0).sum(-1, keepdim=True), (g1 * u1).sum(-1, keepdim=True)
+        gq = g1 * u0
+        gv = torch.bmm(gq.unsqueeze(1), E).squeeze(1)  # adjoint of C₁⊙B₀
+        gB = torch.stack([torch.addcmul(gs0 * C0, gv, C1), gs1 * C1], dim=1)
+        gC = torch.stack([gs0 * B0, torch.addcmul(gs1 * B1, gv, B0)], dim=1)
+        g_arg = (E * v.unsqueeze(1)).mul_(gq.unsqueeze(-1))  # adjoint of dt₁·A
+        gdt = torch.stack([torch.zeros_like(dt1), _sum_n_times(g_arg, A)], dim=1)
+        return gu, gdt, _sum_b_times(g_arg, dt1), gB, gC
+
+
+def _sum_n_times(g: Tensor, A: Tensor) -> Tensor:
+    """Σₙ g[b, c, n]·A[c, n] → (b, c), as a batched matmul over c: no (b, c, n) temporary."""
+    return torch.bmm(g.transpose(0, 1), A.unsqueeze(-1)).squeeze(-1).t()
+
+
+def _sum_b_times(g: Tensor, w: Tensor) -> Tensor:
+    """Σ_b g[b, c, n]·w[b, c] → (c, n), likewise."""
+    return torch.bmm(g.permute(1, 2, 0), w.t().unsqueeze(-1)).squeeze(-1)
 
 
 class _ZeroStateScan(torch.autograd.Function):
@@ -109,11 +169,10 @@ class _ZeroStateScan(torch.autograd.Function):
             gu[:, t] = torch.bmm(gh, B[:, t].unsqueeze(-1)).squeeze(-1)
             gB[:, t] = torch.bmm(u[:, t].unsqueeze(1), gh).squeeze(1)
             if t > 0:
-                decay = decays[t - 1]
-                g_arg = gh * hs[t - 1] * decay  # adjoint of dt_t·A
-                gdt[:, t] = (g_arg * A).sum(-1)
-                gA += (g_arg * dt[:, t].unsqueeze(-1)).sum(0)
-                gh = gh * decay
+                gh = gh.mul_(decays[t - 1])  # gh is this loop's own tensor (contrib, then sums into it)
+                g_arg = gh * hs[t - 1]  # adjoint of dt_t·A
+                gdt[:, t] = _sum_n_times(g_arg, A)
+                gA.add_(_sum_b_times(g_arg, dt[:, t]))
         return gu, gdt, gA, gB, gC
 
 
