@@ -1,5 +1,6 @@
 import pytest
 import torch
+import torch.nn.functional as F
 
 from mamba_policy.config import load_policy_config
 from mamba_policy.model_stats import build_on_meta, count_flops, count_params
@@ -141,3 +142,43 @@ def test_same_conv_inference_copy_follows_weight_updates():
         second = conv(x)
     torch.testing.assert_close(second, torch.nn.functional.conv1d(x, conv.weight, conv.bias, padding=2))
     assert not torch.allclose(first, second)
+
+
+@pytest.mark.parametrize("kind,L", [("down", 2), ("down", 4), ("up", 1), ("up", 2), ("residual", 1), ("residual", 2),
+                                    ("same", 1), ("same", 2)])
+@pytest.mark.parametrize("grad", [True, False])
+def test_short_convs_equal_torch_convs(kind, L, grad):
+    """The UNet's convs at the horizon's short lengths (one matmul over the flattened input where that
+    pays, see short_conv) give torch's conv values and, under autograd, its gradients."""
+    from mamba_policy.nn.blocks import Downsample1d, SameConv1d, Upsample1d
+
+    torch.manual_seed(L)
+    conv = {"down": lambda: Downsample1d(6), "up": lambda: Upsample1d(6),
+            "residual": lambda: SameConv1d(5, 7, 1), "same": lambda: SameConv1d(5, 7, 5, padding=2)}[kind]()
+    torch_conv = F.conv_transpose1d if kind == "up" else F.conv1d
+    x = torch.randn(3, conv.in_channels, L, requires_grad=grad)
+    with torch.set_grad_enabled(grad):
+        ref = torch_conv(x, conv.weight, conv.bias, stride=conv.stride, padding=conv.padding)
+        got = conv(x)
+    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
+    if grad:
+        g = torch.randn_like(ref)
+        for a, b in zip(torch.autograd.grad(got, [x, conv.weight, conv.bias], g),
+                        torch.autograd.grad(ref, [x, conv.weight, conv.bias], g)):
+            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
+
+
+def test_short_conv_matrix_places_each_tap():
+    """conv_matrix's blocks: the downsampling conv at length 2 reads taps 1 and 2, the upsampling one at
+    length 1 writes taps 1 and 2, and a same conv at length 2 holds three taps with the centre twice."""
+    from mamba_policy.nn.blocks import conv_matrix
+
+    w = torch.arange(2 * 3 * 4, dtype=torch.float32).view(2, 3, 4)  # (c_out | c_in, c_in | c_out, k)
+    down = conv_matrix(w[:, :, :3], L=2, stride=2, padding=1)  # (2·1, 3·2): input step s uses tap s + 1
+    torch.testing.assert_close(down.view(2, 3, 2), w[:, :, 1:3])
+    up = conv_matrix(w, L=1, stride=2, padding=1, transposed=True)  # (3·2, 2·1): output step t uses tap t + 1
+    torch.testing.assert_close(up.view(3, 2, 2), w[:, :, 1:3].permute(1, 2, 0))
+    same = conv_matrix(w[:, :, :3], L=2, stride=1, padding=1).view(2, 2, 3, 2)  # (o, t, i, s): tap s − t + 1
+    for t in range(2):
+        for s in range(2):
+            torch.testing.assert_close(same[:, t, :, s], w[:, :, s - t + 1])
