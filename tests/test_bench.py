@@ -12,8 +12,8 @@ def test_bench_reports_every_figure_with_its_floor(tmp_path):
                     rounds=1, train_rounds=1, progress=False)
     lim = res["limits"]
     assert lim["matmul_gflops_fp32"] > 0 and lim["read_bandwidth_gbs"] > 0
-    for key in ("matmul_gflops_fp32", "read_bandwidth_gbs"):  # measured three times, the best one used
-        assert len(lim["samples"][key]) == 3 and lim[key] == max(lim["samples"][key])
+    for key in ("matmul_gflops_fp32", "read_bandwidth_gbs"):  # measured three times and once per timed figure
+        assert len(lim["samples"][key]) == 3 and lim[key] >= max(lim["samples"][key])
     for name, e in res["policies"].items():
         for key in ("params", "macs_per_denoiser_call", "train_step_ms", "train_step_floor_ms", "train_peak_mem_mb",
                     "chunk_ms", "chunk_floor_ms", "vs_dp3"):
@@ -24,6 +24,15 @@ def test_bench_reports_every_figure_with_its_floor(tmp_path):
         # the fast path reads the FiLM projections once per chunk and skips conv taps over padding
         assert wb["per_chunk"] < wb["per_chunk_all_weights"]
         assert 0 < e["train_encoder_share"] < 1
+        # paired floors: one probe per timed step / chunk; the ratio is the median of the paired ratios, and
+        # the strict ratio against the run's best limit is never the smaller one
+        assert len(e["train_paired_gflops"]) == 1 and len(e["chunk_paired_read_gbs"]) == 1
+        assert e["train_step_over_floor"] == pytest.approx(e["train_step_ms"] / e["train_step_floor_ms"])
+        assert e["train_step_floor_ms"] == pytest.approx(e["flops_per_train_step"] / e["train_paired_gflops"][0] / 1e6)
+        assert e["chunk_floor_ms"] == pytest.approx(wb["per_chunk"] / e["chunk_paired_read_gbs"][0] / 1e6)
+        assert e["train_paired_gflops"][0] <= lim["matmul_gflops_fp32"]
+        assert e["train_step_over_best_floor"] >= e["train_step_over_floor"] * (1 - 1e-9)
+        assert e["chunk_fast_over_best_floor"] >= e["chunk_fast_over_floor"] * (1 - 1e-9)
         if importlib.util.find_spec("nncf"):  # the int8 extra: timed beside fp32, never the fast path
             assert c["openvino_int8_p50"] > 0 and c["fast_backend"] in ("torch", "onnx", "openvino")
             assert 0 < e["int8_action_err_mean"] <= e["int8_action_err_max"] < 0.1

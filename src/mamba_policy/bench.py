@@ -2,12 +2,17 @@
 
 Everything is measured in one process and in interleaved rounds (each round times every policy once,
 after one untimed call), and medians are reported, because a shared machine's speed drifts. The same run
-measures the machine's limits (fp32 matmul rate; read bandwidth over a buffer the size of the weights) at
-its start, before training and at its end, and takes the best of each for the floors (a slow moment
-cannot lower a ratio). Each figure gets its floor: the FLOP floor for training, and for batch-1 inference
-the weight-streaming floor: the bytes of weights the fast path must read per chunk (the encoder and the FiLM projections once,
-each denoiser step's weights ten times, counted by :func:`model_stats.weight_bytes_read`) over the measured
-read bandwidth.
+measures the machine's limits (fp32 matmul rate; read bandwidth over a buffer the size of the weights),
+and each figure gets its floor: the FLOP floor for training, and for batch-1 inference the
+weight-streaming floor: the bytes of weights the fast path must read per chunk (the encoder and the FiLM
+projections once, each denoiser step's weights ten times, counted by :func:`model_stats.weight_bytes_read`)
+over the measured read bandwidth.
+
+Ratios to the floors are paired: each timed training step and each timed chunk follows its own short
+probe of the limit (best of two), its ratio is taken against that, and the median of those ratios is
+reported (``*_over_floor``), so a minute in which the machine is slow slows the probe with the work.
+The limits measured at the start, before training and at the end are kept too, and the ratios against
+the best of them (the strictest reading) are reported beside (``*_over_best_floor``).
 """
 
 from __future__ import annotations
@@ -43,9 +48,11 @@ def matmul_gflops(n: int = 2048, repeats: int = 5, device: str = "cpu") -> float
     return 2 * n**3 / min(times[1:]) / 1e9  # the best repeat: a limit, not a typical speed
 
 
-def read_bandwidth_gbs(nbytes: int, repeats: int = 5, device: str = "cpu") -> float:
-    """Bytes per second of a full read (a sum) over a buffer of ``nbytes``."""
-    buf = torch.ones(max(1, nbytes // 4), device=device)
+def read_bandwidth_gbs(nbytes: int, repeats: int = 5, device: str = "cpu", buf: torch.Tensor | None = None) -> float:
+    """Bytes per second of a full read (a sum) over a buffer of ``nbytes`` (or over ``buf``, kept by a
+    caller that probes often, since allocating and faulting in the buffer takes longer than reading it)."""
+    if buf is None:
+        buf = torch.ones(max(1, nbytes // 4), device=device)
     times = []
     for _ in range(repeats + 1):
         _sync(device)
@@ -53,7 +60,12 @@ def read_bandwidth_gbs(nbytes: int, repeats: int = 5, device: str = "cpu") -> fl
         buf.sum()
         _sync(device)
         times.append(time.perf_counter() - t0)
-    return buf.numel() * 4 / min(times[1:]) / 1e9
+    return buf.numel() * buf.element_size() / min(times[1:]) / 1e9
+
+
+def _paired(times_ms: list[float], floors_ms: list[float]) -> tuple[float, float]:
+    """The median floor and the median of time ÷ floor over pairs measured side by side."""
+    return statistics.median(floors_ms), statistics.median(t / f for t, f in zip(times_ms, floors_ms))
 
 
 def cpu_name() -> str:
@@ -300,16 +312,21 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
                 say(f"preparing {mode} inference: {name}, batch {b}")
                 timers[name, mode, b] = chunk_timer(pol, b, mode, device)
     samples = {k: [] for k in timers}
+    paired_bw = {k: [] for k in timers if k[2] == 1}  # GB/s read just before each timed batch-1 chunk
+    bw_buf = torch.ones(max(weight_bytes.values()) // 4, device=device)
     say("warming up inference")
     for k, run in timers.items():
         run(), run()
     for r in range(rounds):
         say(f"inference round {r + 1}/{rounds}")
         for k, run in timers.items():
+            if k in paired_bw:
+                paired_bw[k].append(read_bandwidth_gbs(0, repeats=2, device=device, buf=bw_buf))
             # one untimed call first: the previous timer's runtime may still have threads spinning
             # (onnxruntime, OpenVINO and OpenMP all spin after a call), which a deployed process never sees
             run()
             samples[k].append(run() * 1e3)
+    del bw_buf
     for name in built:
         e = out["policies"][name]
         cm = e["chunk_ms"] = {"eager_p50": statistics.median(samples[name, "eager", 1]),
@@ -321,6 +338,10 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         best = min(fast, key=lambda m: cm[f"{m}_p50"])  # the fast path is the best of the fp32 backends
         cm["fast_backend"] = best
         cm["fast_p50"], cm["fast_p95"] = cm[f"{best}_p50"], cm[f"{best}_p95"]
+        per_chunk = e["weight_bytes"]["per_chunk"]
+        e["chunk_floor_ms"], e["chunk_fast_over_floor"] = _paired(
+            samples[name, best, 1], [per_chunk / (bw * 1e9) * 1e3 for bw in paired_bw[name, best, 1]])
+        e["chunk_paired_read_gbs"] = paired_bw[name, best, 1]
         e["chunk_fast_speedup"] = cm["eager_p50"] / cm["fast_p50"]
         for mode in reduced:
             precision = mode.partition("_")[2]
@@ -338,11 +359,17 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         say(f"training step: {name}")
         step = TrainStep(pol, train_batch, device)
         step(), step()  # warm-up: the first steps also grow the heap and the optimizer state
-        parts = [step() for _ in range(train_rounds)]
+        parts, rates = [], []
+        for _ in range(train_rounds):
+            rates.append(matmul_gflops(repeats=2, device=device))
+            parts.append(step())
         enc = statistics.median(step.encoder_seconds() for _ in range(train_rounds))
         mem = step.peak_memory_mb()
         e = out["policies"][name]
         e["train_step_ms"] = statistics.median(p["total"] for p in parts) * 1e3
+        e["train_step_floor_ms"], e["train_step_over_floor"] = _paired(
+            [p["total"] * 1e3 for p in parts], [e["flops_per_train_step"] / (g * 1e9) * 1e3 for g in rates])
+        e["train_paired_gflops"] = rates
         e["train_step_parts_ms"] = {k: statistics.median(p[k] for p in parts) * 1e3
                                     for k in ("forward", "backward", "optimizer", "ema")}
         e["train_encoder_share"] = enc * 1e3 / (e["train_step_parts_ms"]["forward"] + e["train_step_parts_ms"]["backward"])
@@ -350,17 +377,19 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         del step
         pol.zero_grad(set_to_none=True)
     measure_limits("end")
-    gflops, bandwidth = max(limit_samples["matmul_gflops_fp32"]), max(limit_samples["read_bandwidth_gbs"])
+    # the best limits anywhere in the run: the three samples and every paired probe
+    pols = out["policies"].values()
+    gflops = max(limit_samples["matmul_gflops_fp32"] + [g for e in pols for g in e["train_paired_gflops"]])
+    bandwidth = max(limit_samples["read_bandwidth_gbs"] + [b for e in pols for b in e["chunk_paired_read_gbs"]])
     out["limits"] = {"matmul_gflops_fp32": gflops, "read_bandwidth_gbs": bandwidth,
                      "bandwidth_buffer_mb": max(weight_bytes.values()) / 2**20, "samples": limit_samples}
     for e in out["policies"].values():
         wb = e["weight_bytes"]
-        e["train_step_floor_ms"] = e["flops_per_train_step"] / (gflops * 1e9) * 1e3
-        e["train_step_over_floor"] = e["train_step_ms"] / e["train_step_floor_ms"]
-        e["chunk_floor_ms"] = wb["per_chunk"] / (bandwidth * 1e9) * 1e3
+        # against the best limits of the whole run: the strictest reading of the same medians
+        e["train_step_over_best_floor"] = e["train_step_ms"] / (e["flops_per_train_step"] / (gflops * 1e9) * 1e3)
+        e["chunk_fast_over_best_floor"] = e["chunk_ms"]["fast_p50"] / (wb["per_chunk"] / (bandwidth * 1e9) * 1e3)
         e["chunk_floor_all_weights_ms"] = wb["per_chunk_all_weights"] / (bandwidth * 1e9) * 1e3
         e["chunk_flop_floor_ms"] = e["flops_computed_per_chunk"] / (gflops * 1e9) * 1e3
-        e["chunk_fast_over_floor"] = e["chunk_ms"]["fast_p50"] / e["chunk_floor_ms"]
     ref_name = "dp3" if "dp3" in built else next((n for n in built if n.startswith("dp3")), None)
     if ref_name is not None:
         out["reference"] = ref_name
@@ -385,24 +414,32 @@ def _p95(values) -> float:
     return v[min(len(v) - 1, int(round(0.95 * (len(v) - 1))))]
 
 
+def _times(e: dict, key: str) -> str:
+    paired, best = e.get(f"{key}_over_floor"), e.get(f"{key}_over_best_floor")
+    return f"{paired:.2f}×" + (f" / {best:.2f}×" if best is not None else "")
+
+
 def markdown_table(res: dict) -> str:
     lim = res["limits"]
     int8 = any("int8_action_err_max" in e for e in res["policies"].values())
     lines = [f"Device: {res['device_name']} ({res['device']}), {res['threads']} threads, torch {res['torch']}; "
              f"task {res['task']}, {res['points']} points; fp32 matmul {lim['matmul_gflops_fp32']:.0f} GFLOP/s, "
              f"read bandwidth {lim['read_bandwidth_gbs']:.1f} GB/s"
-             + (f" (best of {len(lim['samples']['read_bandwidth_gbs'])} measurements in the run)." if "samples" in lim else "."),
+             + (" (the best measured in the run)." if "samples" in lim else ".")
+             + " Floors and ratios in brackets: against a probe of the limit just before each timed step or chunk"
+             " (median of the paired ratios); after the slash, against the run's best limits.",
              "",
-             "| policy | denoiser params | GMACs / call | train step ms (floor) | encoder share | train peak MB | "
-             "chunk ms eager p50 | fast p50 / p95 (floor) | fast backend | per env b8 / b32 |"
+             "| policy | denoiser params | GMACs / call | train step ms (floor; ×) | encoder share | train peak MB | "
+             "chunk ms eager p50 | fast p50 / p95 (floor; ×) | fast backend | per env b8 / b32 |"
              + (" int8 p50 (max action error) |" if int8 else ""),
              "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if int8 else "")]
     for name, e in res["policies"].items():
         c = e["chunk_ms"]
         row = (f"| `{name}` | {e['params']['denoiser'] / 1e6:.2f} M | {e['macs_per_denoiser_call'] / 1e9:.4f} | "
-               f"{e['train_step_ms']:.0f} ({e['train_step_floor_ms']:.0f}) | {e['train_encoder_share']:.0%} | "
-               f"{e['train_peak_mem_mb']:.0f} | {c['eager_p50']:.1f} | {c['fast_p50']:.1f} / {c['fast_p95']:.1f} "
-               f"({e['chunk_floor_ms']:.1f}) | {c['fast_backend']} | {c['per_env_b8']:.1f} / {c['per_env_b32']:.1f} |")
+               f"{e['train_step_ms']:.0f} ({e['train_step_floor_ms']:.0f}; {_times(e, 'train_step')}) | "
+               f"{e['train_encoder_share']:.0%} | {e['train_peak_mem_mb']:.0f} | {c['eager_p50']:.1f} | "
+               f"{c['fast_p50']:.1f} / {c['fast_p95']:.1f} ({e['chunk_floor_ms']:.1f}; {_times(e, 'chunk_fast')}) | "
+               f"{c['fast_backend']} | {c['per_env_b8']:.1f} / {c['per_env_b32']:.1f} |")
         if int8:
             row += (f" {c['openvino_int8_p50']:.1f} ({e['int8_action_err_max']:.3f}) |" if "int8_action_err_max" in e
                     else " – |")
