@@ -97,7 +97,7 @@ def short_conv(conv: nn.Conv1d | nn.ConvTranspose1d, x: Tensor) -> Tensor | None
     """
     transposed = isinstance(conv, nn.ConvTranspose1d)
     if (not _shortcuts or conv.groups != 1 or conv.dilation[0] != 1 or isinstance(conv.padding, str)
-            or (transposed and conv.output_padding[0]) or x.dim() != 3):
+            or conv.padding_mode != "zeros" or (transposed and conv.output_padding[0]) or x.dim() != 3):
         return None
     L, k, stride, pad = int(x.shape[-1]), conv.kernel_size[0], conv.stride[0], conv.padding[0]  # int: a traced shape is a tensor
     taps, L_out, used = _tap_grid(k, L, stride, pad, transposed)
