@@ -342,6 +342,7 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         e["chunk_floor_ms"], e["chunk_fast_over_floor"] = _paired(
             samples[name, best, 1], [per_chunk / (bw * 1e9) * 1e3 for bw in paired_bw[name, best, 1]])
         e["chunk_paired_read_gbs"] = paired_bw[name, best, 1]
+        e["chunk_fast_samples_ms"] = samples[name, best, 1]
         e["chunk_fast_speedup"] = cm["eager_p50"] / cm["fast_p50"]
         for mode in reduced:
             precision = mode.partition("_")[2]
@@ -370,6 +371,7 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         e["train_step_floor_ms"], e["train_step_over_floor"] = _paired(
             [p["total"] * 1e3 for p in parts], [e["flops_per_train_step"] / (g * 1e9) * 1e3 for g in rates])
         e["train_paired_gflops"] = rates
+        e["train_step_samples_ms"] = [p["total"] * 1e3 for p in parts]
         e["train_step_parts_ms"] = {k: statistics.median(p[k] for p in parts) * 1e3
                                     for k in ("forward", "backward", "optimizer", "ema")}
         e["train_encoder_share"] = enc * 1e3 / (e["train_step_parts_ms"]["forward"] + e["train_step_parts_ms"]["backward"])
