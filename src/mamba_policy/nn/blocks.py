@@ -80,8 +80,14 @@ def conv_matrix(weight: Tensor, L: int, stride: int, padding: int, transposed: b
         return w.t() if transposed else w
     by_tap = F.pad(weight, (0, 1)).permute(2, 1, 0) if transposed else F.pad(weight, (0, 1)).permute(2, 0, 1)
     c_out, c_in = by_tap.shape[1:]  # (k + 1, c_out, c_in) with a zero tap at index k
-    blocks = by_tap.contiguous().index_select(0, torch.tensor(taps, device=weight.device))
+    blocks = by_tap.contiguous().index_select(0, _tap_index(taps, weight.device))
     return blocks.view(L_out, L, c_out, c_in).permute(2, 0, 3, 1).reshape(c_out * L_out, c_in * L)
+
+
+@functools.lru_cache(maxsize=None)
+def _tap_index(taps: tuple[int, ...], device: torch.device) -> Tensor:
+    # made once per device: building it per call would be a host-to-device copy in every CUDA training step
+    return torch.tensor(taps, device=device)
 
 
 def short_conv(conv: nn.Conv1d | nn.ConvTranspose1d, x: Tensor) -> Tensor | None:
