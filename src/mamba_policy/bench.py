@@ -471,7 +471,8 @@ def plot(res: dict, path: str) -> None:
                        width=0.2, color="w", edgecolor="k", label="int8 weights")
             ax.scatter(range(len(names)), [res["policies"][n]["chunk_floor_ms"] for n in names], marker="_", s=400,
                        color="r", label="weight-streaming floor", zorder=3)
-            ax.legend(fontsize=8)
+            ax.set_ylim(top=1.45 * max(vals))  # room for the legend above the bars and their labels
+            ax.legend(fontsize=8, loc="upper right")
         ax.set_xticks(range(len(names)), names, rotation=20, fontsize=8)
         ax.set_title(title)
         ax.bar_label(bars, fmt="%.0f", fontsize=8)
