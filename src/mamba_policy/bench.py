@@ -11,8 +11,9 @@ over the measured read bandwidth.
 Ratios to the floors are paired: each timed training step and each timed chunk follows its own short
 probe of the limit (best of two), its ratio is taken against that, and the median of those ratios is
 reported (``*_over_floor``), so a minute in which the machine is slow slows the probe with the work.
-The limits measured at the start, before training and at the end are kept too, and the ratios against
-the best of them (the strictest reading) are reported beside (``*_over_best_floor``).
+The limits are also measured at the start, before training and at the end, and the ratios against the
+best limit measured anywhere in the run (those three and every probe: the strictest reading) are
+reported beside (``*_over_best_floor``).
 """
 
 from __future__ import annotations
