@@ -25,7 +25,9 @@ import torch
 import torch.nn.functional as F
 
 from mamba_policy.deploy.onnx_sampler import ort_session
-from mamba_policy.deploy.openvino_sampler import infer_request
+from mamba_policy.bench import read_bandwidth_gbs
+from mamba_policy.deploy.openvino_sampler import compile_cpu, infer_request
+from mamba_policy.model_stats import weight_bytes_read
 
 SHAPES = [(512, 128), (1024, 256), (512, 512), (2048, 512), (1024, 1024)]  # (out, in), as nn.Linear
 
@@ -122,6 +124,34 @@ def denoiser_step(threads: int, blocks: int, tmp: Path) -> None:
     print("\n| runtime | mamba_policy denoiser step, batch 1 (ms, median) |\n|---|---|")
     for name, ms in row.items():
         print(f"| {name} | {ms:.2f} |")
+    if importlib.util.find_spec("openvino"):
+        openvino_profile(path, threads, weight_bytes_read(policy, lambda: sampler.denoise_step(x, films[0])))
+
+
+def openvino_profile(path: Path, threads: int, step_bytes: int, calls: int = 30) -> None:
+    """Where OpenVINO spends one step: its own per-node timing, by node type, and the read speed its fully
+    connected nodes reach on the step's weights, beside the bench's read probe measured just before."""
+    import openvino as ov
+
+    core = ov.Core()
+    req = compile_cpu(core, core.read_model(str(path)), threads, profile=True).create_infer_request()
+    feeds = {i.get_any_name(): np.zeros(tuple(i.shape), np.float32) for i in req.model_inputs}
+    for _ in range(5):
+        req.infer(feeds)
+    probe = read_bandwidth_gbs(200 * 2**20)
+    by_type: dict[str, float] = {}
+    for _ in range(calls):
+        req.infer(feeds)
+        for node in req.profiling_info:
+            by_type[node.node_type] = by_type.get(node.node_type, 0.0) + node.real_time.total_seconds() * 1e3 / calls
+    total = sum(by_type.values())
+    print(f"\n| OpenVINO node type | ms per step (mean of {calls}) | share |\n|---|---|---|")
+    for kind, ms in sorted(by_type.items(), key=lambda kv: -kv[1])[:8]:
+        print(f"| {kind} | {ms:.2f} | {ms / total:.0%} |")
+    fc = by_type.get("FullyConnected", 0.0)
+    print(f"\nnodes {total:.2f} ms per step; the step's weights ({step_bytes / 1e6:.1f} MB) over the fully connected "
+          f"nodes' time: {step_bytes / (fc / 1e3) / 1e9:.1f} GB/s (an upper bound: the other nodes read some of them); "
+          f"the bench's read probe just before: {probe:.1f} GB/s")
 
 
 def main() -> None:
