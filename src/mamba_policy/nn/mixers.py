@@ -87,9 +87,9 @@ def _two_steps(u: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor):
 
 
 class _TwoStepScan(torch.autograd.Function):
-    """:func:`_two_steps` with its backward: about half the time of the general loop's at the UNet's
-    length-2 level, where the state tensors are largest (the widest channels with L > 1). Checked
-    against autograd by gradcheck."""
+    """:func:`_two_steps` with its backward: a third of the general loop's passes over (b, c, n) tensors,
+    at the UNet's length-2 level, where those tensors are largest (the widest channels with L > 1).
+    Checked against autograd by gradcheck."""
 
     @staticmethod
     def forward(ctx, u: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
