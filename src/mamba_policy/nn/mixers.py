@@ -87,7 +87,7 @@ def _two_steps(u: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor):
 
 
 class _TwoStepScan(torch.autograd.Function):
-    """:func:`_two_steps` with its backward: a third of the general loop's passes over (b, c, n) tensors,
+    """:func:`_two_steps` with its backward: under half the general loop's passes over (b, c, n) tensors,
     at the UNet's length-2 level, where those tensors are largest (the widest channels with L > 1).
     Checked against autograd by gradcheck."""
 
