@@ -12,8 +12,10 @@ def test_bench_reports_every_figure_with_its_floor(tmp_path):
                     rounds=1, train_rounds=1, progress=False)
     lim = res["limits"]
     assert lim["matmul_gflops_fp32"] > 0 and lim["read_bandwidth_gbs"] > 0
+    paired = {"matmul_gflops_fp32": [g for e in res["policies"].values() for g in e["train_paired_gflops"]],
+              "read_bandwidth_gbs": [b for e in res["policies"].values() for b in e["chunk_paired_read_gbs"]]}
     for key in ("matmul_gflops_fp32", "read_bandwidth_gbs"):  # measured three times and once per timed figure
-        assert len(lim["samples"][key]) == 3 and lim[key] >= max(lim["samples"][key])
+        assert len(lim["samples"][key]) == 3 and lim[key] == max(lim["samples"][key] + paired[key])
     for name, e in res["policies"].items():
         for key in ("params", "macs_per_denoiser_call", "train_step_ms", "train_step_floor_ms", "train_peak_mem_mb",
                     "chunk_ms", "chunk_floor_ms", "vs_dp3"):

@@ -64,6 +64,11 @@ def read_bandwidth_gbs(nbytes: int, repeats: int = 5, device: str = "cpu", buf: 
     return buf.numel() * buf.element_size() / min(times[1:]) / 1e9
 
 
+def _floor_ms(amount: float, giga_per_s: float) -> float:
+    """Milliseconds to do ``amount`` (FLOPs or bytes) at ``giga_per_s`` (GFLOP/s or GB/s)."""
+    return amount / (giga_per_s * 1e9) * 1e3
+
+
 def _paired(times_ms: list[float], floors_ms: list[float]) -> tuple[float, float]:
     """The median floor and the median of time ÷ floor over pairs measured side by side."""
     return statistics.median(floors_ms), statistics.median(t / f for t, f in zip(times_ms, floors_ms))
@@ -341,7 +346,7 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         cm["fast_p50"], cm["fast_p95"] = cm[f"{best}_p50"], cm[f"{best}_p95"]
         per_chunk = e["weight_bytes"]["per_chunk"]
         e["chunk_floor_ms"], e["chunk_fast_over_floor"] = _paired(
-            samples[name, best, 1], [per_chunk / (bw * 1e9) * 1e3 for bw in paired_bw[name, best, 1]])
+            samples[name, best, 1], [_floor_ms(per_chunk, bw) for bw in paired_bw[name, best, 1]])
         e["chunk_paired_read_gbs"] = paired_bw[name, best, 1]
         e["chunk_fast_samples_ms"] = samples[name, best, 1]
         e["chunk_fast_speedup"] = cm["eager_p50"] / cm["fast_p50"]
@@ -368,11 +373,11 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         enc = statistics.median(step.encoder_seconds() for _ in range(train_rounds))
         mem = step.peak_memory_mb()
         e = out["policies"][name]
-        e["train_step_ms"] = statistics.median(p["total"] for p in parts) * 1e3
-        e["train_step_floor_ms"], e["train_step_over_floor"] = _paired(
-            [p["total"] * 1e3 for p in parts], [e["flops_per_train_step"] / (g * 1e9) * 1e3 for g in rates])
-        e["train_paired_gflops"] = rates
         e["train_step_samples_ms"] = [p["total"] * 1e3 for p in parts]
+        e["train_step_ms"] = statistics.median(e["train_step_samples_ms"])
+        e["train_step_floor_ms"], e["train_step_over_floor"] = _paired(
+            e["train_step_samples_ms"], [_floor_ms(e["flops_per_train_step"], g) for g in rates])
+        e["train_paired_gflops"] = rates
         e["train_step_parts_ms"] = {k: statistics.median(p[k] for p in parts) * 1e3
                                     for k in ("forward", "backward", "optimizer", "ema")}
         e["train_encoder_share"] = enc * 1e3 / (e["train_step_parts_ms"]["forward"] + e["train_step_parts_ms"]["backward"])
@@ -389,10 +394,10 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
     for e in out["policies"].values():
         wb = e["weight_bytes"]
         # against the best limits of the whole run: the strictest reading of the same medians
-        e["train_step_over_best_floor"] = e["train_step_ms"] / (e["flops_per_train_step"] / (gflops * 1e9) * 1e3)
-        e["chunk_fast_over_best_floor"] = e["chunk_ms"]["fast_p50"] / (wb["per_chunk"] / (bandwidth * 1e9) * 1e3)
-        e["chunk_floor_all_weights_ms"] = wb["per_chunk_all_weights"] / (bandwidth * 1e9) * 1e3
-        e["chunk_flop_floor_ms"] = e["flops_computed_per_chunk"] / (gflops * 1e9) * 1e3
+        e["train_step_over_best_floor"] = e["train_step_ms"] / _floor_ms(e["flops_per_train_step"], gflops)
+        e["chunk_fast_over_best_floor"] = e["chunk_ms"]["fast_p50"] / _floor_ms(wb["per_chunk"], bandwidth)
+        e["chunk_floor_all_weights_ms"] = _floor_ms(wb["per_chunk_all_weights"], bandwidth)
+        e["chunk_flop_floor_ms"] = _floor_ms(e["flops_computed_per_chunk"], gflops)
     ref_name = "dp3" if "dp3" in built else next((n for n in built if n.startswith("dp3")), None)
     if ref_name is not None:
         out["reference"] = ref_name
@@ -418,7 +423,7 @@ def _p95(values) -> float:
 
 
 def _times(e: dict, key: str) -> str:
-    paired, best = e.get(f"{key}_over_floor"), e.get(f"{key}_over_best_floor")
+    paired, best = e[f"{key}_over_floor"], e.get(f"{key}_over_best_floor")
     return f"{paired:.2f}×" + (f" / {best:.2f}×" if best is not None else "")
 
 

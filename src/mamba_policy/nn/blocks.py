@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .mixers import build_mixer
+from .mixers import _needs_grad, build_mixer
 
 
 class SinusoidalPosEmb(nn.Module):
@@ -51,7 +51,7 @@ _shortcuts = True  # False inside reference_computation()
 
 def _inference(*params: Tensor) -> bool:
     """True when no gradient can flow to ``params``: a derived copy may stand in for them."""
-    return not (torch.is_grad_enabled() and any(p.requires_grad for p in params))
+    return not _needs_grad(*params)
 
 
 @functools.lru_cache(maxsize=None)

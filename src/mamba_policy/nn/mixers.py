@@ -69,6 +69,7 @@ def selective_scan(
 
 
 def _needs_grad(*tensors: Tensor) -> bool:
+    """True when autograd records ops on any of ``tensors`` (the blocks' inference shortcuts ask the same)."""
     return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
 
 
