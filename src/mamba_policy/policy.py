@@ -40,16 +40,6 @@ def _as_float_tensor(name: str, value: Any, device: torch.device) -> Tensor:
     return value.to(device=device, dtype=torch.float32)
 
 
-INFERENCE_BACKENDS = ("torch", "onnx", "openvino")
-INFERENCE_PRECISIONS = ("fp32", "int8")  # int8: weights only, OpenVINO only
-
-
-def check_precision(precision: str) -> str:
-    if precision not in INFERENCE_PRECISIONS:
-        raise ValueError(f"unknown precision {precision!r}; choose one of {INFERENCE_PRECISIONS}")
-    return precision
-
-
 class DiffusionPolicy(nn.Module):
     def __init__(self, config: PolicyConfig, normalizer: LinearNormalizer | None = None) -> None:
         super().__init__()
@@ -89,23 +79,51 @@ class DiffusionPolicy(nn.Module):
         sched.set_timesteps(c.num_inference_steps)
         return sched
 
-    def _ddim_step(self, model_out: Tensor, t: int, x: Tensor) -> Tensor:
-        sched = self.noise_scheduler
-        if not self.config.ddim_released_bug:
-            return sched.step(model_out, t, x).prev_sample
-        # diffusers 0.11.1 with x0 prediction used the raw model output in the direction term
-        # (huggingface/diffusers#1486): x_prev = √ᾱ_prev·clip(x̂0) + √(1−ᾱ_prev)·x̂0.
-        if self.config.prediction_type != "sample":
-            return sched.step(model_out, t, x).prev_sample
-        prev_t = t - sched.config.num_train_timesteps // sched.num_inference_steps
-        a_prev = sched.alphas_cumprod[prev_t] if prev_t >= 0 else sched.final_alpha_cumprod
-        x0 = model_out.clamp(-1, 1) if self.config.clip_sample else model_out
-        return a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * model_out
+    def ddim_alphas(self) -> list[tuple[float, float]] | None:
+        """(ᾱ_t, ᾱ_prev) for every inference step, computed once per sampler; None where
+        :meth:`ddim_update`'s closed form does not cover the scheduler's configuration (thresholding, other
+        prediction types), which then falls back to diffusers' ``step()``."""
+        sched, c = self.noise_scheduler, self.config
+        released_x0 = c.ddim_released_bug and c.prediction_type == "sample"  # 0.11.1 had no thresholding
+        if not released_x0 and (sched.config.thresholding or c.prediction_type not in ("sample", "epsilon")):
+            return None
+        stride = sched.config.num_train_timesteps // sched.num_inference_steps
+        acp = sched.alphas_cumprod
+        return [(float(acp[t]), float(acp[t - stride]) if t - stride >= 0 else float(sched.final_alpha_cumprod))
+                for t in sched.timesteps.tolist()]
+
+    def ddim_update(self, model_out: Tensor, i: int, x: Tensor, alphas: list[tuple[float, float]] | None) -> Tensor:
+        """Step i of deterministic DDIM (η = 0), given :meth:`ddim_alphas`: the update of diffusers'
+        DDIMScheduler.step in five tensor ops, without its general-purpose bookkeeping (which costs more
+        per call than the rest of a fast step outside the denoiser); equal within float rounding.
+
+        With ``ddim_released_bug`` and x0 prediction it is the update of the released code, diffusers 0.11.1
+        (huggingface/diffusers#1486), which used the raw model output as the direction term:
+        x_prev = √ᾱ_prev·clip(x̂0) + √(1−ᾱ_prev)·x̂0."""
+        sched, c = self.noise_scheduler, self.config
+        if alphas is None:
+            return sched.step(model_out, int(sched.timesteps[i]), x).prev_sample
+        a_t, a_prev = alphas[i]
+        if c.prediction_type == "epsilon":
+            eps = model_out
+            x0 = (x - (1 - a_t) ** 0.5 * model_out) / a_t ** 0.5
+        else:
+            x0 = model_out
+            eps = model_out if c.ddim_released_bug else (x - a_t ** 0.5 * model_out) / (1 - a_t) ** 0.5
+        if c.clip_sample:
+            clip = sched.config.clip_sample_range
+            x0 = x0.clamp(-clip, clip)
+        return a_prev ** 0.5 * x0 + (1 - a_prev) ** 0.5 * eps
 
     # ------------------------------------------------------------------ validation
 
-    def _check_obs(self, obs: Mapping[str, Any], min_steps: int, exact: bool) -> dict[str, Tensor]:
+    def check_obs(self, obs: Mapping[str, Any], min_steps: int | None = None, exact: bool = True
+                  ) -> dict[str, Tensor]:
+        """obs as float32 tensors on the policy's device, or a ValueError that names the shape expected:
+        exactly (``exact``) or at least ``min_steps`` (default n_obs_steps) steps, finite values."""
         c, device = self.config, self.device
+        if min_steps is None:
+            min_steps = c.n_obs_steps
         missing = [k for k in OBS_KEYS if k not in obs]
         if missing:
             raise ValueError(f"observation is missing key(s) {missing}; expected 'point_cloud' (B, To, P, "
@@ -146,7 +164,7 @@ class DiffusionPolicy(nn.Module):
         batch: point_cloud (B, ≥To, P, 3), agent_pos (B, ≥To, Ds), action (B, T, Da).
         """
         c = self.config
-        obs = self._check_obs(batch, c.n_obs_steps, exact=False)
+        obs = self.check_obs(batch, exact=False)
         if "action" not in batch:
             raise ValueError(f"batch is missing key 'action'; expected shape (B, {c.horizon}, {c.action_dim})")
         action = _as_float_tensor("action", batch["action"], self.device)
@@ -174,13 +192,13 @@ class DiffusionPolicy(nn.Module):
     def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,
                            generator: torch.Generator | None = None) -> Tensor:
         """The whole denoised horizon (B, T, Da), unnormalised. obs holds exactly To steps."""
-        c = self.config
-        obs = self._check_obs(obs, c.n_obs_steps, exact=True)
+        obs = self.check_obs(obs)
         B = obs["point_cloud"].shape[0]
         cond = self.encode_obs(obs)
         x = self.initial_noise(B, noise, generator)
-        for t in self.noise_scheduler.timesteps.tolist():
-            x = self._ddim_step(self.model(x, torch.full((B,), t, device=self.device), cond), t, x)
+        alphas = self.ddim_alphas()
+        for i, t in enumerate(self.noise_scheduler.timesteps.tolist()):
+            x = self.ddim_update(self.model(x, torch.full((B,), t, device=self.device), cond), i, x, alphas)
         return self.normalizer.unnormalize("action", x)
 
     def initial_noise(self, batch: int, noise: Tensor | None = None,
@@ -198,30 +216,6 @@ class DiffusionPolicy(nn.Module):
         """Ta actions (B, Ta, Da) starting at the current (last observed) step."""
         start = self.config.n_obs_steps - 1
         return self.predict_trajectory(obs, noise, generator)[:, start:start + self.config.n_action_steps]
-
-    def fast_inference(self, compile: bool = False) -> "FastSampler":
-        """An inference-only view that computes the same actions with less work per chunk (see FastSampler)."""
-        return FastSampler(self, compile=compile)
-
-    def compile_for_inference(self, backend: str = "torch", threads: int | None = None, precision: str = "fp32"):
-        """The fastest sampler for deployment: ``"torch"`` (FastSampler), ``"onnx"`` (denoiser steps in ONNX
-        Runtime; the ``onnx`` extra) or ``"openvino"`` (the same graph in OpenVINO; the ``openvino`` extra,
-        fastest on Intel CPUs). In fp32 all return the eager policy's actions within 1e-4.
-        ``precision="int8"`` (OpenVINO only, the ``int8`` extra) stores the weights as int8: faster at
-        batch 1, with actions that differ from the eager policy's (``mamba-policy bench`` reports by how much)."""
-        if check_precision(precision) != "fp32" and backend != "openvino":
-            raise ValueError(f"precision {precision!r} needs the openvino backend, not {backend!r}")
-        if backend == "torch":
-            return FastSampler(self)
-        if backend == "onnx":
-            from .deploy.onnx_sampler import OnnxSampler
-
-            return OnnxSampler(self, threads=threads)
-        if backend == "openvino":
-            from .deploy.openvino_sampler import OpenVinoSampler
-
-            return OpenVinoSampler(self, threads=threads, precision=precision)
-        raise ValueError(f"unknown inference backend {backend!r}; choose one of {INFERENCE_BACKENDS}")
 
     # ------------------------------------------------------------------ closed-loop use
 
@@ -310,92 +304,3 @@ class DiffusionPolicy(nn.Module):
                              f"missing {missing[:5]}, unexpected {result.unexpected_keys[:5]}")
         return policy.to(map_location)
 
-
-class FastSampler:
-    """The same DDIM sampling as :meth:`DiffusionPolicy.predict_trajectory`, restructured for latency.
-
-    The timestep embeddings of all inference steps and every block's FiLM scale and bias for all of them
-    are computed up front in one batched matmul per block (the condition is fixed during sampling, only
-    the timestep changes), so each denoising step runs only the convolution/mixer path. Sequence-length-1
-    shortcuts (attention over one token is its value projection; a scan from a zero state needs no decay)
-    are in the modules themselves. ``compile=True`` additionally hands the per-step body to torch.compile.
-    Actions equal the eager policy's up to float rounding.
-    """
-
-    def __init__(self, policy: DiffusionPolicy, compile: bool = False) -> None:
-        self.policy = policy
-        self.config = policy.config
-        model = policy.model
-        self.films = [blk.film for blk in model.residual_blocks()]
-        self.body = torch.compile(model.forward_with_cond, dynamic=False) if compile else model.forward_with_cond
-        self.timesteps = policy.noise_scheduler.timesteps.tolist()
-        self.alphas = self._ddim_alphas()
-
-    @torch.no_grad()
-    def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,
-                           generator: torch.Generator | None = None) -> Tensor:
-        pol = self.policy
-        obs = pol._check_obs(obs, self.config.n_obs_steps, exact=True)
-        x = pol.initial_noise(obs["point_cloud"].shape[0], noise, generator)
-        return self.sample(obs["point_cloud"], obs["agent_pos"], x)
-
-    def sample(self, point_cloud: Tensor, agent_pos: Tensor, noise: Tensor) -> Tensor:
-        """Checked observations (B, To, P, C), (B, To, Ds) and noise (B, T, Da) → unnormalised trajectory.
-        Subclasses may run :meth:`denoise_step` elsewhere (in onnxruntime or OpenVINO: deploy/)."""
-        pol = self.policy
-        feats = pol.encode_obs({"point_cloud": point_cloud, "agent_pos": agent_pos})  # (B, F)
-        films = self.film_table(feats)
-        x = noise
-        for i, t in enumerate(self.timesteps):
-            out = self.denoise_step(x, films[i])
-            x = pol._ddim_step(out, t, x) if self.alphas is None else self.ddim_update(out, i, x)
-        return pol.normalizer.unnormalize("action", x)
-
-    def _ddim_alphas(self) -> list[tuple[float, float]] | None:
-        """(ᾱ_t, ᾱ_prev) for every inference step, or None where :meth:`ddim_update` does not cover the
-        scheduler's configuration (thresholding, v-prediction) and diffusers' step() is used instead."""
-        sched, c = self.policy.noise_scheduler, self.config
-        if sched.config.thresholding or c.prediction_type not in ("sample", "epsilon"):
-            return None
-        stride = sched.config.num_train_timesteps // sched.num_inference_steps
-        acp = sched.alphas_cumprod
-        return [(float(acp[t]), float(acp[t - stride]) if t - stride >= 0 else float(sched.final_alpha_cumprod))
-                for t in self.timesteps]
-
-    def ddim_update(self, model_out: Tensor, i: int, x: Tensor) -> Tensor:
-        """Step i of deterministic DDIM (η = 0) in five tensor ops: the update of diffusers' DDIMScheduler.step
-        (or of the released code's, with ``ddim_released_bug``) without its general-purpose bookkeeping,
-        which costs more per call than the rest of a step outside the denoiser. Equal within float rounding
-        (a test compares both for every prediction type and clipping setting)."""
-        c = self.config
-        a_t, a_prev = self.alphas[i]
-        clip = self.policy.noise_scheduler.config.clip_sample_range if c.clip_sample else None
-        if c.prediction_type == "epsilon":
-            eps = model_out
-            x0 = (x - (1 - a_t) ** 0.5 * model_out) / a_t ** 0.5
-        else:
-            x0 = model_out
-            eps = model_out if c.ddim_released_bug else (x - a_t ** 0.5 * model_out) / (1 - a_t) ** 0.5
-        if clip is not None:
-            x0 = x0.clamp(-clip, clip)
-        return a_prev ** 0.5 * x0 + (1 - a_prev) ** 0.5 * eps
-
-    def film_table(self, feats: Tensor) -> Tensor:
-        """Every block's FiLM (scale ‖ bias) for every inference step: (S, B, Σ 2·C), one matmul per block."""
-        S, B = len(self.timesteps), feats.shape[0]
-        t_emb = self.policy.model.diffusion_step_encoder(torch.tensor(self.timesteps, device=feats.device))
-        cond = torch.cat([t_emb[:, None].expand(S, B, -1), feats[None].expand(S, B, -1)], dim=-1).reshape(S * B, -1)
-        return torch.cat([film.proj(cond) for film in self.films], dim=-1).view(S, B, -1)
-
-    def denoise_step(self, x: Tensor, film: Tensor) -> Tensor:
-        """One denoiser call from a row of :meth:`film_table`: x (B, T, Da), film (B, Σ 2·C) → (B, T, Da)."""
-        per_block, k = [], 0
-        for f in self.films:
-            c = f.channels
-            per_block.append((film[:, k:k + c, None], film[:, k + c:k + 2 * c, None]))
-            k += 2 * c
-        return self.body(x.transpose(1, 2), per_block).transpose(1, 2)
-
-    def predict_action_chunk(self, obs, noise=None, generator=None) -> Tensor:
-        start = self.config.n_obs_steps - 1
-        return self.predict_trajectory(obs, noise, generator)[:, start:start + self.config.n_action_steps]

@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from ..policy import FastSampler
+from .fast import FastSampler
 
 OPSET = 17
 

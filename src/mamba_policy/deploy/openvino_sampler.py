@@ -27,7 +27,7 @@ import os
 import sys
 from pathlib import Path
 
-from ..policy import check_precision
+from .fast import check_precision
 from .onnx_sampler import ExportedStepSampler
 
 
