@@ -1,0 +1,1 @@
+"""Placeholder: filled in as the fast paths move here."""
