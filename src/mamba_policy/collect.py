@@ -13,7 +13,6 @@ as ``--workers 1``.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from dataclasses import dataclass, field
@@ -95,74 +94,21 @@ class CollectSummary:
 
 # -- one episode ---------------------------------------------------------------------------------------------
 class EpisodeRunner:
-    """Owns an env and an expert; runs seeded attempts."""
+    """Owns an env and the suite's expert (`sim.suites`); runs seeded attempts."""
 
     def __init__(self, settings: CollectSettings) -> None:
+        from .sim.suites import get_suite
+
         self.settings = settings
-        if settings.suite == "adroit":
-            from .sim.adroit import AdroitEnv
-            from .sim.adroit_expert import AdroitExpert
-
-            self.env = AdroitEnv(
-                settings.task, settings.points, use_rgb=settings.use_rgb, fps=settings.fps,  # type: ignore[arg-type]
-                observe_point_cloud=settings.observe_point_cloud, render_mode=None,
-            )
-            self.expert = AdroitExpert(self.env)
-            return
-        from .sim.metaworld import MetaWorldEnv, ScriptedExpert
-
-        self.env = MetaWorldEnv(
-            settings.task, settings.points, use_rgb=settings.use_rgb, fps=settings.fps,  # type: ignore[arg-type]
-            observe_point_cloud=settings.observe_point_cloud,
-        )
-        self.expert = ScriptedExpert(settings.task)
+        self._runner = get_suite(settings.task).demo_runner(settings)
+        self.env, self.expert = self._runner.env, self._runner.expert
 
     def run(self, seed: int) -> Episode:
-        """Roll the expert out from ``reset(seed=seed)`` until the stop rule or the episode's end."""
-        if self.settings.suite == "adroit":
-            return self._run_adroit(seed)
-        t0 = time.perf_counter()
-        env, s = self.env, self.settings
-        obs, _ = env.reset(seed=seed)
-        pcs, states, fulls, actions = [], [], [], []
-        successes = 0
-        while True:
-            full = env.expert_state()
-            action = self.expert(full)
-            pcs.append(obs["point_cloud"])
-            states.append(obs["agent_pos"])
-            fulls.append(full.astype(np.float32))
-            actions.append(np.clip(action, -1.0, 1.0).astype(np.float32))
-            obs, _, terminated, truncated, info = env.step(action)
-            successes += int(info["success"])
-            if terminated or truncated or (not s.full_episodes and successes >= s.success_steps):
-                break
-        return Episode(seed, np.stack(pcs), np.stack(states), np.stack(fulls), np.stack(actions), successes,
-                       successes >= s.success_steps, time.perf_counter() - t0)
-
-    def _run_adroit(self, seed: int) -> Episode:
-        """A full-length Adroit episode; kept when the env's end-of-episode success rule holds."""
-        t0 = time.perf_counter()
-        env = self.env
-        obs, _ = env.reset(seed=seed)
-        self.expert.reset(seed)
-        pcs, states, fulls, actions = [], [], [], []
-        successes = 0
-        while True:
-            action = self.expert()
-            pcs.append(obs["point_cloud"])
-            states.append(obs["agent_pos"])
-            fulls.append(obs["full_state"])
-            actions.append(np.clip(action, -1.0, 1.0).astype(np.float32))
-            obs, _, terminated, truncated, info = env.step(action)
-            successes += int(info["success"])
-            if terminated or truncated:
-                break
-        return Episode(seed, np.stack(pcs), np.stack(states), np.stack(fulls), np.stack(actions), successes,
-                       bool(info["episode_success"]), time.perf_counter() - t0)
+        """Roll the expert out from ``reset(seed=seed)`` until the suite's stop rule or the episode's end."""
+        return self._runner.run(seed)
 
     def close(self) -> None:
-        self.env.close()
+        self._runner.close()
 
 
 _WORKER: EpisodeRunner | None = None
@@ -241,7 +187,9 @@ def collect_episodes(
         gen.close()
         bar.close()
     if len(kept) < episodes:
-        rule = f">= {settings.success_steps} success steps" if settings.suite == "metaworld" else "success at the end"
+        from .sim.suites import get_suite
+
+        rule = get_suite(settings.task).keep_rule(settings)
         raise CollectError(
             f"the expert for {settings.task} succeeded ({rule}) in only "
             f"{len(kept)} of {attempts} attempts, fewer than the {episodes} demos wanted; "
@@ -253,68 +201,40 @@ def collect_episodes(
 # -- the file ------------------------------------------------------------------------------------------------
 
 
+# The order demo files list their attributes in (a suite's own keys not named here come last).
+ATTRS_ORDER = (
+    "format", "suite", "task", "task_id", "frame", "camera", "crop_box", "num_points", "point_cloud_channels",
+    "fps", "state", "full_state", "action_repeat", "expert", "expert_config", "keep_rule", "episode_end",
+    "base_seed", "seeds", "attempts", "expert_success_rate", "expert_seconds_per_episode", "episode_lengths",
+    "versions",
+)
+
+
 def dataset_attrs(settings: CollectSettings, kept: list[Episode], attempts: int, seed: int) -> dict[str, Any]:
     """Everything needed to reproduce or check the file; written as the zarr group's attributes."""
-    if settings.suite == "adroit":
-        return _adroit_attrs(settings, kept, attempts, seed)
-    from .sim import metaworld as mw
+    from .sim.suites import get_suite
 
-    return {
+    suite = get_suite(settings.task)
+    name = suite.task_name(settings.task)
+    attrs = {
         "format": "mamba-policy demonstrations v1",
-        "suite": mw.SUITE,
-        "task": mw.task_name(settings.task),
-        "task_id": f"{mw.SUITE}/{mw.task_name(settings.task)}",
-        "frame": "world",
-        "camera": {"name": mw.CAMERA, "pos": list(mw.CAMERA_POS), "image_size": mw.IMAGE_SIZE},
-        "crop_box": mw.crop_for(settings.task).to_list(),
-        "num_points": settings.points,
-        "point_cloud_channels": "xyzrgb" if settings.use_rgb else "xyz",
-        "fps": settings.fps,
-        "state": "tcp_center, rightEndEffector, leftEndEffector (xyz each)",
-        "expert": f"metaworld.policies.ENV_POLICY_MAP['{mw.task_name(settings.task)}-v3']",
-        "keep_rule": f"info['success'] on >= {settings.success_steps} steps",
-        "episode_end": "full 200 steps" if settings.full_episodes
-        else f"after the {settings.success_steps}th success step (or 200 steps)",
-        "base_seed": seed,
-        "seeds": [e.seed for e in kept],
-        "attempts": attempts,
-        "expert_success_rate": len(kept) / attempts,
-        "episode_lengths": [e.length for e in kept],
-        "versions": package_versions(),
-    }
-
-
-def _adroit_attrs(settings: CollectSettings, kept: list[Episode], attempts: int, seed: int) -> dict[str, Any]:
-    from .sim import adroit
-    from .sim.adroit_expert import CONFIGS, describe
-
-    name = adroit.task_name(settings.task)
-    return {
-        "format": "mamba-policy demonstrations v1",
-        "suite": adroit.SUITE,
+        "suite": suite.name,
         "task": name,
-        "task_id": f"{adroit.SUITE}/{name}",
+        "task_id": f"{suite.name}/{name}",
         "frame": "world",
-        "camera": {"name": adroit.CAMERA, "image_size": adroit.IMAGE_SIZE},
-        "crop_box": adroit.DEFAULT_CROP.to_list(),
         "num_points": settings.points,
         "point_cloud_channels": "xyzrgb" if settings.use_rgb else "xyz",
         "fps": settings.fps,
-        "state": "24 hand joint positions (WRJ1 .. THJ0)",
-        "full_state": f"gymnasium-robotics {adroit.TASKS[name].env_id} observation vector",
-        "action_repeat": adroit.ACTION_REPEAT,
-        "expert": describe(name, CONFIGS[name]),
-        "expert_config": dataclasses.asdict(CONFIGS[name]),
-        "keep_rule": "goal achieved on both of the last two steps (env info['episode_success'])",
-        "episode_end": f"full episode ({adroit.TASKS[name].episode_steps} steps) or pen drop",
         "base_seed": seed,
         "seeds": [e.seed for e in kept],
         "attempts": attempts,
         "expert_success_rate": len(kept) / attempts,
-        "expert_seconds_per_episode": float(np.mean([e.seconds for e in kept])),
         "episode_lengths": [e.length for e in kept],
         "versions": package_versions(),
+        **suite.demo_attrs(settings, kept),
     }
+    order = {k: i for i, k in enumerate(ATTRS_ORDER)}
+    return dict(sorted(attrs.items(), key=lambda kv: order.get(kv[0], len(order))))
 
 
 def collect_demos(
@@ -341,14 +261,8 @@ def collect_demos(
     from .data.replay_buffer import write_zarr
 
     t0 = time.perf_counter()
-    suite = task.split("/", 1)[0] if "/" in task else ""
-    if suite == "metaworld":
-        from .sim.metaworld import task_name
-    elif suite == "adroit":
-        from .sim.adroit import task_name  # type: ignore[assignment]
-    else:
-        raise ValueError(f"collect supports metaworld/<task> and adroit/<door|hammer|pen>, got {task!r}")
-    name = task_name(task)
+    suite = _collect_suite(task)
+    name = suite.task_name(task)
     if points <= 0:
         raise ValueError(f"--points must be positive, got {points}")
     if success_steps <= 0:
@@ -358,7 +272,7 @@ def collect_demos(
     target = Path(out)
     if target.exists() and not overwrite:
         raise ValueError(f"{target} already exists; pass --overwrite to replace it")
-    settings = CollectSettings(f"{suite}/{name}", points, success_steps, full_episodes, use_rgb, fps)
+    settings = CollectSettings(f"{suite.name}/{name}", points, success_steps, full_episodes, use_rgb, fps)
     kept, attempts = collect_episodes(settings, episodes, seed, workers, max_attempts, progress)
     data = {
         "point_cloud": np.concatenate([e.point_cloud for e in kept]),
@@ -372,6 +286,22 @@ def collect_demos(
         path=target, task=settings.task, episodes=len(kept), steps=int(ends[-1]), attempts=attempts,
         expert_success_rate=len(kept) / attempts, seconds=time.perf_counter() - t0, seeds=[e.seed for e in kept],
     )
+
+
+def _collect_suite(task: str):  # noqa: ANN202 - a sim.suites.Suite
+    """The suite of a task id, with the tasks `collect` accepts in the error message."""
+    from .sim.suites import SUITES
+
+    suite = SUITES.get(task.split("/", 1)[0]) if "/" in task else None
+    if suite is None:
+        def form(s):  # noqa: ANN001, ANN202
+            names = [t.split("/", 1)[1] for t in s.tasks]
+            return f"{s.name}/<{'|'.join(names) if len(names) <= 5 else 'task'}>"
+
+        forms = [form(s) for s in SUITES.values()]
+        accepted = " and ".join([", ".join(forms[:-1]), forms[-1]] if len(forms) > 1 else forms)
+        raise ValueError(f"collect supports {accepted}, got {task!r}")
+    return suite
 
 
 # -- CLI -----------------------------------------------------------------------------------------------------

@@ -49,16 +49,9 @@ def wilson_interval(successes: float, n: int, z: float = 1.96) -> tuple[float, f
 
 def make_task_env(task: str, num_points: int, **kwargs: Any) -> gym.Env:
     """The simulator of a task id, for evaluation (terminates at the first success where that is the rule)."""
-    suite = task.split("/", 1)[0]
-    if suite == "metaworld":
-        from .sim.metaworld import MetaWorldEnv
+    from .sim.suites import get_suite
 
-        return MetaWorldEnv(task, num_points, terminate_on_success=True, **kwargs)
-    if suite == "adroit":
-        from .sim.adroit import AdroitEnv  # type: ignore[import-not-found]
-
-        return AdroitEnv(task, num_points, **kwargs)
-    raise ValueError(f"no simulator for task {task!r}")
+    return get_suite(task).eval_env(task, num_points, **kwargs)
 
 
 class ChunkedEnv(gym.Env):
@@ -142,7 +135,9 @@ class DiffusionChunkPolicy:
     def __init__(self, policy, inference: str = "torch", precision: str = "fp32") -> None:
         self.policy = policy.eval()
         # in fp32 the same actions as predict_action_chunk (within 1e-4), less work per chunk
-        self.sampler = policy.compile_for_inference(inference, precision=precision)
+        from .deploy.fast import make_sampler
+
+        self.sampler = make_sampler(policy, inference, precision)
         c = policy.config
         self.n_obs_steps, self.n_action_steps = c.n_obs_steps, c.n_action_steps
         self.noise_shape = (c.horizon, c.action_dim)

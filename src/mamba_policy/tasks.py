@@ -25,7 +25,7 @@ METAWORLD_TASKS: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """Sizes and episode rules of one task (reference-spec §5-§7)."""
+    """Sizes and episode rules of one task (docs/reference.md §5-§7)."""
 
     task_id: str
     suite: str
@@ -45,7 +45,7 @@ def _metaworld(name: str) -> TaskSpec:
 
 
 # Adroit: agent_pos is the 24 hand joint positions; actions 28/26/24; 100 policy steps (pen 50) with
-# action repeat 2 in the reference (reference-spec §6.3).
+# action repeat 2 in the reference (docs/reference.md §6.3).
 _ADROIT = {
     "door": TaskSpec("adroit/door", "adroit", "door", 24, 28, 100, 512),
     "hammer": TaskSpec("adroit/hammer", "adroit", "hammer", 24, 26, 100, 512),

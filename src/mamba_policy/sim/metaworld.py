@@ -1,6 +1,6 @@
 """MetaWorld v3 tasks as gymnasium environments that observe world-frame point clouds.
 
-Every task is ``metaworld/<task>`` (see `mamba_policy.tasks`). Settings follow DP3 (reference-spec §6.2):
+Every task is ``metaworld/<task>`` (see `mamba_policy.tasks`). Settings follow DP3 (docs/reference.md §6.2):
 goal-observable envs, a new random variation at every reset, camera ``corner2`` moved to (0.6, 0.295, 0.8),
 128x128 depth, 200-step episodes, success = ``info["success"]`` at any step. Unlike DP3 the cloud is in the
 true world frame and the variation is drawn from the env's seeded generator, so ``reset(seed=s)``
@@ -9,6 +9,7 @@ reproduces an episode exactly.
 
 from __future__ import annotations
 
+import time
 import warnings
 from dataclasses import dataclass
 from functools import partial
@@ -279,6 +280,71 @@ class ScriptedExpert:
             warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high")
             action = self._policy.get_action(np.asarray(full_state, dtype=np.float64))
         return np.asarray(action, dtype=np.float32)
+
+
+# -- the suite interface of `sim.suites` ----------------------------------------------------------------------
+EVAL_ENV_KWARGS: dict[str, Any] = {"terminate_on_success": True}  # success is sticky: stop there
+
+
+class DemoRunner:
+    """The scripted expert on a seeded env: one demonstration episode per :meth:`run`.
+
+    An episode ends after the `success_steps`-th success step (or at step 200, or always at step 200
+    with `full_episodes`) and is kept when it had that many success steps (DP3's rule).
+    """
+
+    def __init__(self, settings: Any) -> None:  # a collect.CollectSettings
+        self.settings = settings
+        self.env = MetaWorldEnv(
+            settings.task, settings.points, use_rgb=settings.use_rgb, fps=settings.fps,
+            observe_point_cloud=settings.observe_point_cloud,
+        )
+        self.expert = ScriptedExpert(settings.task)
+
+    def run(self, seed: int):  # noqa: ANN201 - a collect.Episode
+        """Roll the expert out from ``reset(seed=seed)`` until the stop rule or the episode's end."""
+        from ..collect import Episode
+
+        t0 = time.perf_counter()
+        env, s = self.env, self.settings
+        obs, _ = env.reset(seed=seed)
+        pcs, states, fulls, actions = [], [], [], []
+        successes = 0
+        while True:
+            full = env.expert_state()
+            action = self.expert(full)
+            pcs.append(obs["point_cloud"])
+            states.append(obs["agent_pos"])
+            fulls.append(full.astype(np.float32))
+            actions.append(np.clip(action, -1.0, 1.0).astype(np.float32))
+            obs, _, terminated, truncated, info = env.step(action)
+            successes += int(info["success"])
+            if terminated or truncated or (not s.full_episodes and successes >= s.success_steps):
+                break
+        return Episode(seed, np.stack(pcs), np.stack(states), np.stack(fulls), np.stack(actions), successes,
+                       successes >= s.success_steps, time.perf_counter() - t0)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def keep_rule(settings: Any) -> str:
+    """The keep rule in a few words, for collect's error message."""
+    return f">= {settings.success_steps} success steps"
+
+
+def demo_attrs(settings: Any, kept: list) -> dict[str, Any]:  # noqa: ARG001 - every suite gets the episodes
+    """What a MetaWorld demo file records beyond the attributes every suite writes."""
+    name = task_name(settings.task)
+    return {
+        "camera": {"name": CAMERA, "pos": list(CAMERA_POS), "image_size": IMAGE_SIZE},
+        "crop_box": crop_for(settings.task).to_list(),
+        "state": "tcp_center, rightEndEffector, leftEndEffector (xyz each)",
+        "expert": f"metaworld.policies.ENV_POLICY_MAP['{name}-v3']",
+        "keep_rule": f"info['success'] on >= {settings.success_steps} steps",
+        "episode_end": f"full {EPISODE_STEPS} steps" if settings.full_episodes
+        else f"after the {settings.success_steps}th success step (or {EPISODE_STEPS} steps)",
+    }
 
 
 def env_kwargs_from_attrs(attrs: dict[str, Any]) -> dict[str, Any]:

@@ -2,7 +2,7 @@
 
 Works for any MuJoCo model: the geometry comes from the camera's own vertical field of view and its world
 pose (``data.cam_xpos``, ``data.cam_xmat``), so the cloud is in the true world frame, not in the ad-hoc
-camera-0 frame of the reference code (reference-spec §6.1).
+camera-0 frame of the reference code (docs/reference.md §6.1).
 """
 
 from __future__ import annotations

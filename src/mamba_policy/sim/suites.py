@@ -82,7 +82,7 @@ class Suite:
     def eval_env(self, task_id: str, num_points: int, **kwargs: Any):  # noqa: ANN201 - a gymnasium.Env
         """The env evaluation runs: `make_env` with the suite's evaluation rules."""
         module = self.load()
-        return module.make_env(task_id, num_points, **module.EVAL_ENV_KWARGS, **kwargs)
+        return module.make_env(task_id, num_points=num_points, **module.EVAL_ENV_KWARGS, **kwargs)
 
     def env_kwargs_from_attrs(self, attrs: dict[str, Any]) -> dict[str, Any]:
         """Env keyword arguments that reproduce the observations of one of this suite's demo files."""
