@@ -1,0 +1,203 @@
+"""The robot's side of the protocol: requests that do not block, replies collected when the caller polls.
+
+A control loop cannot wait on the network, so :meth:`ClientBase.infer` only sends and returns the request
+id; replies arrive on a reader thread and are handed over by :meth:`ClientBase.poll`. The same interface is
+served by :class:`PolicyClient` (websockets) and by ``server.InProcessClient`` (no transport, for a robot
+whose computer runs the model itself). Needs numpy, msgpack and websockets; never torch.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+import uuid
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from . import protocol as P
+
+log = logging.getLogger("mamba_policy.client")
+
+
+class ServerError(RuntimeError):
+    """The server answered with an ``error`` message."""
+
+    def __init__(self, reply: Mapping[str, Any]) -> None:
+        super().__init__(f"{reply.get('code')}: {reply.get('message')}")
+        self.code = reply.get("code")
+
+
+class ClientBase:
+    """Request bookkeeping shared by every transport; subclasses move bytes (``_open``, ``_send_bytes``,
+    ``_close``) and put received bytes into ``self._inbox``."""
+
+    def __init__(self, session_id: str | None = None, token: str | None = None) -> None:
+        self.session_id = session_id or uuid.uuid4().hex[:12]
+        self.token = token
+        self.hello: dict | None = None
+        self.bad_replies = 0  # replies that did not decode (e.g. truncated on the way)
+        self._next_id = 0
+        self._inbox: queue.Queue[bytes | None] = queue.Queue()
+        self._stash: list[dict] = []
+        self._lock = threading.Lock()
+
+    # -- transport hooks
+    connected = False
+
+    def _open(self, timeout: float) -> None:
+        raise NotImplementedError
+
+    def _send_bytes(self, data: bytes) -> None:
+        raise NotImplementedError
+
+    def _close(self) -> None:
+        pass
+
+    # -- requests
+    def _send(self, type: str, **body: Any) -> int:
+        with self._lock:
+            self._next_id += 1
+            rid = self._next_id
+        self._send_bytes(P.pack(P.message(type, self.session_id, rid, **body)))
+        return rid
+
+    def connect(self, timeout: float = 10.0) -> dict:
+        """Open the transport and exchange hellos; returns the server's hello (the policy's spec)."""
+        self._open(timeout)
+        rid = self._send("hello", token=self.token)
+        reply = self.wait_for(rid, timeout)
+        if reply["type"] == "error":
+            self.close()
+            raise ServerError(reply)
+        self.hello = reply
+        return reply
+
+    @property
+    def spec(self) -> P.ObsSpec:
+        if self.hello is None:
+            raise RuntimeError("connect() first")
+        return P.ObsSpec.from_dict(self.hello["obs_spec"])
+
+    def infer(self, obs: Mapping[str, np.ndarray], step: int, noise: np.ndarray | None = None) -> int:
+        """Send observations (key → (k, ...) arrays, newest last; the newest is control tick ``step``)."""
+        body: dict[str, Any] = {"obs": {k: P.encode_array(v, "float32") for k, v in obs.items()}, "step": int(step)}
+        if noise is not None:
+            body["noise"] = P.encode_array(noise, "float32")
+        return self._send("infer", **body)
+
+    def reset(self, seed: int | None = None) -> int:
+        """Forget this session's observation history; ``seed`` fixes the noise of the chunks that follow."""
+        return self._send("reset", seed=seed)
+
+    def health(self) -> int:
+        return self._send("health")
+
+    def poll(self, timeout: float = 0.0) -> list[dict]:
+        """Every reply received so far (waiting up to ``timeout`` for the first); results carry
+        ``actions`` as an ndarray. Raises ConnectionError once the connection is gone and drained."""
+        out, self._stash = self._stash, []
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                wait = max(0.0, deadline - time.monotonic())
+                data = self._inbox.get(timeout=wait) if not out and wait > 0 else self._inbox.get_nowait()
+            except queue.Empty:
+                break
+            if data is None:  # the reader saw the connection close
+                self._inbox.put(None)
+                if out:
+                    break
+                raise ConnectionError("the policy server connection is closed")
+            try:
+                reply = P.unpack(data)
+                if reply["type"] == "result":
+                    reply["actions"] = P.decode_array(reply["actions"], "actions")
+            except (P.ProtocolError, KeyError, TypeError) as err:
+                self.bad_replies += 1
+                log.warning("dropped a reply that did not decode: %s", err)
+                continue
+            out.append(reply)
+        return out
+
+    def wait_for(self, request_id: int, timeout: float = 10.0) -> dict:
+        """Block until the reply to ``request_id`` arrives; other replies stay for the next poll."""
+        deadline = time.monotonic() + timeout
+        kept: list[dict] = []
+        try:
+            while (left := deadline - time.monotonic()) > 0:
+                for reply in self.poll(timeout=left):
+                    if reply.get("request_id") == request_id:
+                        return reply
+                    kept.append(reply)
+            raise TimeoutError(f"no reply to request {request_id} within {timeout:.1f} s")
+        finally:
+            self._stash = kept + self._stash
+
+    def infer_blocking(self, obs: Mapping[str, np.ndarray], step: int, noise: np.ndarray | None = None,
+                       timeout: float = 10.0) -> dict:
+        reply = self.wait_for(self.infer(obs, step, noise), timeout)
+        if reply["type"] == "error":
+            raise ServerError(reply)
+        return reply
+
+    def close(self) -> None:
+        self._close()
+        self.connected = False
+
+
+class PolicyClient(ClientBase):
+    """A websocket connection to ``mamba-policy serve`` (``ws://host:port``)."""
+
+    def __init__(self, url: str, session_id: str | None = None, token: str | None = None,
+                 max_bytes: int = 2 * P.MAX_MESSAGE_BYTES) -> None:
+        super().__init__(session_id, token)
+        self.url, self.max_bytes = url, max_bytes
+        self._ws = None
+
+    def _open(self, timeout: float) -> None:
+        from websockets.sync.client import connect
+
+        self._close()
+        self._inbox = queue.Queue()
+        self._stash = []
+        try:
+            self._ws = connect(self.url, open_timeout=timeout, compression=None, max_size=self.max_bytes,
+                               proxy=None)
+        except (OSError, TimeoutError) as err:
+            raise ConnectionError(f"cannot reach the policy server at {self.url}: {err}") from None
+        except Exception as err:  # websockets' handshake errors
+            raise ConnectionError(f"cannot open a websocket to {self.url}: {err}") from None
+        self.connected = True
+        threading.Thread(target=self._reader, args=(self._ws, self._inbox), daemon=True,
+                         name="policy-client-reader").start()
+
+    def _reader(self, ws, inbox: queue.Queue) -> None:
+        try:
+            for data in ws:
+                inbox.put(data)
+        except Exception as err:  # any close, clean or not, ends the connection for the runner
+            log.info("policy server connection ended: %s", err)
+        finally:
+            self.connected = self.connected and ws is not self._ws
+            inbox.put(None)
+
+    def _send_bytes(self, data: bytes) -> None:
+        if self._ws is None or not self.connected:
+            raise ConnectionError("not connected to the policy server")
+        try:
+            self._ws.send(data)
+        except Exception as err:
+            self.connected = False
+            raise ConnectionError(f"sending to the policy server failed: {err}") from None
+
+    def _close(self) -> None:
+        ws, self._ws = self._ws, None
+        if ws is not None:
+            try:
+                ws.close()
+            except Exception:  # closing a connection that is already gone
+                pass
