@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "mamba_policy.show",
     "mamba_policy.train",
     "mamba_policy.evaluate",
+    "mamba_policy.deploy.serve",
     "mamba_policy.quickstart",
     "mamba_policy.sweep", "mamba_policy.report",
     "mamba_policy.bench",

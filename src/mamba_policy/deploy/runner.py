@@ -1,0 +1,275 @@
+"""The robot's control loop: action chunks on a timeline of absolute control ticks.
+
+Every action of a chunk belongs to one tick (the first to the tick of the newest observation sent). The
+runner asks for the next chunk while ``d̂ + margin`` ticks of the current one are still to run, ``d̂`` being
+the recent round trips' 95th percentile in ticks (warm-up calls left out, so a slow first call is not
+taken for the delay). When the reply arrives the ticks that passed meanwhile are dropped, a reply to any
+request but the newest is discarded, and the first ticks where old and new chunk overlap are crossfaded.
+An empty queue means the safety layer decides (repeat briefly, hold, stop). Needs no torch.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from .client import ClientBase, ServerError
+from .safety import SafetyConfig, SafetyLayer
+
+log = logging.getLogger("mamba_policy.runner")
+
+
+@dataclass
+class Observation:
+    """One observation step. ``timestamp``: when it was captured, on the runner's clock
+    (``time.monotonic`` unless the runner is given another); ``frame_id``: the camera's frame counter."""
+
+    data: dict[str, np.ndarray]
+    timestamp: float
+    frame_id: int | None = None
+
+
+class Robot(Protocol):
+    """What a user implements for an arm (see docs/robot.md for a Franka sketch)."""
+
+    control_period: float  # seconds per control tick
+
+    def get_observation(self) -> Observation: ...
+
+    def send_action(self, action: np.ndarray) -> None: ...
+
+    def hold(self) -> None: ...  # keep still (hold the current pose)
+
+    def stop(self) -> None: ...  # stop safely; a re-arm is needed before the next command
+
+
+@dataclass
+class RunnerConfig:
+    margin_ticks: int = 1            # ask this many ticks earlier than the delay estimate needs
+    warmup_requests: int = 2         # first round trips after a (re)connect not used for the estimate
+    probe_requests: int = 3          # measured round trips at start, before the robot moves
+    rtt_window: int = 20             # round trips kept for the estimate
+    rtt_quantile: float = 0.95
+    crossfade_ticks: int = 2         # overlapping ticks blended from the old chunk into the new one
+    request_timeout: float = 1.0     # a request unanswered this long is given up (its reply will be stale)
+    reconnect_interval: float = 0.5
+    auto_rearm: bool = False         # re-arm after a stop once the server is back (simulators, tests)
+    seed: int | None = None          # noise seed sent with every reset
+
+
+class Runner:
+    def __init__(self, client: ClientBase, robot: Robot, safety: SafetyConfig | None = None,
+                 config: RunnerConfig | None = None, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep) -> None:
+        self.client, self.config, self.clock, self.sleep = client, config or RunnerConfig(), clock, sleep
+        if client.hello is None:
+            client.connect()
+        hello = client.hello
+        self.n_obs_steps, self.n_action_steps = hello["n_obs_steps"], hello["n_action_steps"]
+        self.chunk_length = hello["chunk_length"]
+        if safety is None:
+            b = hello["action_bounds"]
+            safety = SafetyConfig(b["low"], b["high"])
+        self.safety = SafetyLayer(robot, safety, clock)  # the only path to the robot
+        self.period = self.safety.control_period
+        self.stats: Counter[str] = Counter()
+        self.rtts: deque[float] = deque(maxlen=self.config.rtt_window)
+        self.covers_delay = True
+        self._reset_state()
+        self._last_connect_try = -math.inf
+
+    def _reset_state(self) -> None:
+        self.queue: dict[int, np.ndarray] = {}
+        self.history: deque[tuple[int, dict]] = deque(maxlen=self.n_obs_steps)
+        self._outstanding: tuple[int, float, int] | None = None  # request id, sent at, tick
+        self._chunk_start: int | None = None
+        self._started = False  # a chunk has arrived since the last reset
+        self._warmup_left = self.config.warmup_requests
+
+    # ------------------------------------------------------------------ delay
+
+    def delay_ticks(self) -> int:
+        """Ticks a request takes to come back (its quantile over recent round trips), at least 1."""
+        if not self.rtts:
+            return 1
+        q = float(np.quantile(np.asarray(self.rtts), self.config.rtt_quantile))
+        return max(1, math.ceil(q / self.period))
+
+    def _record_rtt(self, rtt: float) -> None:
+        if self._warmup_left > 0:
+            self._warmup_left -= 1
+            return
+        self.rtts.append(rtt)
+
+    def start(self) -> dict:
+        """Reset the session, measure the round trip with the robot still, and say whether a chunk covers it."""
+        c = self.config
+        self.client.reset(c.seed)
+        obs, _ = self.safety.observe()
+        stacked = {k: np.asarray(v, np.float32)[None] for k, v in obs.data.items()}
+        for i in range(c.warmup_requests + c.probe_requests):
+            t = self.clock()
+            self.client.infer_blocking(stacked, 0, timeout=10.0)
+            self._record_rtt(self.clock() - t)
+        self._warmup_left = 0
+        d = self.delay_ticks()
+        need = d + c.margin_ticks
+        self.covers_delay = need < self.chunk_length
+        p95 = float(np.quantile(np.asarray(self.rtts), c.rtt_quantile)) if self.rtts else float("nan")
+        info = {"rtt_p95_ms": p95 * 1e3, "delay_ticks": d, "chunk_length": self.chunk_length,
+                "n_action_steps": self.n_action_steps, "period_s": self.period, "covers_delay": self.covers_delay}
+        if not self.covers_delay:
+            log.warning("a chunk holds %d actions but the measured delay is %d ticks (+%d margin) at %.0f ms per "
+                        "tick: the queue will run dry; use a longer horizon, a faster sampler or a slower rate",
+                        self.chunk_length, d, c.margin_ticks, self.period * 1e3)
+        elif need > self.n_action_steps:
+            log.info("the delay (%d ticks) exceeds n_action_steps (%d): chunks run past their trained "
+                     "execution horizon", d, self.n_action_steps)
+        log.info("runner start: %s", info)
+        self.client.reset(c.seed)
+        self._reset_state()
+        self.safety.arm()
+        return info
+
+    # ------------------------------------------------------------------ one tick
+
+    def step(self, tick: int) -> str:
+        """Observe, take replies, maybe ask for a chunk, then send this tick's action (or let safety decide)."""
+        obs, usable = self.safety.observe()
+        if usable:
+            self.history.append((tick, {k: np.asarray(v, np.float32) for k, v in obs.data.items()}))
+        if self._link(tick):
+            self._take_replies(tick)
+            self._maybe_request(tick, usable)
+        for t in [t for t in self.queue if t < tick]:
+            del self.queue[t]
+        action = self.queue.pop(tick, None)
+        if action is None:
+            self.stats["empty_queue_ticks" if self._started else "waiting_ticks"] += 1
+            outcome = self.safety.idle()
+        else:
+            outcome = self.safety.command(action)
+        self.stats[outcome] += 1
+        return outcome
+
+    def _link(self, tick: int) -> bool:
+        if self.client.connected:
+            return True
+        now = self.clock()
+        if now - self._last_connect_try < self.config.reconnect_interval:
+            return False
+        self._last_connect_try = now
+        try:
+            self.client.connect(timeout=max(0.2, self.config.reconnect_interval))
+            self.client.reset(self.config.seed)
+        except (ConnectionError, TimeoutError, ServerError, OSError) as err:
+            self.stats["reconnect_failures"] += 1
+            log.debug("reconnect failed: %s", err)
+            return False
+        self.stats["reconnects"] += 1
+        log.warning("reconnected to the policy server at tick %d; session reset", tick)
+        self._reset_state()
+        self.rtts.clear()
+        if not self.safety.armed and self.config.auto_rearm:
+            self.safety.arm()
+        return True
+
+    def _lost(self, err: Exception) -> None:
+        if self.stats["link_lost"] == 0 or self.client.connected:
+            log.warning("lost the policy server: %s", err)
+        self.stats["link_lost"] += 1
+        self.client.connected = False
+        self._outstanding = None
+
+    def _take_replies(self, tick: int) -> None:
+        try:
+            replies = self.client.poll()
+        except ConnectionError as err:
+            return self._lost(err)
+        now = self.clock()
+        for reply in replies:
+            rid = reply.get("request_id")
+            if self._outstanding is None or rid != self._outstanding[0]:
+                if reply["type"] in ("result", "error"):
+                    self.stats["stale_replies"] += 1
+                continue
+            _, sent_at, _ = self._outstanding
+            self._outstanding = None
+            if reply["type"] == "error":
+                self.stats[f"server_error_{reply.get('code')}"] += 1
+                log.warning("server error: %s: %s", reply.get("code"), reply.get("message"))
+                continue
+            self._record_rtt(now - sent_at)
+            self._merge(reply["actions"], int(reply["start_step"]), tick)
+        if self._outstanding is not None and now - self._outstanding[1] > self.config.request_timeout:
+            self.stats["timeouts"] += 1
+            self._outstanding = None  # its reply, if it ever comes, is stale
+
+    def _merge(self, actions: np.ndarray, start: int, tick: int) -> None:
+        late = max(0, tick - start)
+        self.stats["dropped_steps"] += min(late, len(actions))
+        new = {start + i: a for i, a in enumerate(actions) if start + i >= tick}
+        if not new:
+            return
+        overlap = sorted(t for t in new if t in self.queue)[: self.config.crossfade_ticks]
+        n = len(overlap)
+        for i, t in enumerate(overlap):
+            w = (i + 1) / (n + 1)
+            new[t] = (1 - w) * self.queue[t] + w * new[t]
+        self.queue = new
+        self._chunk_start = start
+        self._started = True
+        self.stats["chunks"] += 1
+
+    def _maybe_request(self, tick: int, usable: bool) -> None:
+        if self._outstanding is not None or not self.history:
+            return
+        if self._chunk_start is not None:
+            exec_end = self._chunk_start + self.n_action_steps
+            remaining = sum(1 for t in self.queue if tick <= t < exec_end)
+            queued = sum(1 for t in self.queue if t >= tick)
+            if min(remaining, queued) > self.delay_ticks() + self.config.margin_ticks:
+                return
+        if not usable:  # only ask with a fresh frame; the queue (or the safety layer) covers the wait
+            self.stats["skipped_requests"] += 1
+            return
+        newest = self.history[-1][0]
+        obs = {k: np.stack([h[1][k] for h in self.history]) for k in self.history[-1][1]}
+        try:
+            rid = self.client.infer(obs, newest)
+        except ConnectionError as err:
+            return self._lost(err)
+        self._outstanding = (rid, self.clock(), tick)
+        self.stats["requests"] += 1
+
+    # ------------------------------------------------------------------ the loop
+
+    def run(self, max_ticks: int | None = None, until: Callable[[], bool] | None = None,
+            start: bool = True) -> dict:
+        """Tick at the robot's control period in wall-clock time until ``until()`` or ``max_ticks``."""
+        info = self.start() if start else {}
+        t0 = self.clock()
+        tick = 0
+        while (max_ticks is None or tick < max_ticks) and not (until and until()):
+            self.step(tick)
+            tick += 1
+            now = self.clock()
+            behind = math.floor((now - t0) / self.period) - tick
+            if behind > 0:  # a tick took too long: the timeline moves on, the robot does not wait
+                self.stats["overrun_ticks"] += behind
+                tick += behind
+            self.sleep(max(0.0, t0 + tick * self.period - self.clock()))
+        self.stats["ticks"] = tick
+        return {**info, **self.summary()}
+
+    def summary(self) -> dict[str, Any]:
+        rtts = np.asarray(self.rtts) * 1e3 if self.rtts else np.zeros(1)
+        return {"runner": dict(self.stats), "safety": self.safety.summary(),
+                "rtt_ms_p50": float(np.percentile(rtts, 50)), "rtt_ms_p95": float(np.percentile(rtts, 95))}
