@@ -1,4 +1,6 @@
 import json
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -162,8 +164,9 @@ def test_correct_ddim_with_x0_prediction_recovers_a_perfect_denoiser():
     policy = make_policy().eval()
     target = torch.rand(1, 4, 4) * 1.6 - 0.8
     x = torch.randn(1, 4, 4)
-    for t in policy.noise_scheduler.timesteps.tolist():
-        x = policy._ddim_step(target, t, x)
+    alphas = policy.ddim_alphas()
+    for i in range(len(alphas)):
+        x = policy.ddim_update(target, i, x, alphas)
     torch.testing.assert_close(x, target)
 
 
@@ -173,76 +176,66 @@ def test_epsilon_prediction_trains_on_noise():
     assert torch.isfinite(loss) and loss.item() > 0.1  # untrained ε-prediction is far from zero
 
 
-@pytest.mark.parametrize("preset", ["mamba_policy", "mamba_policy_released", "dp3", "mamba_policy_hydra"])
-def test_fast_sampler_gives_the_eager_actions(preset):
-    extra = ["block.mixer_kwargs.headdim=16", "block.mixer_kwargs.d_state=16"] if preset.endswith("hydra") else []
-    policy = make_policy(preset, extra).eval()
-    obs = {k: v[:3, :2] for k, v in make_batch().items() if k != "action"}
-    noise = torch.randn(3, 4, 4)
-    eager = policy.predict_action_chunk(obs, noise=noise)
-    fast = policy.fast_inference().predict_action_chunk(obs, noise=noise)
-    torch.testing.assert_close(fast, eager, atol=1e-4, rtol=0)
-
-
-def _exported_sampler(runtime: str):
-    if runtime == "onnxruntime":
-        pytest.importorskip("onnxruntime")
-        from mamba_policy.deploy.onnx_sampler import OnnxSampler
-
-        return OnnxSampler
-    pytest.importorskip("openvino")
-    from mamba_policy.deploy.openvino_sampler import OpenVinoSampler
-
-    return OpenVinoSampler
-
-
-@pytest.mark.parametrize("runtime", ["onnxruntime", "openvino"])
-@pytest.mark.parametrize("preset", ["mamba_policy", "dp3"])
-def test_exported_step_samplers_give_the_eager_actions(preset, runtime, tmp_path):
-    policy = make_policy(preset).eval()
-    sampler = _exported_sampler(runtime)(policy, threads=1, cache_dir=tmp_path)
-    for batch in (1, 3):  # one exported graph per batch size
-        obs = {k: v[:batch, :2] for k, v in make_batch().items() if k != "action"}
-        noise = torch.randn(batch, 4, 4)
-        eager = policy.predict_action_chunk(obs, noise=noise)
-        torch.testing.assert_close(sampler.predict_action_chunk(obs, noise=noise), eager, atol=1e-4, rtol=0)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["step_b1.onnx", "step_b3.onnx"]
-    with pytest.raises(ValueError, match="noise must have shape"):
-        sampler.predict_action_chunk(obs, noise=torch.randn(batch, 5, 4))
-
-
 @pytest.mark.parametrize("overrides", [
     [], ["clip_sample=false"], ["prediction_type=epsilon"], ["prediction_type=epsilon", "clip_sample=false"],
-    ["ddim_released_bug=true"],
+    ["ddim_released_bug=true", "prediction_type=epsilon"],
 ])
-def test_fast_ddim_update_is_the_schedulers_step(overrides):
-    from mamba_policy.policy import FastSampler
-
+def test_ddim_update_is_the_schedulers_step(overrides):
     policy = make_policy(overrides=overrides)
-    sampler = FastSampler(policy)
-    assert sampler.alphas is not None
+    sched, alphas = policy.noise_scheduler, policy.ddim_alphas()
+    assert alphas is not None
     g = torch.Generator().manual_seed(0)
-    for i, t in enumerate(sampler.timesteps):
+    for i, t in enumerate(sched.timesteps.tolist()):
         x, out = torch.randn(2, 4, 4, generator=g), torch.randn(2, 4, 4, generator=g) * 1.5  # some beyond the clip
-        torch.testing.assert_close(sampler.ddim_update(out, i, x), policy._ddim_step(out, t, x), atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(policy.ddim_update(out, i, x, alphas), sched.step(out, t, x).prev_sample,
+                                   atol=1e-5, rtol=1e-5)
 
 
-def test_int8_weights_change_actions_a_little(tmp_path):
-    """int8 weights (OpenVINO + NNCF): the actions move off fp32's — so the weights really are quantized —
-    but by a small fraction of the action range [-1, 1]."""
-    pytest.importorskip("nncf")
+@pytest.mark.parametrize("clip", [True, False])
+def test_released_ddim_update_is_the_0_11_1_formula(clip):
+    """diffusers 0.11.1 with x0 prediction: x_prev = √ᾱ_prev·clip(x̂0) + √(1−ᾱ_prev)·x̂0."""
+    policy = make_policy(overrides=["ddim_released_bug=true", f"clip_sample={str(clip).lower()}"])
+    sched, alphas = policy.noise_scheduler, policy.ddim_alphas()
+    stride = sched.config.num_train_timesteps // sched.num_inference_steps
+    g = torch.Generator().manual_seed(0)
+    for i, t in enumerate(sched.timesteps.tolist()):
+        x, out = torch.randn(2, 4, 4, generator=g), torch.randn(2, 4, 4, generator=g) * 1.5
+        a_prev = sched.alphas_cumprod[t - stride] if t >= stride else sched.final_alpha_cumprod
+        x0 = out.clamp(-1, 1) if clip else out
+        torch.testing.assert_close(policy.ddim_update(out, i, x, alphas), a_prev.sqrt() * x0 + (1 - a_prev).sqrt() * out,
+                                   atol=1e-5, rtol=1e-5)
+
+
+def test_ddim_falls_back_to_the_scheduler_where_the_closed_form_does_not_apply():
+    from diffusers import DDIMScheduler
+
+    policy = make_policy().eval()
+    sched = DDIMScheduler.from_config(policy.noise_scheduler.config, thresholding=True)
+    sched.set_timesteps(policy.config.num_inference_steps)
+    policy.noise_scheduler = sched
+    assert policy.ddim_alphas() is None
+    x, out = torch.randn(2, 4, 4), torch.randn(2, 4, 4) * 1.5
+    t = sched.timesteps.tolist()[3]
+    torch.testing.assert_close(policy.ddim_update(out, 3, x, None), sched.step(out, t, x).prev_sample)
+    obs = {k: v[:2, :2] for k, v in make_batch().items() if k != "action"}
+    assert torch.isfinite(policy.predict_trajectory(obs)).all()
+
+
+def test_plain_and_fast_modules_give_the_same_actions(tmp_path):
+    from mamba_policy.nn.fast import enabled_paths
+
     policy = make_policy("mamba_policy").eval()
-    sampler = policy.compile_for_inference("openvino", threads=1, precision="int8")
+    path = policy.save_pretrained(tmp_path / "ckpt")
+    plain = DiffusionPolicy.from_pretrained(path, fast=False).eval()
+    assert enabled_paths(policy) and not enabled_paths(plain)
     obs = {k: v[:2, :2] for k, v in make_batch().items() if k != "action"}
     noise = torch.randn(2, 4, 4)
-    err = (sampler.predict_action_chunk(obs, noise=noise) - policy.predict_action_chunk(obs, noise=noise)).abs().max()
-    assert 1e-5 < err < 0.05
+    torch.testing.assert_close(plain.predict_action_chunk(obs, noise=noise),
+                               policy.predict_action_chunk(obs, noise=noise), atol=1e-5, rtol=0)
 
 
-@pytest.mark.parametrize("backend, precision, message", [
-    ("torch", "int8", "needs the openvino backend"), ("onnx", "int8", "needs the openvino backend"),
-    ("openvino", "fp16", "unknown precision"),
-])
-def test_reduced_precision_is_refused_where_it_does_not_exist(backend, precision, message):
-    with pytest.raises(ValueError, match=message):
-        make_policy().compile_for_inference(backend, precision=precision)
+def test_importing_the_policy_does_not_load_deploy():
+    code = ("import sys, mamba_policy.policy; "
+            "print(sorted(m for m in sys.modules if m.startswith('mamba_policy.deploy')))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

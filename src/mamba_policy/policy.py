@@ -23,6 +23,7 @@ from torch import Tensor, nn
 from .config import PolicyConfig
 from .fileio import replace_dir, temp_dir_beside
 from .nn.encoders import DP3Encoder
+from .nn.fast import use_fast_paths
 from .nn.unet import ConditionalUnet1D
 from .normalizer import LinearNormalizer
 
@@ -41,7 +42,9 @@ def _as_float_tensor(name: str, value: Any, device: torch.device) -> Tensor:
 
 
 class DiffusionPolicy(nn.Module):
-    def __init__(self, config: PolicyConfig, normalizer: LinearNormalizer | None = None) -> None:
+    def __init__(self, config: PolicyConfig, normalizer: LinearNormalizer | None = None, fast: bool = True) -> None:
+        """``fast=False`` keeps the plain modules of ``nn`` (the reference math, e.g. to count FLOPs);
+        the default switches on their CPU fast paths (``nn.fast``), which compute the same values."""
         super().__init__()
         if config.state_dim is None or config.action_dim is None:
             raise ValueError("PolicyConfig needs state_dim and action_dim: load it with task=... "
@@ -64,6 +67,7 @@ class DiffusionPolicy(nn.Module):
         )
         self.normalizer = normalizer if normalizer is not None else LinearNormalizer()
         self.noise_scheduler = self._make_scheduler()
+        use_fast_paths(self, fast)
         self.reset()
 
     # ------------------------------------------------------------------ diffusion
@@ -277,8 +281,8 @@ class DiffusionPolicy(nn.Module):
         return target
 
     @classmethod
-    def from_pretrained(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu"
-                        ) -> "DiffusionPolicy":
+    def from_pretrained(cls, directory: str | os.PathLike, map_location: str | torch.device = "cpu",
+                        fast: bool = True) -> "DiffusionPolicy":
         from safetensors import SafetensorError
         from safetensors.torch import load_file
 
@@ -296,7 +300,7 @@ class DiffusionPolicy(nn.Module):
             state = load_file(str(root / "model.safetensors"), device=str(map_location))
         except (SafetensorError, OSError) as err:
             raise ValueError(f"{root}: cannot read safetensors file: {err}") from None
-        policy = cls(config, normalizer)
+        policy = cls(config, normalizer, fast=fast)
         result = policy.load_state_dict(state, strict=False)
         missing = [k for k in result.missing_keys if not k.startswith("normalizer.")]
         if missing or result.unexpected_keys:
