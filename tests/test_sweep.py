@@ -1,4 +1,4 @@
-"""Sweeps and reports: the presets' cells, clear refusals, kill + rerun, submitit, and the report's numbers."""
+"""Sweeps: the presets' cells, clear refusals, the executors, kill + rerun, submitit."""
 
 import json
 import os
@@ -13,10 +13,12 @@ import numpy as np
 import pytest
 
 from mamba_policy.evaluate import wilson_interval
+from mamba_policy.layout import RunLayout
 from mamba_policy.report import make_report
-from mamba_policy.sweep import (CELL_DONE, CellSpec, cell_status, list_experiments, load_experiment, make_plan,
-                                plan_cells, simulator_missing, sweep, write_cell_spec)
-from mamba_policy.train import sr_k
+from mamba_policy.sweep import (CELL_DONE, LocalExecutor, SlurmExecutor, SweepOptions, cell_status, list_experiments,
+                                load_experiment, make_executor, make_plan, plan_cells, simulator_missing, sweep,
+                                write_cell_spec)
+from test_report import _csv
 from test_train import TINY, synthetic_demos
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -60,7 +62,7 @@ def test_main_table_dry_run_lists_tasks_x_methods_x_three_seeds(tmp_path, capsys
         assert {plan.statuses[c.key] for c in plan.cells if c.spec.task.startswith("adroit/")} == {"no simulator"}
         assert {plan.statuses[c.key] for c in plan.cells if c.spec.task.startswith("metaworld/")} == {"new"}
     lines: list[str] = []
-    assert sweep("main_table", dry_run=True, out=str(tmp_path / "mt"), log=lines.append) == []
+    assert sweep("main_table", SweepOptions(dry_run=True, out=str(tmp_path / "mt")), log=lines.append) == []
     assert not (tmp_path / "mt").exists(), "a dry run writes nothing"
     text = "\n".join(lines)
     assert "36 cells = 6 tasks × 2 methods × 3 seeds" in text
@@ -81,7 +83,7 @@ def test_main_table_dry_run_lists_tasks_x_methods_x_three_seeds(tmp_path, capsys
 @pytest.mark.skipif(not ADROIT_MISSING, reason="Adroit is implemented")
 def test_a_task_without_simulator_is_refused_with_the_filter_to_use(tmp_path):
     with pytest.raises(ValueError, match=r"need a simulator.*--tasks metaworld/assembly"):
-        sweep("main_table", out=str(tmp_path / "mt"), log=lambda *a: None)
+        sweep("main_table", SweepOptions(out=str(tmp_path / "mt")), log=lambda *a: None)
     assert not (tmp_path / "mt").exists()
 
 
@@ -146,7 +148,7 @@ def test_a_cell_started_with_another_configuration_is_refused(tmp_path):
     changed = plan_cells(load_experiment(exp_path, sets=["final_eval_episodes=5"]), tmp_path / "out")
     assert cell_status(changed[0]) == "changed"
     with pytest.raises(ValueError, match="different configuration"):
-        sweep(str(exp_path), out=str(tmp_path / "out"), sets=["final_eval_episodes=5"], log=lambda *a: None)
+        sweep(str(exp_path), SweepOptions(out=str(tmp_path / "out"), sets=["final_eval_episodes=5"]), log=lambda *a: None)
     # the number of evaluation processes does not change results: not a different cell
     assert cell_status(plan_cells(load_experiment(exp_path, sets=["final_eval_envs=2"]), tmp_path / "out")[0]) == "new"
 
@@ -217,91 +219,38 @@ def test_slurm_executor_runs_cells_through_submitit(tmp_path):
     exp = tiny_experiment(tmp_path, seeds=(0,), epochs=2)
     out = tmp_path / "sweep"
     logs: list[str] = []
-    outcomes = sweep(str(exp), executor="slurm", cluster="local", out=str(out), sets=["slurm.gpus_per_node=0"],
-                     log=logs.append)
+    options = SweepOptions(executor="slurm", cluster="local", out=str(out), sets=["slurm.gpus_per_node=0"])
+    outcomes = sweep(str(exp), options, log=logs.append)
     assert [o.ok for o in outcomes] == [True], "\n".join(logs)
     done = json.loads((out / "metaworld_reach__dp3_tiny__seed0" / CELL_DONE).read_text())
     assert done["summary"]["epochs"] == 2 and done["final_eval"] is None
     assert json.loads((out / "submitit" / "jobs.json").read_text())
-    assert sweep(str(exp), executor="slurm", cluster="local", out=str(out), log=logs.append) == []
+    assert sweep(str(exp), SweepOptions(executor="slurm", cluster="local", out=str(out)), log=logs.append) == []
     assert "every cell is done" in logs[-1]
 
 
-# ------------------------------------------------------------------------------------------------ report
+def test_executors_refuse_before_running_and_map_the_experiment_resources(tmp_path):
+    exp = load_experiment(tiny_experiment(tmp_path), sets=["slurm.partition=gpu", "slurm.mem_gb=32",
+                                                           "slurm.additional={account: lab}"])
+    with pytest.raises(ValueError, match="--executor must be local or slurm, got 'ray'"):
+        make_executor(SweepOptions(executor="ray"), exp, tmp_path)
+    local = make_executor(SweepOptions(jobs=0), exp, tmp_path)
+    assert isinstance(local, LocalExecutor)
+    with pytest.raises(ValueError, match="--jobs must be ≥ 1, got 0"):
+        local.check([])
+    slurm = make_executor(SweepOptions(executor="slurm", jobs=4), exp, tmp_path / "sweep")
+    assert isinstance(slurm, SlurmExecutor) and slurm.folder == tmp_path / "sweep" / "submitit"
+    assert slurm.parameters() == {"name": "mp-tiny", "timeout_min": 2880, "cpus_per_task": 8, "gpus_per_node": 1,
+                                  "mem_gb": 32.0, "slurm_partition": "gpu", "slurm_array_parallelism": 4,
+                                  "slurm_additional_parameters": {"account": "lab"}}
+    # submitit's local backend takes no cpus_per_task; one job at a time leaves the parallelism to SLURM
+    one = make_executor(SweepOptions(executor="slurm", cluster="local"), exp, tmp_path)
+    assert "cpus_per_task" not in one.parameters() and one.jobs is None
 
 
-def _csv(path: Path) -> list[dict]:
-    import csv
-
-    with open(path) as f:
-        return list(csv.DictReader(f))
-
-
-def _fake_cell(root: Path, task: str, method: str, seed: int, rates: list[float], final: tuple[int, int] | None):
-    """A finished cell as `run_cell` leaves it, with evaluation history and final successes chosen by hand."""
-    d = root / f"{task.replace('/', '_')}__{method}__seed{seed}"
-    d.mkdir(parents=True)
-    spec = CellSpec("hand", task, method, method, seed, "paper", [], "demos.zarr", 100, 1000, label=method.upper())
-    (d / "cell.json").write_text(json.dumps(spec.__dict__))
-    history = [{"epoch": 200 * (i + 1), "step": 1000 * (i + 1), "success_rate": r} for i, r in enumerate(rates)]
-    summary = {"steps": 1000 * len(rates), "epochs": 200 * len(rates), "eval_history": history,
-               "train_seconds": 10.0, **{f"SR_{k}": sr_k(history, k) for k in (1, 3, 5)}}
-    fe = None
-    if final:
-        fe = {"success_rate": final[0] / final[1], "successes": final[0], "episodes": final[1],
-              "ci95": list(wilson_interval(*final)), "seed": 1000}
-    (d / CELL_DONE).write_text(json.dumps({"cell": spec.__dict__, "summary": summary, "final_eval": fe}))
-
-
-def test_report_of_a_hand_made_sweep_has_the_numbers_computed_by_hand(tmp_path):
-    root = tmp_path / "sweep"
-    root.mkdir()
-    exp = {"name": "hand", "metric": "SR_5", "tasks": ["metaworld/assembly", "adroit/pen"],
-           "methods": [{"name": "dp3"}, {"name": "mp"}], "train_preset": "paper", "budgets": {}}
-    (root / "sweep.json").write_text(json.dumps({"experiment": exp}))
-    # best rates per seed: SR_1 45 / 60 / 55 -> the paper's example 53.3 ± 6.2 (population std)
-    hist = {0: [0.10, 0.45, 0.30, 0.20, 0.40, 0.35], 1: [0.60, 0.50, 0.50, 0.40, 0.30], 2: [0.55, 0.55, 0.50]}
-    finals = {0: (30, 100), 1: (40, 100), 2: (50, 100)}
-    for seed in (0, 1, 2):
-        _fake_cell(root, "metaworld/assembly", "mp", seed, hist[seed], finals[seed])
-        _fake_cell(root, "metaworld/assembly", "dp3", seed, [0.2, 0.2], (20, 100))
-        _fake_cell(root, "adroit/pen", "mp", seed, [1.0], (100, 100))
-    (root / "adroit_pen__dp3__seed0").mkdir()
-    (root / "adroit_pen__dp3__seed0" / "cell.json").write_text("{}")  # started, not finished
-
-    report = make_report(root)
-    rows = {(r["task"], r["method"]): r for r in _csv(Path(report["table_csv"]))}
-    mp = rows[("metaworld/assembly", "mp")]
-    sr5 = [np.mean(sorted(h, reverse=True)[:5]) for h in hist.values()]
-    sr3 = [np.mean(sorted(h, reverse=True)[:3]) for h in hist.values()]
-    assert float(mp["SR_1_mean"]) == pytest.approx(np.mean([0.45, 0.60, 0.55]), abs=1e-6)
-    assert float(mp["SR_1_std"]) == pytest.approx(np.std([0.45, 0.60, 0.55]), abs=1e-6)  # ddof 0
-    assert float(mp["SR_3_mean"]) == pytest.approx(np.mean(sr3), abs=1e-6)
-    assert float(mp["SR_5_mean"]) == pytest.approx(np.mean(sr5), abs=1e-6)
-    assert float(mp["SR_5_std"]) == pytest.approx(np.std(sr5), abs=1e-6)
-    assert float(mp["final_mean"]) == pytest.approx(0.4, abs=1e-6)
-    assert float(mp["final_std"]) == pytest.approx(np.std([0.3, 0.4, 0.5]), abs=1e-6)
-    assert (int(mp["final_pooled_successes"]), int(mp["final_pooled_episodes"])) == (120, 300)
-    lo, hi = wilson_interval(120, 300)
-    assert float(mp["final_pooled_ci95_lo"]) == pytest.approx(lo, abs=1e-6)
-    assert float(mp["gap_SR_5"]) == pytest.approx(np.mean(sr5) - 0.4, abs=1e-6)
-    assert mp["seeds"] == "0 1 2" and mp["n_seeds"] == "3"
-    assert rows[("adroit/pen", "mp")]["SR_5_mean"] == "1.0"
-    assert ("adroit/pen", "dp3") not in rows
-
-    md = Path(report["markdown"]).read_text()
-    assert "| SR_5 | SR_3 | SR_1 |" in md
-    assert f"{100 * np.mean(sr5):.1f} ± {100 * np.std(sr5):.1f} | {100 * np.mean(sr3):.1f} ± {100 * np.std(sr3):.1f} " \
-           f"| 53.3 ± 6.2 |" in md
-    lo0, hi0 = wilson_interval(30, 100)
-    assert f"s0: 30.0 [{100 * lo0:.1f}, {100 * hi0:.1f}]" in md
-    assert f"120/300 [{100 * lo:.1f}, {100 * hi:.1f}]" in md and "40.0 ± 8.2" in md
-    # the methods × tasks table in the shape of the paper's Table I, with the average over tasks
-    avg = (np.mean(sr5) + 1.0) / 2
-    assert f"| MP | {100 * np.mean(sr5):.1f} ± {100 * np.std(sr5):.1f} | 100.0 ± 0.0 | {100 * avg:.1f} |" in md
-    assert "| DP3 | 20.0 ± 0.0 | – | – |" in md
-    assert "Cells finished: 9 of 10" in md and "`adroit_pen__dp3__seed0`" in md
-    cells = _csv(Path(report["cells_csv"]))
-    assert len(cells) == 9 and {c["final_episodes"] for c in cells} == {"100"}
-    for p in report["plots"]:
-        assert Path(p).stat().st_size > 10_000 and Path(p).read_bytes()[:4] == b"\x89PNG"
+def test_the_cell_entry_point_refuses_what_is_not_a_cell(tmp_path):
+    usage = subprocess.run([sys.executable, "-m", "mamba_policy.sweep"], env=_env(), capture_output=True, text=True)
+    assert usage.returncode == 2 and "usage: python -m mamba_policy.sweep CELL_DIR" in usage.stderr
+    res = subprocess.run([sys.executable, "-m", "mamba_policy.sweep", str(tmp_path)], env=_env(),
+                         capture_output=True, text=True)
+    assert res.returncode != 0 and f"has no {RunLayout.CELL_SPEC}" in res.stderr

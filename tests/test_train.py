@@ -14,6 +14,7 @@ import torch
 from safetensors.torch import load_file
 
 from mamba_policy.data.replay_buffer import write_zarr
+from mamba_policy.layout import RunLayout
 from mamba_policy.train import sr_k
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -119,6 +120,12 @@ def test_training_reduces_the_loss_and_writes_the_run_layout(tmp_path):
     assert {p.name for p in last.iterdir()} == {"config.json", "model.safetensors", "normalizer.safetensors",
                                                  "training_state"}
     assert (tmp_path / "run" / "tb").is_dir() and (tmp_path / "run" / "run.json").is_file()
+    # the layout every reader uses names exactly these files
+    layout = RunLayout(tmp_path / "run")
+    assert layout.last == last and layout.best == tmp_path / "run" / "checkpoints" / "best"
+    assert layout.last_state == last / "training_state" / "state.json" and layout.last_state.is_file()
+    assert all(p.exists() for p in (layout.run_spec, layout.log, layout.tensorboard, layout.summary))
+    assert json.loads(layout.summary.read_text())["checkpoint"] == str(layout.last)
 
 
 def test_bad_overrides_and_unknown_tasks_are_clear_errors():

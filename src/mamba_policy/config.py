@@ -1,19 +1,22 @@
-"""Typed configuration of a policy, loaded from YAML presets with dotted overrides.
+"""Typed configuration loaded from YAML presets with dotted overrides: one loader for every kind of preset.
 
-The paper's configurations are presets (``presets/policy/*.yaml``), not code paths: a preset may name a
-``base`` preset and change a few keys, and ``key=value`` overrides from the command line are merged last
-through OmegaConf, which also type-checks them against these dataclasses.
+The paper's configurations are presets (``presets/<kind>/*.yaml``), not code paths. Policies, training
+settings and experiments load the same way: a preset (or a YAML file) may name a ``base`` preset and change a
+few keys, and ``key=value`` overrides from the command line are merged last through OmegaConf, which also
+type-checks them against the kind's dataclass.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import importlib
+import os
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
 from typing import Any, Optional
 
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from .nn.blocks import BlockConfig
 
@@ -61,41 +64,122 @@ class PolicyConfig:
         return OmegaConf.to_object(merged)
 
 
+@dataclass(frozen=True)
+class PresetKind:
+    """Where a kind's presets live, the dataclass they fill and how its errors name them."""
+
+    folder: str
+    what: str  # how messages name one
+    schema: str  # "module:Class", imported on first use (the schemas' modules import this one)
+    unknown: str  # format fields: name, names
+    invalid: str  # format fields: source, err
+    bad_override: str  # format field: bad
+    named: bool = False  # a preset loaded by name gets that name in its ``name`` field unless it sets one
+
+
+PRESET_KINDS: dict[str, PresetKind] = {
+    "policy": PresetKind("policy", "policy preset", "mamba_policy.config:PolicyConfig",
+                         "unknown policy preset {name!r}; available: {names}",
+                         "invalid policy configuration: {err}",
+                         "overrides must look like key=value, got {bad}", named=True),
+    "train": PresetKind("train", "train preset", "mamba_policy.train.config:TrainConfig",
+                        "unknown train preset {name!r}; available: {names}",
+                        "invalid training configuration: {err}",
+                        "overrides must look like key=value, got {bad}"),
+    "experiment": PresetKind("experiments", "experiment", "mamba_policy.sweep.experiment:Experiment",
+                             "unknown experiment {name!r}; presets: {names} (or pass a YAML file)",
+                             "invalid experiment {source}: {err}",
+                             "--set takes key=value (e.g. seeds=[0], final_eval_episodes=20), got {bad}"),
+}
+
+
+def _kind(kind: str) -> PresetKind:
+    if kind not in PRESET_KINDS:
+        raise ValueError(f"unknown preset kind {kind!r}; kinds: {', '.join(PRESET_KINDS)}")
+    return PRESET_KINDS[kind]
+
+
+def _schema(kind: str) -> type:
+    module, name = _kind(kind).schema.split(":")
+    return getattr(importlib.import_module(module), name)
+
+
 def list_presets(kind: str = "policy") -> list[str]:
-    return sorted(p.name[:-5] for p in (PRESET_DIR / kind).iterdir() if p.name.endswith(".yaml"))
+    folder = PRESET_DIR / _kind(kind).folder
+    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".yaml"))
 
 
-def _preset_tree(kind: str, name: str, seen: tuple[str, ...] = ()):
-    path = PRESET_DIR / kind / f"{name}.yaml"
-    if not path.is_file():
-        raise ValueError(f"unknown {kind} preset {name!r}; available: {', '.join(list_presets(kind))}")
-    if name in seen:
-        raise ValueError(f"{kind} preset {name!r} inherits from itself ({' -> '.join(seen + (name,))})")
-    node = OmegaConf.create(path.read_text())
+def _is_file_source(kind: str, source: str | os.PathLike) -> bool:
+    if isinstance(source, os.PathLike) or str(source).endswith((".yaml", ".yml")):
+        return True
+    return not (PRESET_DIR / _kind(kind).folder / f"{source}.yaml").is_file() and Path(source).is_file()
+
+
+def _preset_node(kind: str, source: str | os.PathLike, seen: tuple[str, ...] = ()):
+    """The YAML mapping of a preset or file with its ``base`` chain merged under it (nearest last)."""
+    k = _kind(kind)
+    what = k.what
+    if _is_file_source(kind, source):
+        path = Path(source)
+        if not path.is_file():
+            raise FileNotFoundError(f"no {what} file {path}")
+        key, text, here = str(path.resolve()), path.read_text(), path.parent
+    else:
+        path = PRESET_DIR / k.folder / f"{source}.yaml"
+        if not path.is_file():
+            raise ValueError(k.unknown.format(name=str(source), names=", ".join(list_presets(kind))))
+        key, text, here = str(source), path.read_text(), None
+    if key in seen:
+        raise ValueError(f"{kind} preset {str(source)!r} inherits from itself ({' -> '.join(seen + (key,))})")
+    node = OmegaConf.create(text)
+    if not isinstance(node, DictConfig):
+        raise ValueError(f"{what} {source} must be a YAML mapping")
     base = node.pop("base", None)
     if base is None:
         return node
-    return OmegaConf.merge(_preset_tree(kind, base, seen + (name,)), node)
+    # a base written as a file path is relative to the file that names it
+    if here is not None and str(base).endswith((".yaml", ".yml")) and not Path(base).is_absolute():
+        base = here / base
+    return OmegaConf.merge(_preset_node(kind, base, seen + (key,)), node)
+
+
+def apply_overrides(config: Any, overrides: list[str] | tuple[str, ...], kind: str, source: str = "") -> Any:
+    """``key=value`` overrides merged onto a loaded configuration (type-checked against its dataclass)."""
+    k = _kind(kind)
+    bad = [o for o in overrides if "=" not in o]
+    if bad:
+        raise ValueError(k.bad_override.format(bad=bad))
+    if not overrides:
+        return config
+    try:
+        return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(config),
+                                                   OmegaConf.from_dotlist(list(overrides))))
+    except Exception as err:  # omegaconf raises its own error types; name the problem plainly
+        raise ValueError(k.invalid.format(source=source, err=err)) from None
+
+
+def load_preset(kind: str, name_or_path: str | os.PathLike, overrides: list[str] | tuple[str, ...] = ()) -> Any:
+    """A preset of ``kind`` (policy, train, experiment) by name or YAML path, its ``base`` chain, then
+    ``key=value`` overrides; returns the kind's dataclass."""
+    k = _kind(kind)
+    schema = _schema(kind)
+    node = _preset_node(kind, name_or_path)
+    if k.named and not _is_file_source(kind, name_or_path):
+        node.setdefault("name", str(name_or_path))
+    prepare = getattr(schema, "prepare_preset", None)
+    if prepare is not None:
+        node = prepare(node)
+    try:
+        config = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), node))
+    except Exception as err:
+        raise ValueError(k.invalid.format(source=name_or_path, err=err)) from None
+    return apply_overrides(config, overrides, kind, str(name_or_path))
 
 
 def load_policy_config(preset: str | Path, overrides: list[str] | tuple[str, ...] = (),
                        task: str | None = None) -> PolicyConfig:
     """A preset name (or a YAML file path), then ``key=value`` overrides, then the task's shapes."""
-    schema = OmegaConf.structured(PolicyConfig)
-    if isinstance(preset, Path) or str(preset).endswith((".yaml", ".yml")):
-        node = OmegaConf.load(str(preset))
-        node.pop("base", None)
-    else:
-        node = _preset_tree("policy", str(preset))
-        node.setdefault("name", str(preset))
-    bad = [o for o in overrides if "=" not in o]
-    if bad:
-        raise ValueError(f"overrides must look like key=value, got {bad}")
-    try:
-        cfg = OmegaConf.merge(schema, node, OmegaConf.from_dotlist(list(overrides)))
-    except Exception as err:  # omegaconf raises its own error types; name the problem plainly
-        raise ValueError(f"invalid policy configuration: {err}") from None
-    config: PolicyConfig = OmegaConf.to_object(cfg)
+    config: PolicyConfig = load_preset("policy", preset, overrides)
     if task is not None:
         from .tasks import get_task
 

@@ -16,6 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .layout import RunLayout
+
 DEFAULT_TASK = "metaworld/drawer-open"
 DEFAULT_POLICY = "mamba_policy_small"
 DEFAULT_TRAIN_PRESET = "quickstart"
@@ -27,7 +29,7 @@ def _plots(run_dir: Path, history: list[dict], final: dict, out: Path) -> list[s
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    rows = [json.loads(line) for line in (run_dir / "log.jsonl").read_text().splitlines()]
+    rows = [json.loads(line) for line in RunLayout(run_dir).log.read_text().splitlines()]
     loss = [(r["step"], r["loss"]) for r in rows if "loss" in r]
     paths = []
     if loss:
@@ -108,7 +110,7 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
     run = load_run_config(task, policy, train_preset, [f"train.seed={seed}", *overrides],
                           data=str(out / f"demos_{task.replace('/', '_')}_seed{seed}.zarr"))
     run_dir = out / "run"
-    if (run_dir / "run.json").exists():
+    if RunLayout(run_dir).run_spec.exists():
         raise ValueError(f"{run_dir} already holds a run; choose another --out or delete it")
     say = print
     say(f"quickstart: {policy} on {task}, seed {seed}, output in {out}")

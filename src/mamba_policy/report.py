@@ -1,7 +1,7 @@
 """`mamba-policy report`: the tables and plots of a sweep, with the paper's metric beside the honest one.
 
 The paper's metric is SR_K, the mean of the K best evaluation success rates seen during one training run,
-averaged over seeds with the **population** std (reference-spec §7.2). It selects checkpoints with the same
+averaged over seeds with the **population** std (docs/reference.md §7.2). It selects checkpoints with the same
 episodes it reports on, so it is optimistic. The honest metric is the success rate of the final EMA
 checkpoint on ``final_eval_episodes`` episodes that no training evaluation used, per seed with its Wilson 95%
 interval, and its mean over seeds. The report shows both and their gap (SR_K − final, percentage points).
@@ -13,7 +13,6 @@ Reads a sweep folder (``sweep.json`` and the cells' ``cell_done.json``) and writ
 
 from __future__ import annotations
 
-from .fileio import atomic_write_text
 import argparse
 import csv
 import io
@@ -25,6 +24,9 @@ from pathlib import Path
 from typing import Any, Optional
 
 import numpy as np
+
+from .fileio import atomic_write_text
+from .layout import RunLayout, SweepLayout
 
 KS = ("SR_5", "SR_3", "SR_1")  # the paper's column order (Tables III and IV)
 
@@ -72,27 +74,25 @@ def _wilson(k: float, n: int) -> tuple[float, float]:
 
 def load_sweep(sweep_dir: str | os.PathLike) -> tuple[dict, list[CellResult], list[str]]:
     """The experiment record, the finished cells and the names of the unfinished ones."""
-    from .sweep import CELL_DONE, CELL_SPEC, SWEEP_SPEC
-
     root = Path(sweep_dir)
     if not root.is_dir():
         raise FileNotFoundError(f"no sweep folder {root}")
-    spec_path = root / SWEEP_SPEC
-    exp = json.loads(spec_path.read_text())["experiment"] if spec_path.is_file() else {}
+    sweep = SweepLayout(root)
+    exp = json.loads(sweep.spec.read_text())["experiment"] if sweep.spec.is_file() else {}
     done, unfinished = [], []
-    for d in sorted(p for p in root.iterdir() if (p / CELL_SPEC).is_file()):
-        path = d / CELL_DONE
-        if not path.is_file():
-            unfinished.append(d.name)
+    for cell in sweep.cells():
+        if not cell.cell_done.is_file():
+            unfinished.append(cell.root.name)
             continue
-        rec = json.loads(path.read_text())
+        rec = json.loads(cell.cell_done.read_text())
         c, s = rec["cell"], rec["summary"]
         done.append(CellResult(c["task"], c["method"], c.get("label") or c["method"], int(c["seed"]),
                                {k: float(s[k]) if s.get("eval_history") else None for k in KS},
                                s.get("eval_history", []), int(s["steps"]),
                                int(s["epochs"]), float(s.get("train_seconds", 0.0)), rec.get("final_eval")))
     if not done and not unfinished:
-        raise FileNotFoundError(f"{root} holds no sweep cells (no */cell.json); run `mamba-policy sweep` first")
+        raise FileNotFoundError(f"{root} holds no sweep cells (no */{RunLayout.CELL_SPEC}); "
+                                "run `mamba-policy sweep` first")
     return exp, done, unfinished
 
 
@@ -269,7 +269,7 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
     """Write report.md, table.csv, cells.csv and the two plots; returns their paths and the statistics."""
     exp, cells, unfinished = load_sweep(sweep_dir)
     root = Path(sweep_dir)
-    out_dir = Path(out) if out else root / "report"
+    out_dir = Path(out) if out else SweepLayout(root).report
     out_dir.mkdir(parents=True, exist_ok=True)
     metric = exp.get("metric", "SR_5")
     if not cells:

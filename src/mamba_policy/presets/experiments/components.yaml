@@ -1,11 +1,11 @@
-# Paper Table IV (reference-spec §9.4): which parts of the XMamba block matter, on Adroit Door; SR_5, SR_3, SR_1 (%),
+# Paper Table IV (docs/reference.md §9.4): which parts of the XMamba block matter, on Adroit Door; SR_5, SR_3, SR_1 (%),
 # mean ± population std over seeds 0, 1, 2. "full" is the paper's block with attention executed (preset mamba_policy);
-# the released code never ran attention, so the paper's "full" row was computed as mamba_mlp (reference-spec §9.4 note;
+# the released code never ran attention, so the paper's "full" row was computed as mamba_mlp (docs/reference.md §9.4 note;
 # add preset mamba_policy_released as a method to reproduce that row as run). Full budget: train preset `paper`
-# (3000 epochs), 3 seeds, 100 final episodes per seed. Needs Adroit (issue 7).
+# (3000 epochs), 3 seeds, 100 final episodes per seed. Needs Adroit (the `adroit` extra).
 name: components
 description: "Component ablation on Adroit Door: FiLM only; Mamba+MLP; attention+MLP; Mamba+attention; full"
-paper: "reference-spec §9.4 (paper Table IV), SR_5 / SR_3 / SR_1"
+paper: "docs/reference.md §9.4 (paper Table IV), SR_5 / SR_3 / SR_1"
 metric: SR_5
 tasks: [adroit/door]
 methods:

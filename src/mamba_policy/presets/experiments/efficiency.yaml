@@ -1,9 +1,9 @@
-# Paper's efficiency table (reference-spec §9.2): the success columns, SR_1 (%) on three hard MetaWorld tasks.
+# Paper's efficiency table (docs/reference.md §9.2): the success columns, SR_1 (%) on three hard MetaWorld tasks.
 # The other columns (parameters, FLOPs, memory) are measurements of the networks, not of training runs: they are not
 # part of this sweep. Full budget: train preset `paper` (3000 epochs), seeds 0, 1, 2, 100 final episodes per seed.
 name: efficiency
 description: "Efficiency table's tasks: DP3 vs Mamba Policy on MetaWorld stick-pull, disassemble, pick-out-of-hole"
-paper: "reference-spec §9.2 (paper's efficiency table), SR_1"
+paper: "docs/reference.md §9.2 (paper's efficiency table), SR_1"
 metric: SR_1
 tasks: [metaworld/stick-pull, metaworld/disassemble, metaworld/pick-out-of-hole]
 methods:

@@ -1,4 +1,4 @@
-# Paper's horizon ablation (reference-spec §9.5, a figure): prediction horizons T = 4, 8, 16, 32 for Mamba Policy and
+# Paper's horizon ablation (docs/reference.md §9.5, a figure): prediction horizons T = 4, 8, 16, 32 for Mamba Policy and
 # DP3 on Adroit Pen; the paper quotes SR_1 at T = 4 (53.3 vs 45.0, the Table III numbers). The paper does not say how
 # To and Ta were set per horizon. Here To = 2 and Ta = 3 at every horizon: only the length of the denoised sequence
 # changes, the policy sees and executes the same steps, and T = 4 is exactly the Table III setting. (The other
@@ -6,7 +6,7 @@
 # by 4 for the 3-level UNet. Full budget: train preset `paper` (3000 epochs), 3 seeds, 100 final episodes per seed.
 name: horizon
 description: "Horizon ablation on Adroit Pen: T = 4, 8, 16, 32 with To = 2, Ta = 3, Mamba Policy vs DP3"
-paper: "reference-spec §9.5 (paper's horizon figure), SR_1"
+paper: "docs/reference.md §9.5 (paper's horizon figure), SR_1"
 metric: SR_1
 tasks: [adroit/pen]
 methods:

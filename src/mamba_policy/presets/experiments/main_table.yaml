@@ -1,11 +1,11 @@
-# Paper Table I (reference-spec §9.1): SR_5 (%), mean ± population std over seeds 0, 1, 2, DP3 against Mamba Policy.
+# Paper Table I (docs/reference.md §9.1): SR_5 (%), mean ± population std over seeds 0, 1, 2, DP3 against Mamba Policy.
 # Full budget (the top level): train preset `paper` — 3000 epochs of batch 128, AdamW 1e-4, cosine with 500 warm-up
 # steps, EMA, 20 evaluation episodes every 200 epochs (15 evaluations feed SR_K) — 3 seeds, and a final evaluation of
-# the last EMA checkpoint over 100 fresh episodes per seed. Adroit runs once mamba_policy.sim.adroit exists (issue 7);
-# until then select the MetaWorld half with `--tasks metaworld`. DexArt is not available.
+# the last EMA checkpoint over 100 fresh episodes per seed. Adroit needs gymnasium-robotics (the `adroit` extra);
+# without it select the MetaWorld half with `--tasks metaworld`. DexArt is not available.
 name: main_table
 description: "Main table: DP3 vs Mamba Policy on Adroit hammer/door/pen and MetaWorld assembly/disassemble/stick-push"
-paper: "reference-spec §9.1 (paper Table I), SR_5"
+paper: "docs/reference.md §9.1 (paper Table I), SR_5"
 metric: SR_5
 tasks: [adroit/hammer, adroit/door, adroit/pen, metaworld/assembly, metaworld/disassemble, metaworld/stick-push]
 methods:

@@ -1,9 +1,9 @@
-# Paper Table III (reference-spec §9.3): the XMamba UNet with each SSM mixer against DP3 on Adroit Pen;
+# Paper Table III (docs/reference.md §9.3): the XMamba UNet with each SSM mixer against DP3 on Adroit Pen;
 # SR_5, SR_3 and SR_1 (%), mean ± population std over seeds 0, 1, 2. Full budget: train preset `paper`
-# (3000 epochs), 3 seeds, 100 final episodes per seed. Needs Adroit (issue 7).
+# (3000 epochs), 3 seeds, 100 final episodes per seed. Needs Adroit (the `adroit` extra).
 name: ssm_variants
 description: "SSM variants on Adroit Pen: Mamba-1, Mamba-2, bidirectional Mamba, Hydra, against DP3"
-paper: "reference-spec §9.3 (paper Table III), SR_5 / SR_3 / SR_1"
+paper: "docs/reference.md §9.3 (paper Table III), SR_5 / SR_3 / SR_1"
 metric: SR_5
 tasks: [adroit/pen]
 methods:

@@ -1,210 +1,29 @@
-"""`mamba-policy train`: fit a policy preset on a task's demonstrations.
+"""The training loop (docs/reference.md §2.4): AdamW over all parameters, a cosine schedule with linear
+warm-up stepped per optimizer step, an EMA copy of the weights that is what gets evaluated and saved, periodic
+closed-loop evaluations whose best-K means are the paper's SR_K.
 
-The loop follows the reference (reference-spec §2.4): AdamW over all parameters, a cosine schedule with
-linear warm-up stepped per optimizer step, an EMA copy of the weights that is what gets evaluated and
-saved, periodic closed-loop evaluations whose best-K means are the paper's SR_K.
-
-A run directory holds ``run.json`` (the full configuration), ``log.jsonl``, ``tb/`` (TensorBoard) and
-``checkpoints/{last,best}``. ``last`` carries ``training_state/`` — online weights, optimizer, scheduler,
-EMA, step counters and RNG state, all safetensors + JSON — so ``--resume`` continues bit-for-bit: the data
-order of epoch e depends only on (seed, e) and checkpoints are taken at epoch boundaries.
-Runs under ``accelerate launch`` for DDP: each process takes its share of every global batch.
+Resuming is bit-for-bit: the data order of epoch e depends only on (seed, e) and checkpoints are taken at
+epoch boundaries. Runs under ``accelerate launch`` for DDP: each process takes its share of every global batch.
 """
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import dataclasses
 import json
 import math
 import os
-import shutil
-import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Optional
+from typing import Any
 
 import numpy as np
 import torch
-from omegaconf import OmegaConf
 
-from .config import PRESET_DIR, PolicyConfig, load_policy_config
-from .fileio import atomic_write_text, replace_dir, temp_dir_beside
-
-STATE_DIR = "training_state"
-
-
-@dataclass
-class TrainConfig:
-    """Optimisation, logging and evaluation settings (defaults: the paper's, reference-spec §2.1)."""
-
-    seed: int = 0
-    epochs: int = 3000
-    max_steps: Optional[int] = None  # stop after this many optimizer steps (the schedule spans them)
-    batch_size: int = 128
-    grad_accum: int = 1
-    lr: float = 1.0e-4
-    betas: list[float] = field(default_factory=lambda: [0.95, 0.999])
-    eps: float = 1.0e-8
-    weight_decay: float = 1.0e-6
-    lr_scheduler: str = "cosine"
-    warmup_steps: int = 500
-    lr_min_ratio: float = 0.0  # floor of the cosine schedule, as a fraction of lr
-    use_ema: bool = True
-    ema_power: float = 0.75
-    ema_max: float = 0.9999
-    ema_inv_gamma: float = 1.0
-    eval_every: int = 200  # epochs; 0 = no evaluation during training
-    eval_episodes: int = 20
-    eval_envs: int = 1
-    eval_seed: int = 0
-    eval_at_end: bool = True  # also evaluate after the last step (off when a larger evaluation follows)
-    checkpoint_every: int = 200  # epochs
-    log_every: int = 10  # optimizer steps
-    val_ratio: float = 0.02
-    max_train_episodes: Optional[int] = 90
-    demos: int = 10  # episodes to collect when the task's demonstrations are missing
-    collect_workers: int = 1
-    threads: Optional[int] = None
-    progress: bool = True
-
-
-@dataclass
-class RunConfig:
-    task: str = "metaworld/assembly"
-    preset: str = "mamba_policy"
-    data: Optional[str] = None
-    out: Optional[str] = None
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
-    train: TrainConfig = field(default_factory=TrainConfig)
-
-
-def default_data_path(task: str, num_points: int) -> Path:
-    suite, name = task.split("/", 1)
-    return Path(os.environ.get("MAMBA_POLICY_DATA", "data")) / f"{suite}_{name}_{num_points}pts.zarr"
-
-
-def load_run_config(task: str, preset: str, train_preset: str = "paper", overrides: list[str] = (),
-                    data: str | None = None, out: str | None = None) -> RunConfig:
-    """Policy preset + training preset, then ``policy.x=...`` / ``train.x=...`` overrides."""
-    pol_over = [o.split(".", 1)[1] for o in overrides if o.startswith("policy.")]
-    train_over = [o.split(".", 1)[1] for o in overrides if o.startswith("train.")]
-    bad = [o for o in overrides if not o.startswith(("policy.", "train."))]
-    if bad:
-        raise ValueError(f"overrides must start with policy. or train., e.g. train.lr=3e-4; got {bad}")
-    policy = load_policy_config(preset, pol_over, task=task)
-    path = PRESET_DIR / "train" / f"{train_preset}.yaml"
-    if not path.is_file():
-        names = sorted(p.name[:-5] for p in (PRESET_DIR / "train").iterdir() if p.name.endswith(".yaml"))
-        raise ValueError(f"unknown train preset {train_preset!r}; available: {', '.join(names)}")
-    try:
-        node = OmegaConf.merge(OmegaConf.structured(TrainConfig), OmegaConf.create(path.read_text()),
-                               OmegaConf.from_dotlist(train_over))
-    except Exception as err:
-        raise ValueError(f"invalid training configuration: {err}") from None
-    train: TrainConfig = OmegaConf.to_object(node)
-    return RunConfig(task=task, preset=preset, data=data, out=out, policy=policy, train=train)
-
-
-def run_config_from_dict(d: dict) -> RunConfig:
-    return RunConfig(task=d["task"], preset=d["preset"], data=d.get("data"), out=d.get("out"),
-                     policy=PolicyConfig.from_dict(d["policy"]),
-                     train=OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TrainConfig), d["train"])))
-
-
-# ------------------------------------------------------------------------------------------------ state io
-
-
-def _flatten_optimizer(opt: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], dict]:
-    sd = opt.state_dict()
-    tensors, meta_state = {}, {}
-    for idx, st in sd["state"].items():
-        meta_state[str(idx)] = {}
-        for k, v in st.items():
-            if torch.is_tensor(v):
-                tensors[f"{idx}.{k}"] = v.detach().contiguous().cpu()
-            else:
-                meta_state[str(idx)][k] = v
-    return tensors, {"param_groups": sd["param_groups"], "scalars": meta_state}
-
-
-def _unflatten_optimizer(tensors: dict[str, torch.Tensor], meta: dict) -> dict:
-    state: dict[int, dict] = {int(i): dict(s) for i, s in meta["scalars"].items()}
-    for name, v in tensors.items():
-        idx, k = name.split(".", 1)
-        state.setdefault(int(idx), {})[k] = v
-    return {"state": state, "param_groups": meta["param_groups"]}
-
-
-@dataclass
-class Progress:
-    epoch: int = 0  # next epoch to run
-    step: int = 0  # optimizer steps done
-    eval_history: list[dict] = field(default_factory=list)
-    best_success: float = -1.0
-    train_seconds: float = 0.0
-
-
-def save_checkpoint(target: Path, policy, ema_policy, optimizer, scheduler, ema, progress: Progress,
-                    with_state: bool) -> None:
-    from safetensors.torch import save_file
-
-    tmp = temp_dir_beside(target)
-    try:
-        saved = (ema_policy or policy).save_pretrained(tmp / "policy")
-        for f in saved.iterdir():
-            os.replace(f, tmp / f.name)
-        saved.rmdir()
-        if with_state:
-            sd = tmp / STATE_DIR
-            sd.mkdir()
-            save_file({k: v.detach().contiguous().cpu() for k, v in policy.state_dict().items()
-                       if not k.startswith("normalizer.")}, str(sd / "online_model.safetensors"))
-            opt_t, opt_meta = _flatten_optimizer(optimizer)
-            save_file(opt_t, str(sd / "optimizer.safetensors"))
-            rng = {"torch": torch.get_rng_state()}
-            if torch.cuda.is_available():
-                rng.update({f"cuda.{i}": st for i, st in enumerate(torch.cuda.get_rng_state_all())})
-            if ema is not None:
-                rng.update({f"ema.{i}": p.detach().contiguous().cpu() for i, p in enumerate(ema.shadow_params)})
-            save_file(rng, str(sd / "rng_and_ema.safetensors"))
-            meta = {"progress": dataclasses.asdict(progress), "optimizer": opt_meta,
-                    "scheduler": scheduler.state_dict(),
-                    "ema_optimization_step": None if ema is None else int(ema.optimization_step)}
-            (sd / "state.json").write_text(json.dumps(meta, indent=1, default=float))
-        replace_dir(tmp, target)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-
-
-def load_training_state(ckpt: Path, policy, optimizer, scheduler, ema) -> Progress:
-    from safetensors.torch import load_file
-
-    sd = ckpt / STATE_DIR
-    if not (sd / "state.json").is_file():
-        raise FileNotFoundError(f"{ckpt} has no {STATE_DIR}/ to resume from")
-    meta = json.loads((sd / "state.json").read_text())
-    result = policy.load_state_dict(load_file(str(sd / "online_model.safetensors")), strict=False)
-    missing = [k for k in result.missing_keys if not k.startswith("normalizer.")]
-    if missing or result.unexpected_keys:
-        raise ValueError(f"{sd / 'online_model.safetensors'} does not match the run's policy: missing {missing[:5]}, "
-                         f"unexpected {result.unexpected_keys[:5]}")
-    optimizer.load_state_dict(_unflatten_optimizer(load_file(str(sd / "optimizer.safetensors")), meta["optimizer"]))
-    scheduler.load_state_dict(meta["scheduler"])
-    rng = load_file(str(sd / "rng_and_ema.safetensors"))
-    torch.set_rng_state(rng["torch"])
-    cuda_states = [rng[k] for k in sorted((k for k in rng if k.startswith("cuda.")), key=lambda k: int(k[5:]))]
-    if cuda_states and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(cuda_states)
-    if ema is not None:
-        with torch.no_grad():
-            for i, p in enumerate(ema.shadow_params):
-                p.copy_(rng[f"ema.{i}"])
-        ema.optimization_step = meta["ema_optimization_step"]
-    return Progress(**meta["progress"])
+from ..fileio import atomic_write_text
+from ..layout import RunLayout
+from .config import RunConfig, default_data_path
+from .state import Progress, load_training_state, save_checkpoint
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -255,7 +74,7 @@ def ensure_demos(run: RunConfig, log=print) -> Path:
     if not run.task.startswith(("metaworld/", "adroit/")):
         raise FileNotFoundError(f"no demonstrations at {path}; collect them first with "
                                 f"`mamba-policy collect {run.task} --episodes 10 --out {path}`")
-    from .collect import collect_demos
+    from ..collect import collect_demos
 
     log(f"no demonstrations at {path}: collecting {run.train.demos} expert episodes of {run.task}")
     collect_demos(run.task, run.train.demos, path, points=run.policy.num_points, seed=run.train.seed,
@@ -264,15 +83,15 @@ def ensure_demos(run: RunConfig, log=print) -> Path:
 
 
 class _Logger:
-    def __init__(self, run_dir: Path, enabled: bool) -> None:
+    def __init__(self, layout: RunLayout, enabled: bool) -> None:
         self.enabled = enabled
         self.tb = None
         if enabled:
-            self.jsonl = open(run_dir / "log.jsonl", "a")
+            self.jsonl = open(layout.log, "a")
             try:
                 from torch.utils.tensorboard import SummaryWriter
 
-                self.tb = SummaryWriter(str(run_dir / "tb"))
+                self.tb = SummaryWriter(str(layout.tensorboard))
             except Exception:  # tensorboard missing: JSONL still records everything
                 self.tb = None
 
@@ -303,9 +122,9 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     from diffusers.optimization import get_scheduler
     from tqdm.auto import tqdm
 
-    from .allocator import keep_freed_memory
-    from .data.dataset import WindowSpec, make_datasets
-    from .policy import DiffusionPolicy
+    from ..allocator import keep_freed_memory
+    from ..data.dataset import WindowSpec, make_datasets
+    from ..policy import DiffusionPolicy
 
     t_start = time.perf_counter()
     cfg = run.train
@@ -318,6 +137,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
                       kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
     main = acc.is_main_process
     run_dir = Path(run_dir)
+    layout = RunLayout(run_dir)
     if main:
         run_dir.mkdir(parents=True, exist_ok=True)
     say = (lambda *a: print(*a, flush=True)) if main else (lambda *a: None)
@@ -333,7 +153,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
         raise ValueError(f"{data_path}: state/action sizes {shapes['agent_pos']}/{shapes['action']} do not match "
                          f"task {run.task} ({pc.state_dim}/{pc.action_dim})")
     if main and not resume:
-        atomic_write_text(run_dir / "run.json", json.dumps(dataclasses.asdict(run), indent=2))
+        atomic_write_text(layout.run_spec, json.dumps(dataclasses.asdict(run), indent=2))
 
     torch.manual_seed(cfg.seed)
     policy = DiffusionPolicy(pc)
@@ -363,12 +183,12 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
            if cfg.use_ema else None)
 
     progress = Progress()
-    last_dir, best_dir = run_dir / "checkpoints" / "last", run_dir / "checkpoints" / "best"
+    last_dir, best_dir = layout.last, layout.best
     if resume:
         progress = load_training_state(last_dir, policy, optimizer, scheduler, ema)
         say(f"resumed {run_dir} at epoch {progress.epoch}, step {progress.step}")
     model = acc.prepare_model(policy) if acc.num_processes > 1 else policy
-    logger = _Logger(run_dir, main)
+    logger = _Logger(layout, main)
 
     def sync_ema() -> None:
         if ema is not None:
@@ -383,7 +203,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
             save_checkpoint(best_dir, policy, ema_policy, optimizer, scheduler, ema, progress, with_state=False)
 
     def evaluate_now(epoch: int) -> bool:
-        from .evaluate import DiffusionChunkPolicy, rollout
+        from ..evaluate import DiffusionChunkPolicy, rollout
 
         sync_ema()
         res, _ = rollout(DiffusionChunkPolicy(ema_policy or policy), run.task, cfg.eval_episodes,
@@ -467,50 +287,5 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
                "world_size": world, "param_checksum_per_rank": per_rank,
                "checkpoint": str(last_dir)}
     if main:
-        atomic_write_text(run_dir / "summary.json", json.dumps(summary, indent=2))
+        atomic_write_text(layout.summary, json.dumps(summary, indent=2))
     return summary
-
-
-# ------------------------------------------------------------------------------------------------ CLI
-
-
-def _run(args: argparse.Namespace) -> int:
-    if args.resume:
-        run_dir = Path(args.resume)
-        if not (run_dir / "run.json").is_file():
-            raise FileNotFoundError(f"{run_dir} is not a run directory (no run.json)")
-        run = run_config_from_dict(json.loads((run_dir / "run.json").read_text()))
-        if not (run_dir / "checkpoints" / "last" / STATE_DIR).is_dir():
-            print(f"{run_dir} has no checkpoint yet: starting it from the beginning", file=sys.stderr)
-            summary = train(run, run_dir, resume=False)
-        else:
-            summary = train(run, run_dir, resume=True)
-    else:
-        if not args.task:
-            raise ValueError("--task is required (or --resume RUN_DIR)")
-        run = load_run_config(args.task, args.policy, args.train_preset, args.overrides, args.data, args.out)
-        run_dir = Path(args.out) if args.out else Path("runs") / f"{run.task.replace('/', '_')}_{run.preset}_seed{run.train.seed}"
-        if (run_dir / "run.json").exists():
-            raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
-        summary = train(run, run_dir)
-    print(json.dumps({k: v for k, v in summary.items() if k != "eval_history"}, indent=2))
-    return 0
-
-
-def add_cli(sub) -> None:
-    from .config import list_presets
-
-    p = sub.add_parser(
-        "train", help="train a policy on a task's demonstrations",
-        description="Train a policy preset on a task. Missing MetaWorld and Adroit demonstrations are collected first. "
-        "Overrides address the policy (policy.down_dims=[64,128,256]) or the training loop (train.lr=3e-4, "
-        "train.epochs=100, train.max_steps=2000, train.batch_size=64, train.eval_every=50).",
-    )
-    p.add_argument("--policy", default="mamba_policy", help=f"policy preset: {', '.join(list_presets())}")
-    p.add_argument("--task", help="task id, e.g. metaworld/assembly or adroit/door")
-    p.add_argument("--train-preset", default="paper", help="training preset: paper (3000 epochs), cpu, quickstart")
-    p.add_argument("--data", help="demonstrations (zarr); default data/<suite>_<task>_<P>pts.zarr")
-    p.add_argument("--out", help="run directory (default runs/<task>_<policy>_seed<seed>)")
-    p.add_argument("--resume", metavar="RUN_DIR", help="continue a killed run from its last checkpoint")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="policy.* / train.* overrides")
-    p.set_defaults(func=_run)

@@ -1,0 +1,56 @@
+"""`mamba-policy train` on the command line: a new run from presets, or ``--resume RUN_DIR``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from ..layout import RunLayout
+
+
+def _run(args: argparse.Namespace) -> int:
+    from .config import load_run_config, run_config_from_dict
+    from .loop import train
+
+    if args.resume:
+        run_dir = Path(args.resume)
+        layout = RunLayout(run_dir)
+        if not layout.run_spec.is_file():
+            raise FileNotFoundError(f"{run_dir} is not a run directory (no {RunLayout.RUN_SPEC})")
+        run = run_config_from_dict(json.loads(layout.run_spec.read_text()))
+        if not layout.state_dir(layout.last).is_dir():
+            print(f"{run_dir} has no checkpoint yet: starting it from the beginning", file=sys.stderr)
+            summary = train(run, run_dir, resume=False)
+        else:
+            summary = train(run, run_dir, resume=True)
+    else:
+        if not args.task:
+            raise ValueError("--task is required (or --resume RUN_DIR)")
+        run = load_run_config(args.task, args.policy, args.train_preset, args.overrides, args.data, args.out)
+        run_dir = Path(args.out) if args.out else Path("runs") / f"{run.task.replace('/', '_')}_{run.preset}_seed{run.train.seed}"
+        if RunLayout(run_dir).run_spec.exists():
+            raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
+        summary = train(run, run_dir)
+    print(json.dumps({k: v for k, v in summary.items() if k != "eval_history"}, indent=2))
+    return 0
+
+
+def add_cli(sub) -> None:
+    from ..config import list_presets
+
+    p = sub.add_parser(
+        "train", help="train a policy on a task's demonstrations",
+        description="Train a policy preset on a task. Missing MetaWorld and Adroit demonstrations are collected first. "
+        "Overrides address the policy (policy.down_dims=[64,128,256]) or the training loop (train.lr=3e-4, "
+        "train.epochs=100, train.max_steps=2000, train.batch_size=64, train.eval_every=50).",
+    )
+    p.add_argument("--policy", default="mamba_policy", help=f"policy preset: {', '.join(list_presets())}")
+    p.add_argument("--task", help="task id, e.g. metaworld/assembly or adroit/door")
+    p.add_argument("--train-preset", default="paper", help="training preset: paper (3000 epochs), cpu, quickstart")
+    p.add_argument("--data", help="demonstrations (zarr); default data/<suite>_<task>_<P>pts.zarr")
+    p.add_argument("--out", help="run directory (default runs/<task>_<policy>_seed<seed>)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a killed run from its last checkpoint")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="policy.* / train.* overrides")
+    p.set_defaults(func=_run)

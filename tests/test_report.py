@@ -1,0 +1,97 @@
+"""Reports: the paper's SR_K (population std over seeds) beside the final checkpoint's success, by hand."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mamba_policy.evaluate import wilson_interval
+from mamba_policy.report import load_sweep, make_report
+from mamba_policy.sweep import CELL_DONE, CellSpec
+from mamba_policy.train import sr_k
+
+
+def _csv(path: Path) -> list[dict]:
+    import csv
+
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def _fake_cell(root: Path, task: str, method: str, seed: int, rates: list[float], final: tuple[int, int] | None):
+    """A finished cell as `run_cell` leaves it, with evaluation history and final successes chosen by hand."""
+    d = root / f"{task.replace('/', '_')}__{method}__seed{seed}"
+    d.mkdir(parents=True)
+    spec = CellSpec("hand", task, method, method, seed, "paper", [], "demos.zarr", 100, 1000, label=method.upper())
+    (d / "cell.json").write_text(json.dumps(spec.__dict__))
+    history = [{"epoch": 200 * (i + 1), "step": 1000 * (i + 1), "success_rate": r} for i, r in enumerate(rates)]
+    summary = {"steps": 1000 * len(rates), "epochs": 200 * len(rates), "eval_history": history,
+               "train_seconds": 10.0, **{f"SR_{k}": sr_k(history, k) for k in (1, 3, 5)}}
+    fe = None
+    if final:
+        fe = {"success_rate": final[0] / final[1], "successes": final[0], "episodes": final[1],
+              "ci95": list(wilson_interval(*final)), "seed": 1000}
+    (d / CELL_DONE).write_text(json.dumps({"cell": spec.__dict__, "summary": summary, "final_eval": fe}))
+
+
+def test_report_of_a_hand_made_sweep_has_the_numbers_computed_by_hand(tmp_path):
+    root = tmp_path / "sweep"
+    root.mkdir()
+    exp = {"name": "hand", "metric": "SR_5", "tasks": ["metaworld/assembly", "adroit/pen"],
+           "methods": [{"name": "dp3"}, {"name": "mp"}], "train_preset": "paper", "budgets": {}}
+    (root / "sweep.json").write_text(json.dumps({"experiment": exp}))
+    # best rates per seed: SR_1 45 / 60 / 55 -> the paper's example 53.3 ± 6.2 (population std)
+    hist = {0: [0.10, 0.45, 0.30, 0.20, 0.40, 0.35], 1: [0.60, 0.50, 0.50, 0.40, 0.30], 2: [0.55, 0.55, 0.50]}
+    finals = {0: (30, 100), 1: (40, 100), 2: (50, 100)}
+    for seed in (0, 1, 2):
+        _fake_cell(root, "metaworld/assembly", "mp", seed, hist[seed], finals[seed])
+        _fake_cell(root, "metaworld/assembly", "dp3", seed, [0.2, 0.2], (20, 100))
+        _fake_cell(root, "adroit/pen", "mp", seed, [1.0], (100, 100))
+    (root / "adroit_pen__dp3__seed0").mkdir()
+    (root / "adroit_pen__dp3__seed0" / "cell.json").write_text("{}")  # started, not finished
+
+    report = make_report(root)
+    rows = {(r["task"], r["method"]): r for r in _csv(Path(report["table_csv"]))}
+    mp = rows[("metaworld/assembly", "mp")]
+    sr5 = [np.mean(sorted(h, reverse=True)[:5]) for h in hist.values()]
+    sr3 = [np.mean(sorted(h, reverse=True)[:3]) for h in hist.values()]
+    assert float(mp["SR_1_mean"]) == pytest.approx(np.mean([0.45, 0.60, 0.55]), abs=1e-6)
+    assert float(mp["SR_1_std"]) == pytest.approx(np.std([0.45, 0.60, 0.55]), abs=1e-6)  # ddof 0
+    assert float(mp["SR_3_mean"]) == pytest.approx(np.mean(sr3), abs=1e-6)
+    assert float(mp["SR_5_mean"]) == pytest.approx(np.mean(sr5), abs=1e-6)
+    assert float(mp["SR_5_std"]) == pytest.approx(np.std(sr5), abs=1e-6)
+    assert float(mp["final_mean"]) == pytest.approx(0.4, abs=1e-6)
+    assert float(mp["final_std"]) == pytest.approx(np.std([0.3, 0.4, 0.5]), abs=1e-6)
+    assert (int(mp["final_pooled_successes"]), int(mp["final_pooled_episodes"])) == (120, 300)
+    lo, hi = wilson_interval(120, 300)
+    assert float(mp["final_pooled_ci95_lo"]) == pytest.approx(lo, abs=1e-6)
+    assert float(mp["gap_SR_5"]) == pytest.approx(np.mean(sr5) - 0.4, abs=1e-6)
+    assert mp["seeds"] == "0 1 2" and mp["n_seeds"] == "3"
+    assert rows[("adroit/pen", "mp")]["SR_5_mean"] == "1.0"
+    assert ("adroit/pen", "dp3") not in rows
+
+    md = Path(report["markdown"]).read_text()
+    assert "| SR_5 | SR_3 | SR_1 |" in md
+    assert f"{100 * np.mean(sr5):.1f} ± {100 * np.std(sr5):.1f} | {100 * np.mean(sr3):.1f} ± {100 * np.std(sr3):.1f} " \
+           f"| 53.3 ± 6.2 |" in md
+    lo0, hi0 = wilson_interval(30, 100)
+    assert f"s0: 30.0 [{100 * lo0:.1f}, {100 * hi0:.1f}]" in md
+    assert f"120/300 [{100 * lo:.1f}, {100 * hi:.1f}]" in md and "40.0 ± 8.2" in md
+    # the methods × tasks table in the shape of the paper's Table I, with the average over tasks
+    avg = (np.mean(sr5) + 1.0) / 2
+    assert f"| MP | {100 * np.mean(sr5):.1f} ± {100 * np.std(sr5):.1f} | 100.0 ± 0.0 | {100 * avg:.1f} |" in md
+    assert "| DP3 | 20.0 ± 0.0 | – | – |" in md
+    assert "Cells finished: 9 of 10" in md and "`adroit_pen__dp3__seed0`" in md
+    cells = _csv(Path(report["cells_csv"]))
+    assert len(cells) == 9 and {c["final_episodes"] for c in cells} == {"100"}
+    for p in report["plots"]:
+        assert Path(p).stat().st_size > 10_000 and Path(p).read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_folder_without_cells_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no sweep folder"):
+        load_sweep(tmp_path / "nope")
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(FileNotFoundError, match=r"holds no sweep cells \(no \*/cell.json\)"):
+        load_sweep(tmp_path / "empty")
