@@ -24,7 +24,7 @@ import sys
 
 import torch
 
-from mamba_policy.bench import _chunk_inputs, _make, action_error
+from mamba_policy.bench_measure import _chunk_inputs, _make, action_error
 from mamba_policy.deploy.openvino_sampler import OpenVinoSampler, compile_cpu
 from step_runtimes import block_ms  # this folder is on sys.path when the script runs
 

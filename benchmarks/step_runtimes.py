@@ -24,8 +24,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from mamba_policy.bench_measure import read_bandwidth_gbs
 from mamba_policy.deploy.onnx_sampler import ort_session
-from mamba_policy.bench import read_bandwidth_gbs
 from mamba_policy.deploy.openvino_sampler import compile_cpu, infer_request
 from mamba_policy.model_stats import weight_bytes_read
 
@@ -108,9 +108,9 @@ def gemv_bandwidth(threads: int, blocks: int, tmp: Path) -> None:
 
 
 def denoiser_step(threads: int, blocks: int, tmp: Path) -> None:
-    from mamba_policy.bench import _make
+    from mamba_policy.bench_measure import _make
+    from mamba_policy.deploy.fast import FastSampler
     from mamba_policy.deploy.onnx_sampler import export_onnx
-    from mamba_policy.policy import FastSampler
 
     policy = _make("mamba_policy", "adroit/pen", 512, "cpu").eval()
     sampler = FastSampler(policy)
