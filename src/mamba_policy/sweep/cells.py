@@ -130,20 +130,8 @@ def plan_cells(exp: Experiment, out: str | os.PathLike, tasks: list[str] | None 
 
 def simulator_missing(task: str) -> str | None:
     """Why this install cannot simulate ``task``, or None when it can."""
-    try:
-        from ..sim.suites import get_suite
-    except ImportError:  # the suite registry is not there yet: ask the packages directly
-        import importlib.util
+    from ..sim.suites import get_suite
 
-        suite = task.split("/", 1)[0]
-        module = f"mamba_policy.sim.{suite}"
-        if importlib.util.find_spec(module) is None:
-            return f"{module} is not implemented yet"
-        if suite == "metaworld" and importlib.util.find_spec("metaworld") is None:
-            return "the metaworld package is not installed"
-        if suite == "adroit" and importlib.util.find_spec("gymnasium_robotics") is None:
-            return "gymnasium-robotics is not installed (pip install 'mamba-policy[adroit]')"
-        return None
     return get_suite(task).missing()
 
 
