@@ -159,14 +159,20 @@ class PolicyClient(ClientBase):
         self._ws = None
 
     def _open(self, timeout: float) -> None:
+        import inspect
+
         from websockets.sync.client import connect
 
+        # never through an HTTP proxy (websockets ≥ 15 would use one from the environment); websockets ≥ 16
+        # warns unless a connection kept outside a `with` block says so (legacy=True)
+        params = inspect.signature(connect).parameters
+        direct = {k: v for k, v in (("proxy", None), ("legacy", True)) if k in params}
         self._close()
         self._inbox = queue.Queue()
         self._stash = []
         try:
             self._ws = connect(self.url, open_timeout=timeout, compression=None, max_size=self.max_bytes,
-                               proxy=None)
+                               **direct)
         except (OSError, TimeoutError) as err:
             raise ConnectionError(f"cannot reach the policy server at {self.url}: {err}") from None
         except Exception as err:  # websockets' handshake errors

@@ -75,11 +75,14 @@ class FaultProxy:
             sender.cancel()
 
     async def _handler(self, client) -> None:
+        import inspect
+
         from websockets.asyncio.client import connect
 
         self.counts["connections"] += 1
+        direct = {"proxy": None} if "proxy" in inspect.signature(connect).parameters else {}
         try:
-            async with connect(self.upstream, compression=None, max_size=None, proxy=None) as server:
+            async with connect(self.upstream, compression=None, max_size=None, **direct) as server:
                 tasks = [asyncio.create_task(self._pump(client, server, "up")),
                          asyncio.create_task(self._pump(server, client, "down"))]
                 await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
