@@ -2,10 +2,12 @@
 
 FLOPs come from ``torch.utils.flop_counter`` (matmuls, convolutions, einsums and attention; 2 FLOPs per
 multiply-accumulate); elementwise work such as the scan's recurrence is not counted, as with the paper's
-hook-based counter. MACs are FLOPs / 2 — what the paper calls "GFLOPs". The paper's counts include the conv
-taps that only meet padding at the UNet's 1–2-step levels; ``*_computed`` figures are what inference
-actually multiplies (convs skip those taps, exactly; at one token attention's value and output projections
-are one folded matrix), and are what the bench's floors use.
+hook-based counter. MACs are FLOPs / 2 — what the paper calls "GFLOPs". The paper's counts are those of the plain
+convs and attention (:func:`nn.fast.plain_paths`), so they include the conv taps that only meet padding at
+the UNet's 1–2-step levels; the SSM's depthwise conv and scan run as in inference there, since the paper's
+counter does not see mamba_ssm's fused kernels. ``*_computed`` figures are what inference actually
+multiplies with every fast path on (convs skip those taps, exactly; at one token attention's value and
+output projections are one folded matrix), and are what the bench's floors use.
 """
 
 from __future__ import annotations
@@ -16,8 +18,13 @@ from torch.utils._pytree import tree_leaves
 from torch.utils.flop_counter import FlopCounterMode
 
 from .config import PolicyConfig
-from .nn.blocks import reference_computation
+from .nn.fast import fast_paths, plain_paths
 from .policy import DiffusionPolicy
+
+
+# fast paths left on for the paper's counts: they change which ops the FLOP counter sees inside the mixers
+# (a depthwise conv as shifted products, a scan step without its matmul), not the convs and projections counted
+SSM_KERNELS = ("depthwise_shifts", "scan_one_step", "scan_two_step", "scan_backward", "cuda_scan")
 
 
 def count_params(policy: DiffusionPolicy) -> dict[str, int]:
@@ -43,10 +50,11 @@ def count_flops(policy: DiffusionPolicy, batch: int = 1, num_points: int | None 
     pc = torch.zeros(batch * c.n_obs_steps, P, 6 if c.use_pc_color else 3, device=dev)
     pos = torch.zeros(batch * c.n_obs_steps, c.state_dim, device=dev)
     with torch.no_grad():
-        with reference_computation():
+        with plain_paths(policy.model, keep=SSM_KERNELS):
             denoiser = _flops(lambda: policy.model(x, t, cond))
-        policy.model(x, t, cond)  # builds the inference copies of weights, so that is not counted below
-        computed = _flops(lambda: policy.model(x, t, cond))
+        with fast_paths(policy.model):
+            policy.model(x, t, cond)  # builds the inference copies of weights, so that is not counted below
+            computed = _flops(lambda: policy.model(x, t, cond))
         encoder = _flops(lambda: policy.encoder(pc, pos))
     steps = c.num_inference_steps
     return {
@@ -86,7 +94,7 @@ class _WeightReads(TorchDispatchMode):
 def weight_bytes_read(module: torch.nn.Module, fn) -> int:
     """Bytes of ``module``'s weights that ``fn()`` reads: each op's weight inputs at their size as used
     (a conv's centre tap counts its slice), once per op call. Weights are the parameters and the inference
-    copies derived from them (:func:`nn.blocks.derived_weight`: contiguous conv taps, attention's folded
+    copies derived from them (:func:`nn.fast.common.derived_weight`: contiguous conv taps, attention's folded
     value-output projection at one token)."""
     with torch.no_grad():
         fn()  # fills the inference copies, so their reads are counted below
@@ -103,7 +111,7 @@ def _derived_weights(module: torch.nn.Module) -> list[torch.Tensor]:
 def chunk_weight_bytes(policy: DiffusionPolicy) -> dict[str, int]:
     """Weight bytes one batch-1 action chunk of the fast sampler reads, and those of reading every denoiser
     weight at every step (the naive figure)."""
-    from .policy import FastSampler
+    from .deploy.fast import FastSampler
 
     c = policy.config
     sampler = FastSampler(policy)

@@ -1,95 +1,24 @@
-import pytest
 import torch
 
-from mamba_policy.nn import encoders
-from mamba_policy.nn.encoders import DP3Encoder
+from mamba_policy.nn.encoders import DP3Encoder, PointNetXYZ, PointNetXYZRGB
 
 
-def _grads(enc, pc, pos):
-    enc.zero_grad()
-    pc = pc.detach().requires_grad_()
+def test_encoder_shapes_and_max_pool_permutation_invariance():
+    enc = DP3Encoder(state_dim=9)
+    pc, pos = torch.randn(6, 128, 3), torch.randn(6, 9)
     out = enc(pc, pos)
-    (out.square().sum() + out.sum()).backward()
-    return out.detach(), [p.grad.clone() for p in enc.parameters()] + [pc.grad]
+    assert out.shape == (6, 128)
+    perm = torch.randperm(128)
+    torch.testing.assert_close(enc(pc[:, perm], pos), out)
 
 
-@pytest.mark.parametrize("color", [False, True])
-def test_winner_only_backward_equals_plain_max_pool(monkeypatch, color):
-    """The encoder's training path (winning points' activations, hand-written backward) gives the plain
-    amax results: values, every parameter's gradient, and the points' gradient — where points tie, as
-    the sum over the tied pair (one of them takes the whole channel gradient)."""
-    torch.manual_seed(0)
-    enc = DP3Encoder(9, use_pc_color=color)
-    pc = torch.rand(6, 300, 6 if color else 3)
-    pc[0, 150:] = pc[0, :150]  # duplicated points tie on every channel: amax splits their gradient
-    pos = torch.rand(6, 9)
-    fast_out, fast_grads = _grads(enc, pc, pos)
-    monkeypatch.setattr(encoders, "max_pool_points", lambda mlp, points: mlp(points).amax(dim=1))
-    ref_out, ref_grads = _grads(enc, pc, pos)
-    torch.testing.assert_close(fast_out, ref_out, rtol=1e-6, atol=1e-6)
-    *fast_params, fast_pc = fast_grads
-    *ref_params, ref_pc = ref_grads
-    for got, want in zip(fast_params, ref_params):
-        torch.testing.assert_close(got, want, rtol=1e-4, atol=1e-5)
-    torch.testing.assert_close(fast_pc[1:], ref_pc[1:], rtol=1e-4, atol=1e-5)
-    tied = lambda g: g[0, :150] + g[0, 150:]  # noqa: E731
-    assert tied(ref_pc).abs().sum() > 0
-    torch.testing.assert_close(tied(fast_pc), tied(ref_pc), rtol=1e-4, atol=1e-5)
-
-
-def test_backward_keeps_only_the_winning_points():
-    """Training keeps the activations of the points that win some channel, no others: far fewer than the
-    cloud (the source of the speed)."""
-    torch.manual_seed(0)
-    mlp = DP3Encoder(9).point_encoder.mlp
-    pc = torch.rand(4, 512, 3)
-    out = encoders.max_pool_points(mlp, pc)
-    pool = out.grad_fn.next_functions[0][0]  # under the trailing ReLU: the pooling node, its autograd context
-    kept = torch.cat([rows for rows, _, _ in pool.chunks])
-    with torch.no_grad():
-        pre = mlp[:-1](pc)
-    expected = (pre == pre.amax(dim=1, keepdim=True)).any(dim=-1).view(-1).nonzero().squeeze(1)
-    assert torch.equal(kept, expected) and len(kept) < 0.5 * 4 * 512
-    with torch.no_grad():  # inference: the plain pooled values
-        torch.testing.assert_close(encoders.max_pool_points(mlp, pc), mlp(pc).amax(dim=1))
-
-
-def test_other_per_point_networks_pool_plainly():
-    torch.manual_seed(0)
-    mlp = torch.nn.Sequential(torch.nn.Linear(3, 16), torch.nn.GELU(), torch.nn.Linear(16, 8))
-    pc = torch.rand(3, 40, 3)
-    out = encoders.max_pool_points(mlp, pc)
-    out.sum().backward()
-    got = [p.grad.clone() for p in mlp.parameters()]
-    mlp.zero_grad()
-    mlp(pc).amax(dim=1).sum().backward()
-    torch.testing.assert_close(out, mlp(pc).amax(dim=1))
-    for g, p in zip(got, mlp.parameters()):
-        torch.testing.assert_close(g, p.grad)
-
-
-def test_second_backward_through_the_encoder_is_refused_clearly():
-    mlp = DP3Encoder(9).point_encoder.mlp
-    out = encoders.max_pool_points(mlp, torch.rand(2, 64, 3)).sum()
-    out.backward(retain_graph=True)
-    with pytest.raises(RuntimeError, match="backward ran twice"):
-        out.backward()
-
-
-def test_encoder_trains_under_mixed_precision():
-    """Under autocast the PointNet's training path stays in fp32 (its backward multiplies the saved fp32
-    activations with the weights): the same values and gradients as without autocast."""
-    torch.manual_seed(0)
-    mlp = DP3Encoder(9).point_encoder.mlp
-    pc = torch.rand(3, 100, 3)
-    ref = encoders.max_pool_points(mlp, pc)
-    ref.square().sum().backward()
-    want = [p.grad.clone() for p in mlp.parameters()]
-    mlp.zero_grad()
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        assert mlp(pc).dtype == torch.bfloat16  # autocast is on for the plain layers
-        out = encoders.max_pool_points(mlp, pc)
-    out.square().sum().backward()
-    torch.testing.assert_close(out, ref)
-    for p, w in zip(mlp.parameters(), want):
-        torch.testing.assert_close(p.grad, w)
+def test_encoder_layout():
+    enc = DP3Encoder(state_dim=9, state_mlp=(64, 32))
+    assert enc.output_dim == 64 + 32 and isinstance(enc.point_encoder, PointNetXYZ)
+    assert [m.out_features for m in enc.point_encoder.mlp if isinstance(m, torch.nn.Linear)] == [64, 128, 256]
+    color = DP3Encoder(state_dim=9, use_pc_color=True)
+    assert isinstance(color.point_encoder, PointNetXYZRGB)
+    assert color.point_encoder.mlp[0].in_features == 6 and color.point_encoder.mlp[-1].out_features == 512
+    # colour channels are ignored without use_pc_color
+    pc, pos = torch.randn(2, 50, 6), torch.randn(2, 9)
+    torch.testing.assert_close(enc(pc, pos), enc(pc[..., :3], pos))

@@ -3,7 +3,7 @@ import math
 import pytest
 import torch
 
-from mamba_policy.nn import mixers
+from mamba_policy.nn.fast import use_fast_paths
 from mamba_policy.nn.mixers import BiMamba, Hydra, Mamba, Mamba2, naive_selective_scan, selective_scan, ssd_scan
 
 
@@ -17,8 +17,9 @@ def _randomize(module: torch.nn.Module, scale: float = 0.3) -> None:
 
 
 @pytest.mark.parametrize("cls", [Mamba, Mamba2])
-def test_full_forward_equals_one_token_recurrence(cls):
-    m = cls(32) if cls is Mamba else cls(32, headdim=16, d_state=8)
+@pytest.mark.parametrize("fast", [False, True])
+def test_full_forward_equals_one_token_recurrence(cls, fast):
+    m = use_fast_paths(cls(32) if cls is Mamba else cls(32, headdim=16, d_state=8), fast)
     _randomize(m)
     u = torch.randn(3, 9, 32)
     y_full = m(u)
@@ -31,9 +32,10 @@ def test_full_forward_equals_one_token_recurrence(cls):
 
 
 @pytest.mark.parametrize("cls,causal", [(Mamba, True), (Mamba2, True), (BiMamba, False), (Hydra, False)])
-def test_causality(cls, causal):
+@pytest.mark.parametrize("fast", [False, True])
+def test_causality(cls, causal, fast):
     kwargs = {"headdim": 16} if cls in (Mamba2, Hydra) else {}
-    m = cls(32, **kwargs)
+    m = use_fast_paths(cls(32, **kwargs), fast)
     _randomize(m)
     u = torch.randn(2, 8, 32)
     t = 4
@@ -59,7 +61,7 @@ def _scan_inputs(b=2, L=5, c=3, n=4, dtype=torch.float64):
     return [t.requires_grad_() for t in (x, dt, A, B, C, D)]
 
 
-@pytest.mark.parametrize("L", [1, 2, 5])  # one step, the two-step closed form, the loop
+@pytest.mark.parametrize("L", [1, 2, 5])
 def test_selective_scan_gradcheck(L):
     assert torch.autograd.gradcheck(lambda *a: selective_scan(*a), _scan_inputs(L=L))
 
@@ -125,36 +127,19 @@ def _naive_mamba(m: Mamba, u: torch.Tensor) -> torch.Tensor:
 
 
 @pytest.mark.parametrize("L", [1, 2, 4, 16])
-def test_mamba1_equals_independent_reference(L):
-    m = Mamba(24)
+@pytest.mark.parametrize("fast", [False, True])
+def test_mamba1_equals_independent_reference(L, fast):
+    m = use_fast_paths(Mamba(24), fast)
     _randomize(m)
     u = torch.randn(2, L, 24)
     with torch.no_grad():
         torch.testing.assert_close(m(u), _naive_mamba(m, u), atol=1e-5, rtol=1e-4)
 
 
-@pytest.mark.parametrize("L", [2, 16])
+@pytest.mark.parametrize("L", [1, 2, 16])
 def test_scan_equals_naive_indexing_scan(L):
     x, dt, A, B, C, D = [t.detach() for t in _scan_inputs(L=L, dtype=torch.float32)]
     torch.testing.assert_close(selective_scan(x, dt, A, B, C, D), naive_selective_scan(x, dt, A, B, C, D))
-
-
-@pytest.mark.parametrize("L", [2, 4])
-def test_training_scan_gradients_equal_autograd_of_naive_scan(L):
-    """The hand-written backwards (two-step closed form, loop) against autograd through the textbook scan,
-    at float32 and the widths the UNet uses, where a wrong index would not hide in gradcheck's tiny sizes."""
-    g = torch.Generator().manual_seed(3)
-    b, c, n = 4, 64, 16
-    x, B, C = (torch.randn(b, L, k, generator=g) for k in (c, n, n))
-    dt = torch.rand(b, L, c, generator=g) * 0.2 + 0.01
-    A = -torch.rand(c, n, generator=g) * 16
-    D = torch.randn(c, generator=g)
-    ins = [t.requires_grad_() for t in (x, dt, A, B, C, D)]
-    gy = torch.randn(b, L, c, generator=g)
-    ours = torch.autograd.grad(selective_scan(*ins), ins, gy)
-    ref = torch.autograd.grad(naive_selective_scan(*ins), ins, gy)
-    for name, a, r in zip("x dt A B C D".split(), ours, ref):
-        torch.testing.assert_close(a, r, rtol=1e-4, atol=1e-4 * r.abs().max().item(), msg=name)
 
 
 def test_mamba1_parameters_match_mamba_ssm_layout():
@@ -203,36 +188,3 @@ def test_mamba2_does_not_pad_short_sequences():
     m.conv1d.register_forward_hook(hook)
     m(torch.randn(2, 4, 64))
     assert all(256 not in s for s in seen)
-
-
-@pytest.mark.skipif(not (mixers._cuda_selective_scan is not None and torch.cuda.is_available()),
-                    reason="mamba_ssm CUDA kernels not available")
-def test_cuda_fast_path_equals_pure_pytorch():  # pragma: no cover - needs a GPU with mamba_ssm
-    m = Mamba(64).cuda()
-    u = torch.randn(4, 16, 64, device="cuda")
-    fast = m(u)
-    saved, mixers._cuda_selective_scan = mixers._cuda_selective_scan, None
-    try:
-        slow = m(u)
-    finally:
-        mixers._cuda_selective_scan = saved
-    torch.testing.assert_close(fast, slow, atol=1e-4, rtol=1e-3)
-
-
-@pytest.mark.parametrize("k,left", [(4, 3), (4, 2), (7, 3), (3, 0)])
-@pytest.mark.parametrize("L", [1, 2, 3, 5, 16])
-def test_depthwise_conv_equals_conv1d(k, left, L):
-    """The shifted multiply-adds give nn.Conv1d's output (and gradients) for any length, kernel and padding."""
-    torch.manual_seed(L * 10 + k)
-    conv = torch.nn.Conv1d(6, 6, k, groups=6, padding=max(left, k - 1 - left))
-    x = torch.randn(3, L, 6, requires_grad=True)
-    full = conv(x.transpose(1, 2))
-    start = conv.padding[0] - left  # the output index where y_t reads x_{t-left}
-    ref = full[..., start:start + L].transpose(1, 2)
-    got = mixers.depthwise_conv(x, conv, left)
-    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
-    g = torch.randn_like(ref)
-    ref_grads = torch.autograd.grad(ref, [x, conv.weight, conv.bias], g)
-    got_grads = torch.autograd.grad(got, [x, conv.weight, conv.bias], g)
-    for a, b in zip(got_grads, ref_grads):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)

@@ -1,11 +1,9 @@
 import pytest
 import torch
-import torch.nn.functional as F
 
 from mamba_policy.config import load_policy_config
 from mamba_policy.model_stats import build_on_meta, count_flops, count_params
 from mamba_policy.nn.blocks import Attention, BlockConfig, XMambaBlock
-from mamba_policy.nn.encoders import DP3Encoder
 from mamba_policy.nn.unet import ConditionalUnet1D
 
 
@@ -27,7 +25,7 @@ def test_parameter_counts_match_the_paper():
 
 def test_released_preset_allocates_no_attention():
     released, _ = _stats("mamba_policy_released")
-    assert released["denoiser"] == 31_320_088  # reference-spec §8.2: parameters actually used in forward
+    assert released["denoiser"] == 31_320_088  # docs/reference.md §8.2: parameters actually used in forward
     policy = build_on_meta(load_policy_config("mamba_policy_released", task="adroit/pen"))
     assert not any(".attn." in n for n, _ in policy.model.named_parameters())
     assert not any("gamma" in n for n, _ in policy.model.named_parameters())
@@ -48,7 +46,8 @@ def test_component_ablation_presets_build_what_they_say():
     assert any(".mamba.mlp." in n for n in full) and any(".attn.mlp." in n for n in full)
 
 
-def test_single_token_attention_shortcut_is_exact():
+def test_single_token_attention_is_the_value_projection():
+    """Plain attention at one token skips the query and key (softmax over one key is 1): the same as SDPA."""
     attn = Attention(64, 8)
     x = torch.randn(5, 1, 64)
     b, L, d = x.shape
@@ -90,15 +89,6 @@ def test_drop_path_only_in_training():
     assert (a - blk(x, c)).abs().max() > 1e-6
 
 
-def test_encoder_shapes_and_max_pool_permutation_invariance():
-    enc = DP3Encoder(state_dim=9)
-    pc, pos = torch.randn(6, 128, 3), torch.randn(6, 9)
-    out = enc(pc, pos)
-    assert out.shape == (6, 128)
-    perm = torch.randperm(128)
-    torch.testing.assert_close(enc(pc[:, perm], pos), out)
-
-
 def test_horizon_must_divide_unet_levels():
     cfg = load_policy_config("mamba_policy_small", ["horizon=6", "n_action_steps=3"], task="metaworld/reach")
     with pytest.raises(ValueError, match="divisible by 4"):
@@ -110,75 +100,3 @@ def test_unknown_override_is_a_clear_error():
         load_policy_config("mamba_policy", ["no_such_key=1"])
     with pytest.raises(ValueError, match="unknown policy preset"):
         load_policy_config("not_a_preset")
-
-
-@pytest.mark.parametrize("L", [1, 2, 3, 8])
-def test_same_conv_skips_only_padding_taps(L):
-    """SameConv1d at sequences shorter than its kernel equals the full nn.Conv1d, values and gradients."""
-    from mamba_policy.nn.blocks import SameConv1d
-
-    torch.manual_seed(L)
-    conv = SameConv1d(5, 7, 5, padding=2)
-    x = torch.randn(4, 5, L, requires_grad=True)
-    ref = torch.nn.functional.conv1d(x, conv.weight, conv.bias, padding=2)
-    got = conv(x)
-    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
-    g = torch.randn_like(ref)
-    for a, b in zip(torch.autograd.grad(got, [x, conv.weight, conv.bias], g),
-                    torch.autograd.grad(ref, [x, conv.weight, conv.bias], g)):
-        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
-
-
-def test_same_conv_inference_copy_follows_weight_updates():
-    """The contiguous tap copy used without autograd is refreshed when the kernel changes in place."""
-    from mamba_policy.nn.blocks import SameConv1d
-
-    conv = SameConv1d(3, 4, 5, padding=2)
-    x = torch.randn(2, 3, 1)
-    with torch.no_grad():
-        first = conv(x)
-        conv.weight.mul_(2.0)  # an optimizer step or load_state_dict
-        conv.bias.zero_()
-        second = conv(x)
-    torch.testing.assert_close(second, torch.nn.functional.conv1d(x, conv.weight, conv.bias, padding=2))
-    assert not torch.allclose(first, second)
-
-
-@pytest.mark.parametrize("kind,L", [("down", 2), ("down", 4), ("up", 1), ("up", 2), ("residual", 1), ("residual", 2),
-                                    ("same", 1), ("same", 2)])
-@pytest.mark.parametrize("grad", [True, False])
-def test_short_convs_equal_torch_convs(kind, L, grad):
-    """The UNet's convs at the horizon's short lengths (one matmul over the flattened input where that
-    pays, see short_conv) give torch's conv values and, under autograd, its gradients."""
-    from mamba_policy.nn.blocks import Downsample1d, SameConv1d, Upsample1d
-
-    torch.manual_seed(L)
-    conv = {"down": lambda: Downsample1d(6), "up": lambda: Upsample1d(6),
-            "residual": lambda: SameConv1d(5, 7, 1), "same": lambda: SameConv1d(5, 7, 5, padding=2)}[kind]()
-    torch_conv = F.conv_transpose1d if kind == "up" else F.conv1d
-    x = torch.randn(3, conv.in_channels, L, requires_grad=grad)
-    with torch.set_grad_enabled(grad):
-        ref = torch_conv(x, conv.weight, conv.bias, stride=conv.stride, padding=conv.padding)
-        got = conv(x)
-    torch.testing.assert_close(got, ref, rtol=1e-5, atol=1e-6)
-    if grad:
-        g = torch.randn_like(ref)
-        for a, b in zip(torch.autograd.grad(got, [x, conv.weight, conv.bias], g),
-                        torch.autograd.grad(ref, [x, conv.weight, conv.bias], g)):
-            torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
-
-
-def test_short_conv_matrix_places_each_tap():
-    """conv_matrix's blocks: the downsampling conv at length 2 reads taps 1 and 2, the upsampling one at
-    length 1 writes taps 1 and 2, and a same conv at length 2 holds three taps with the centre twice."""
-    from mamba_policy.nn.blocks import conv_matrix
-
-    w = torch.arange(2 * 3 * 4, dtype=torch.float32).view(2, 3, 4)  # (c_out | c_in, c_in | c_out, k)
-    down = conv_matrix(w[:, :, :3], L=2, stride=2, padding=1)  # (2·1, 3·2): input step s uses tap s + 1
-    torch.testing.assert_close(down.view(2, 3, 2), w[:, :, 1:3])
-    up = conv_matrix(w, L=1, stride=2, padding=1, transposed=True)  # (3·2, 2·1): output step t uses tap t + 1
-    torch.testing.assert_close(up.view(3, 2, 2), w[:, :, 1:3].permute(1, 2, 0))
-    same = conv_matrix(w[:, :, :3], L=2, stride=1, padding=1).view(2, 2, 3, 2)  # (o, t, i, s): tap s − t + 1
-    for t in range(2):
-        for s in range(2):
-            torch.testing.assert_close(same[:, t, :, s], w[:, :, s - t + 1])

@@ -1,17 +1,20 @@
 """Sequence mixers over the horizon axis: Mamba-1, Mamba-2, bidirectional Mamba and Hydra.
 
-The denoiser's sequences are 1 to 32 steps long, so none of the kernels written for long sequences pays off
-here. These are pure PyTorch and chosen for those lengths:
-
-* Mamba-1 runs its selective scan as a loop over ``unbind``-ed time steps. Indexing ``x[:, t]`` under
-  autograd makes every step's backward write a full-size gradient, so the backward grows with L²; unbind
-  gives each step its own slice (feasibility-model.md §1c). Length 1 needs no state at all.
-* Mamba-2 and Hydra have one scalar decay per head, so the whole scan is an L×L masked "attention" with
-  no state dimension in any large tensor (the SSD quadratic form), and nothing is padded to a 256 chunk.
-
+The denoiser's sequences are 1 to 32 steps long. Mamba-1's selective scan is the textbook loop over time
+steps; Mamba-2 and Hydra have one scalar decay per head, so their whole scan is an L×L masked "attention"
+with no state dimension in any large tensor (the SSD quadratic form), and nothing is padded to a 256 chunk.
 Parameter names and shapes follow ``mamba_ssm`` (``Mamba``, ``Mamba2``) and the Vision-Mamba bidirectional
-variant, so their state dicts load. On CUDA, when ``mamba_ssm`` imports, Mamba-1 uses its fused selective
-scan; nothing here needs it.
+variant, so their state dicts load.
+
+Fast paths (``nn.fast``, switched on by ``use_fast_paths``; same values and gradients):
+
+* ``depthwise_shifts`` (fast/mixers.py): every mixer's depthwise conv as k shifted multiply-adds over
+  (b, L, c) tokens, in training and inference.
+* ``scan_one_step`` / ``scan_two_step`` (fast/scan.py): Mamba-1's scan from a zero state at L = 1 and
+  L = 2 in closed form (L = 2 with a hand-written backward), the UNet's deepest levels.
+* ``scan_backward`` (fast/scan.py): Mamba-1's scan under autograd at other lengths, same loop with a
+  hand-written backward.
+* ``cuda_scan`` (fast/mixers.py): on CUDA, mamba_ssm's fused selective scan when it imports.
 """
 
 from __future__ import annotations
@@ -23,12 +26,6 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-try:  # optional CUDA kernels; never required
-    from mamba_ssm.ops.selective_scan_interface import selective_scan_fn as _cuda_selective_scan
-except Exception:  # pragma: no cover - absent on CPU machines
-    _cuda_selective_scan = None
-
-
 # ----------------------------------------------------------------------------------------------
 # scans
 
@@ -37,144 +34,24 @@ def selective_scan(
     x: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor, D: Tensor | None = None,
     state: Tensor | None = None, return_state: bool = False,
 ):
-    """Mamba-1 selective scan.
+    """Mamba-1 selective scan: h_t = exp(dt_t·A)·h_{t−1} + dt_t·x_t ⊗ B_t, y_t = h_t·C_t (+ D·x_t).
 
     x, dt: (b, L, c); A: (c, n); B, C: (b, L, n); D: (c,); state: (b, c, n) carried in from earlier steps.
     Returns y (b, L, c) and, if asked, the final state. dt must already be positive (softplus applied).
-
-    Each step discretises its own slice (from ``unbind``) and reduces its state against C at once, so no
-    (b, L, c, n) tensor is ever built and each step's backward touches only its own slice.
+    Each step takes its own slice (``unbind``) and reduces its state against C at once, so no (b, L, c, n)
+    tensor is built and each step's backward touches only its own slice.
     """
-    L = x.shape[1]
     dtx = dt * x
-    if L == 1 and state is None and not return_state:
-        # One step from a zero state: h = dt·x⊗B, so y = dt·x·(B·C) without building h.
-        y = dtx * (B * C).sum(-1, keepdim=True)
-    elif L == 2 and state is None and not return_state:
-        # two steps from a zero state in closed form: one (b, c, n) decay tensor instead of four states
-        y = _TwoStepScan.apply(dtx, dt, A, B, C) if _needs_grad(dtx, dt, A, B, C) else _two_steps(dtx, dt, A, B, C)[0]
-    elif state is None and not return_state and _needs_grad(dtx, dt, A, B, C):
-        y = _ZeroStateScan.apply(dtx, dt, A, B, C)  # training: the same scan with a hand-written backward
-    else:
-        h = state
-        ys = []
-        for dt_t, u_t, b_t, c_t in zip(dt.unbind(1), dtx.unbind(1), B.unbind(1), C.unbind(1)):
-            inc = u_t.unsqueeze(-1) * b_t.unsqueeze(1)  # (b, c, n)
-            h = inc if h is None else torch.exp(dt_t.unsqueeze(-1) * A) * h + inc
-            ys.append(torch.bmm(h, c_t.unsqueeze(-1)).squeeze(-1))
-        y = torch.stack(ys, dim=1)
+    h = state
+    ys = []
+    for dt_t, u_t, b_t, c_t in zip(dt.unbind(1), dtx.unbind(1), B.unbind(1), C.unbind(1)):
+        inc = u_t.unsqueeze(-1) * b_t.unsqueeze(1)  # (b, c, n)
+        h = inc if h is None else torch.exp(dt_t.unsqueeze(-1) * A) * h + inc
+        ys.append(torch.bmm(h, c_t.unsqueeze(-1)).squeeze(-1))  # (b, c)
+    y = torch.stack(ys, dim=1)
     if D is not None:
         y = y + x * D
     return (y, h) if return_state else y
-
-
-def _needs_grad(*tensors: Tensor) -> bool:
-    """True when autograd records ops on any of ``tensors`` (the blocks' inference shortcuts ask the same)."""
-    return torch.is_grad_enabled() and any(t.requires_grad for t in tensors)
-
-
-def _two_steps(u: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor):
-    """The scan over two steps from a zero state, written out: with E = exp(dt₁·A) (b, c, n),
-    y₀ = u₀·(B₀·C₀) and y₁ = u₁·(B₁·C₁) + u₀·(E @ (C₁⊙B₀)). Returns y and what the backward needs."""
-    u0, u1 = u.unbind(1)
-    B0, B1 = B.unbind(1)
-    C0, C1 = C.unbind(1)
-    s0, s1 = (B0 * C0).sum(-1, keepdim=True), (B1 * C1).sum(-1, keepdim=True)
-    v = C1 * B0
-    E = torch.mul(dt[:, 1].unsqueeze(-1), A).exp_()
-    q = torch.bmm(E, v.unsqueeze(-1)).squeeze(-1)
-    y = torch.stack([u0 * s0, torch.addcmul(u1 * s1, u0, q)], dim=1)
-    return y, (E, q, s0, s1, v)
-
-
-class _TwoStepScan(torch.autograd.Function):
-    """:func:`_two_steps` with its backward: under half the general loop's passes over (b, c, n) tensors,
-    at the UNet's length-2 level, where those tensors are largest (the widest channels with L > 1).
-    Checked against autograd by gradcheck."""
-
-    @staticmethod
-    def forward(ctx, u: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
-        y, saved = _two_steps(u, dt, A, B, C)
-        ctx.save_for_backward(u, dt[:, 1], A, B, C, *saved)
-        return y
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, gy: Tensor):
-        u, dt1, A, B, C, E, q, s0, s1, v = ctx.saved_tensors
-        u0, u1 = u.unbind(1)
-        B0, B1 = B.unbind(1)
-        C0, C1 = C.unbind(1)
-        g0, g1 = gy.unbind(1)
-        gu = torch.stack([torch.addcmul(g0 * s0, g1, q), g1 * s1], dim=1)
-        gs0, gs1 = (g0 * u0).sum(-1, keepdim=True), (g1 * u1).sum(-1, keepdim=True)
-        gq = g1 * u0
-        gv = torch.bmm(gq.unsqueeze(1), E).squeeze(1)  # adjoint of C₁⊙B₀
-        gB = torch.stack([torch.addcmul(gs0 * C0, gv, C1), gs1 * C1], dim=1)
-        gC = torch.stack([gs0 * B0, torch.addcmul(gs1 * B1, gv, B0)], dim=1)
-        g_arg = (E * v.unsqueeze(1)).mul_(gq.unsqueeze(-1))  # adjoint of dt₁·A
-        gdt = torch.stack([torch.zeros_like(dt1), _sum_n_times(g_arg, A)], dim=1)
-        return gu, gdt, _sum_b_times(g_arg, dt1), gB, gC
-
-
-def _sum_n_times(g: Tensor, A: Tensor) -> Tensor:
-    """Σₙ g[b, c, n]·A[c, n] → (b, c), as a batched matmul over c: no (b, c, n) temporary."""
-    return torch.bmm(g.transpose(0, 1), A.unsqueeze(-1)).squeeze(-1).t()
-
-
-def _sum_b_times(g: Tensor, w: Tensor) -> Tensor:
-    """Σ_b g[b, c, n]·w[b, c] → (c, n), likewise."""
-    return torch.bmm(g.permute(1, 2, 0), w.t().unsqueeze(-1)).squeeze(-1)
-
-
-class _ZeroStateScan(torch.autograd.Function):
-    """The selective scan from a zero state, with its backward written out.
-
-    Autograd would record ~6 ops per step and, in the backward, reduce every broadcast product over its
-    broadcast dimensions; here the forward keeps each step's state h_t and decay exp(dt_t·A), and the
-    backward walks the steps once in reverse with the adjoint of h. Checked against autograd by gradcheck.
-    Inputs: u = dt·x and dt (b, L, c), A (c, n), B and C (b, L, n); output y (b, L, c) without the D term.
-    """
-
-    @staticmethod
-    def forward(ctx, u: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
-        hs, decays, ys = [], [], []
-        h = None
-        for t, (u_t, dt_t, b_t, c_t) in enumerate(zip(u.unbind(1), dt.unbind(1), B.unbind(1), C.unbind(1))):
-            inc = u_t.unsqueeze(-1) * b_t.unsqueeze(1)  # (b, c, n)
-            if h is None:
-                h = inc
-            else:
-                decay = torch.exp(dt_t.unsqueeze(-1) * A)
-                decays.append(decay)
-                h = torch.addcmul(inc, decay, h)
-            hs.append(h)
-            ys.append(torch.bmm(h, c_t.unsqueeze(-1)).squeeze(-1))
-        ctx.save_for_backward(u, dt, A, B, C, *hs, *decays)
-        return torch.stack(ys, dim=1)
-
-    @staticmethod
-    @torch.autograd.function.once_differentiable
-    def backward(ctx, gy: Tensor):
-        u, dt, A, B, C, *saved = ctx.saved_tensors
-        L = u.shape[1]
-        hs, decays = saved[:L], saved[L:]
-        gu, gB, gC = torch.empty_like(u), torch.empty_like(B), torch.empty_like(C)
-        gdt, gA = torch.zeros_like(dt), torch.zeros_like(A)
-        gh = None  # adjoint of h_t
-        for t in reversed(range(L)):
-            g_t = gy[:, t]
-            gC[:, t] = torch.bmm(g_t.unsqueeze(1), hs[t]).squeeze(1)
-            contrib = g_t.unsqueeze(-1) * C[:, t].unsqueeze(1)
-            gh = contrib if gh is None else gh.add_(contrib)
-            gu[:, t] = torch.bmm(gh, B[:, t].unsqueeze(-1)).squeeze(-1)
-            gB[:, t] = torch.bmm(u[:, t].unsqueeze(1), gh).squeeze(1)
-            if t > 0:
-                gh = gh.mul_(decays[t - 1])  # gh is this loop's own tensor (contrib, then sums into it)
-                g_arg = gh * hs[t - 1]  # adjoint of dt_t·A
-                gdt[:, t] = _sum_n_times(g_arg, A)
-                gA.add_(_sum_b_times(g_arg, dt[:, t]))
-        return gu, gdt, gA, gB, gC
 
 
 def naive_selective_scan(x, dt, A, B, C, D=None):
@@ -216,28 +93,10 @@ def ssd_scan(x: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
 # Mamba-1
 
 
-def depthwise_conv(x: Tensor, conv: nn.Conv1d, left: int) -> Tensor:
-    """A depthwise Conv1d over (b, L, c) tokens as k shifted multiply-adds: y_t = bias + Σ_j w_j · x_{t−left+j},
-    zeros outside [0, L). ``left`` = k − 1 is the causal conv; k // 2 is a centred one (Hydra).
-
-    Same result as ``conv(x.transpose(1, 2))`` cut to L steps, without the transposes; at our 1–32-step
-    sequences oneDNN's depthwise conv (above all its backward) costs far more than these few products.
-    """
-    L = x.shape[1]
-    w = conv.weight[:, 0, :]  # (c, k)
-    y = None
-    for j in range(w.shape[1]):
-        s = left - j  # this tap reads x_{t−s}
-        if abs(s) >= L:
-            continue  # it only ever meets padding
-        if s > 0:
-            term = F.pad(x[:, : L - s], (0, 0, s, 0)) * w[:, j]
-        elif s < 0:
-            term = F.pad(x[:, -s:], (0, 0, 0, -s)) * w[:, j]
-        else:
-            term = x * w[:, j]
-        y = term if y is None else y + term
-    return y + conv.bias if conv.bias is not None else y
+def depthwise_conv(x: Tensor, conv: nn.Conv1d) -> Tensor:
+    """A depthwise Conv1d over (b, L, c) tokens, cut to L steps: causal with padding k − 1, centred with
+    padding k // 2 (Hydra)."""
+    return conv(x.transpose(1, 2))[..., : x.shape[1]].transpose(1, 2)
 
 
 def conv_step(conv: nn.Conv1d, state: Tensor, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -271,6 +130,7 @@ class Mamba(nn.Module):
     """Mamba-1 mixer with ``mamba_ssm.modules.mamba_simple.Mamba``'s parameters (d_state 16, d_conv 4, expand 2)."""
 
     scan = staticmethod(selective_scan)  # swappable, e.g. for the naive scan in benchmarks/mixers.py
+    _depthwise = staticmethod(depthwise_conv)
 
     def __init__(
         self, d_model: int, d_state: int = 16, d_conv: int = 4, expand: int = 2,
@@ -310,19 +170,13 @@ class Mamba(nn.Module):
     def _ssm(self, x: Tensor, z: Tensor, suffix: str = "") -> Tensor:
         """x, z: (b, L, d_inner) → gated scan output (b, L, d_inner)."""
         conv, x_proj, dt_proj, A_log, D = self._branch(suffix)
-        x = F.silu(depthwise_conv(x, conv, self.d_conv - 1))
-        dt, B, C = torch.split(x_proj(x), [self.dt_rank, self.d_state, self.d_state], dim=-1)
-        A = -torch.exp(A_log.float())
-        if _cuda_selective_scan is not None and x.is_cuda:
-            y = _cuda_selective_scan(
-                x.transpose(1, 2).contiguous(), (dt @ dt_proj.weight.t()).transpose(1, 2).contiguous(), A,
-                B.transpose(1, 2).contiguous(), C.transpose(1, 2).contiguous(), D.float(),
-                z=None, delta_bias=dt_proj.bias.float(), delta_softplus=True,
-            ).transpose(1, 2)
-        else:
-            dt = F.softplus(dt_proj(dt))
-            y = self.scan(x, dt, A, B, C, D)
+        x = F.silu(self._depthwise(x, conv))
+        dt, B, C = torch.split(x_proj(x), [self.dt_rank, self.d_state, self.d_state], dim=-1)  # dt: (b, L, dt_rank)
+        y = self._scan(x, dt, dt_proj, -torch.exp(A_log.float()), B, C, D)
         return y * F.silu(z)
+
+    def _scan(self, x: Tensor, dt: Tensor, dt_proj: nn.Linear, A: Tensor, B: Tensor, C: Tensor, D: Tensor) -> Tensor:
+        return self.scan(x, F.softplus(dt_proj(dt)), A, B, C, D)
 
     def forward(self, u: Tensor) -> Tensor:
         """u: (b, L, d_model) → (b, L, d_model), causal over L."""
@@ -400,6 +254,8 @@ class Mamba2State:
 class Mamba2(nn.Module):
     """Mamba-2 mixer with ``mamba_ssm.modules.mamba2.Mamba2``'s parameters (headdim 32 as Mamba Policy, d_state 128)."""
 
+    _depthwise = staticmethod(depthwise_conv)
+
     def __init__(
         self, d_model: int, d_state: int = 128, d_conv: int = 4, expand: int = 2, headdim: int = 32,
         ngroups: int = 1, A_init_range: tuple[float, float] = (1.0, 16.0), dt_min: float = 1e-3,
@@ -437,7 +293,7 @@ class Mamba2(nn.Module):
     def forward(self, u: Tensor) -> Tensor:
         b, L, _ = u.shape
         z, xBC, dt = self._split(self.in_proj(u))
-        xBC = F.silu(depthwise_conv(xBC, self.conv1d, self.d_conv - 1))
+        xBC = F.silu(self._depthwise(xBC, self.conv1d))
         x, B, C, dt, A = self._finish(xBC, dt)
         y = ssd_scan(x, dt, A, B, C) + x * self.D[:, None]
         return self.out_proj(self.norm(y.reshape(b, L, self.d_inner), z))
@@ -468,11 +324,13 @@ class Mamba2(nn.Module):
 
 
 class Hydra(nn.Module):
-    """Hydra: a bidirectional quasiseparable mixer (reference-spec §2.5; goombalab/hydra's parameters).
+    """Hydra: a bidirectional quasiseparable mixer (docs/reference.md §2.5; goombalab/hydra's parameters).
 
     Two SSD scans (forward, and over the reversed sequence) are each shifted by one step so they cover
     s < t and s > t, and a learned diagonal covers s = t.
     """
+
+    _depthwise = staticmethod(depthwise_conv)
 
     def __init__(
         self, d_model: int, d_state: int = 64, d_conv: int = 7, expand: int = 2, headdim: int = 64,
@@ -502,7 +360,7 @@ class Hydra(nn.Module):
         z, xBC, dt = torch.split(self.in_proj(u), [self.d_inner, self.d_inner + 4 * gn, 2 * H], dim=-1)
         dt = torch.cat([dt[..., :H], dt[..., H:].flip(1)], dim=0)  # (2b, L, H)
         dt = F.softplus(dt + self.dt_bias)
-        xBC = F.silu(depthwise_conv(xBC, self.conv1d, self.conv1d.padding[0]))
+        xBC = F.silu(self._depthwise(xBC, self.conv1d))
         x, BC = torch.split(xBC, [self.d_inner, 4 * gn], dim=-1)
         x_og = x
         x = torch.cat([x, x.flip(1)], dim=0).reshape(2 * b, L, H, P)

@@ -44,7 +44,7 @@ def fast_path(plain: type[nn.Module], *paths: str):
 
 
 def _load() -> None:
-    from . import attention, conv, pointnet, scan  # noqa: F401  (each registers its classes)
+    from . import attention, conv, mixers, pointnet  # noqa: F401  (each registers its classes)
 
 
 def use_fast_paths(module: nn.Module, enabled: bool = True, skip: Collection[str] = ()) -> nn.Module:
