@@ -1,1 +1,2 @@
-"""Putting a policy on a robot: fast samplers, and (to come) the policy server and client."""
+"""Putting a policy on a robot: the fast samplers (:mod:`.fast`, ONNX Runtime and OpenVINO beside it) and the
+policy server, client and runner."""
