@@ -41,8 +41,9 @@ class ClientBase:
         self.hello: dict | None = None
         self.bad_replies = 0  # replies that did not decode (e.g. truncated on the way)
         self._next_id = 0
-        self._inbox: queue.Queue[bytes | None] = queue.Queue()
+        self._inbox: queue.Queue[tuple[float, bytes] | None] = queue.Queue()
         self._stash: list[dict] = []
+        self._sent_at: dict[int, float] = {}  # request id → when sent, for the reply's round trip
         self._lock = threading.Lock()
 
     # -- transport hooks
@@ -62,6 +63,10 @@ class ClientBase:
         with self._lock:
             self._next_id += 1
             rid = self._next_id
+            if len(self._sent_at) > 256:  # never answered (dropped on the way): forget the oldest
+                for old in sorted(self._sent_at)[:128]:
+                    del self._sent_at[old]
+            self._sent_at[rid] = time.monotonic()
         self._send_bytes(P.pack(P.message(type, self.session_id, rid, **body)))
         return rid
 
@@ -98,7 +103,9 @@ class ClientBase:
 
     def poll(self, timeout: float = 0.0) -> list[dict]:
         """Every reply received so far (waiting up to ``timeout`` for the first); results carry
-        ``actions`` as an ndarray. Raises ConnectionError once the connection is gone and drained."""
+        ``actions`` as an ndarray, and each reply to a request of ours ``rtt_s``: its round trip from
+        sending to the moment it arrived (not to this poll). Raises ConnectionError once the connection
+        is gone and drained."""
         out, self._stash = self._stash, []
         deadline = time.monotonic() + timeout
         while True:
@@ -112,10 +119,13 @@ class ClientBase:
                 if out:
                     break
                 raise ConnectionError("the policy server connection is closed")
+            received_at, data = data
             try:
                 reply = P.unpack(data)
                 if reply["type"] == "result":
                     reply["actions"] = P.decode_array(reply["actions"], "actions")
+                sent_at = self._sent_at.pop(reply.get("request_id"), None)
+                reply["rtt_s"] = None if sent_at is None else received_at - sent_at
             except (P.ProtocolError, KeyError, TypeError) as err:
                 self.bad_replies += 1
                 log.warning("dropped a reply that did not decode: %s", err)
@@ -184,7 +194,7 @@ class PolicyClient(ClientBase):
     def _reader(self, ws, inbox: queue.Queue) -> None:
         try:
             for data in ws:
-                inbox.put(data)
+                inbox.put((time.monotonic(), data))
         except Exception as err:  # any close, clean or not, ends the connection for the runner
             log.info("policy server connection ended: %s", err)
         finally:

@@ -23,6 +23,7 @@ class Faults:
     duplicate: float = 0.0
     reorder: float = 0.0
     truncate: float = 0.0
+    reorder_delay_s: float = 0.05  # a reordered message comes this much later; messages after it overtake it
     seed: int = 0
 
 
@@ -46,8 +47,13 @@ class FaultProxy:
                 await asyncio.sleep(max(0.0, due - time.monotonic()))
                 await sink.send(data)
 
+        async def late(batch: list[bytes], delay: float) -> None:
+            await asyncio.sleep(delay)
+            for data in batch:
+                await sink.send(data)
+
         sender = asyncio.create_task(deliver())
-        held: bytes | None = None
+        stragglers: set[asyncio.Task] = set()
         try:
             async for data in source:
                 self.counts[f"{direction}_messages"] += 1
@@ -61,18 +67,20 @@ class FaultProxy:
                 batch = [data] * (2 if r() < f.duplicate else 1)
                 if len(batch) == 2:
                     self.counts[f"{direction}_duplicated"] += 1
-                if held is None and r() < f.reorder:
-                    held = data
+                if r() < f.reorder:
                     self.counts[f"{direction}_reordered"] += 1
+                    task = asyncio.create_task(late(batch, f.rtt_s / 2 + f.reorder_delay_s))
+                    stragglers.add(task)
+                    task.add_done_callback(stragglers.discard)
                     continue
-                if held is not None:
-                    batch, held = batch + [held], None
                 due = max(last_due, time.monotonic() + f.rtt_s / 2 + r() * f.jitter_s)
                 last_due = due
                 for item in batch:
                     out.put_nowait((due, item))
         finally:
             sender.cancel()
+            for task in list(stragglers):
+                task.cancel()
 
     async def _handler(self, client) -> None:
         import inspect

@@ -84,6 +84,7 @@ class Runner:
         self.covers_delay = True
         self._reset_state()
         self._last_connect_try = -math.inf
+        self._down = False
 
     def _reset_state(self) -> None:
         self.queue: dict[int, np.ndarray] = {}
@@ -116,20 +117,22 @@ class Runner:
         stacked = {k: np.asarray(v, np.float32)[None] for k, v in obs.data.items()}
         for i in range(c.warmup_requests + c.probe_requests):
             t = self.clock()
-            self.client.infer_blocking(stacked, 0, timeout=10.0)
-            self._record_rtt(self.clock() - t)
+            reply = self.client.infer_blocking(stacked, 0, timeout=10.0)
+            self._record_rtt(reply["rtt_s"] if reply.get("rtt_s") is not None else self.clock() - t)
         self._warmup_left = 0
         d = self.delay_ticks()
-        need = d + c.margin_ticks
-        self.covers_delay = need < self.chunk_length
+        # one request is in flight at a time, so a chunk arriving d ticks after its observation must
+        # last until the next one, sent on its arrival, is back: d + d + margin ticks
+        need = 2 * d + c.margin_ticks
+        self.covers_delay = need <= self.chunk_length
         p95 = float(np.quantile(np.asarray(self.rtts), c.rtt_quantile)) if self.rtts else float("nan")
-        info = {"rtt_p95_ms": p95 * 1e3, "delay_ticks": d, "chunk_length": self.chunk_length,
+        info = {"rtt_p95_ms": p95 * 1e3, "delay_ticks": d, "needed_ticks": need, "chunk_length": self.chunk_length,
                 "n_action_steps": self.n_action_steps, "period_s": self.period, "covers_delay": self.covers_delay}
         if not self.covers_delay:
-            log.warning("a chunk holds %d actions but the measured delay is %d ticks (+%d margin) at %.0f ms per "
-                        "tick: the queue will run dry; use a longer horizon, a faster sampler or a slower rate",
-                        self.chunk_length, d, c.margin_ticks, self.period * 1e3)
-        elif need > self.n_action_steps:
+            log.warning("a chunk holds %d actions but needs %d (twice the measured delay of %d ticks at %.0f ms "
+                        "per tick, + %d margin): the queue will run dry; use a longer horizon, a faster sampler "
+                        "or a slower control rate", self.chunk_length, need, d, self.period * 1e3, c.margin_ticks)
+        elif d + c.margin_ticks > self.n_action_steps:
             log.info("the delay (%d ticks) exceeds n_action_steps (%d): chunks run past their trained "
                      "execution horizon", d, self.n_action_steps)
         log.info("runner start: %s", info)
@@ -162,6 +165,8 @@ class Runner:
     def _link(self, tick: int) -> bool:
         if self.client.connected:
             return True
+        if not self._down:
+            self._lost(ConnectionError("the connection closed"))
         now = self.clock()
         if now - self._last_connect_try < self.config.reconnect_interval:
             return False
@@ -174,6 +179,7 @@ class Runner:
             log.debug("reconnect failed: %s", err)
             return False
         self.stats["reconnects"] += 1
+        self._down = False
         log.warning("reconnected to the policy server at tick %d; session reset", tick)
         self._reset_state()
         self.rtts.clear()
@@ -182,9 +188,10 @@ class Runner:
         return True
 
     def _lost(self, err: Exception) -> None:
-        if self.stats["link_lost"] == 0 or self.client.connected:
-            log.warning("lost the policy server: %s", err)
-        self.stats["link_lost"] += 1
+        if not self._down:
+            log.warning("lost the policy server: %s; the queue runs on, then the safety layer holds", err)
+            self.stats["link_lost"] += 1
+        self._down = True
         self.client.connected = False
         self._outstanding = None
 
@@ -206,7 +213,8 @@ class Runner:
                 self.stats[f"server_error_{reply.get('code')}"] += 1
                 log.warning("server error: %s: %s", reply.get("code"), reply.get("message"))
                 continue
-            self._record_rtt(now - sent_at)
+            rtt = reply.get("rtt_s")
+            self._record_rtt(rtt if rtt is not None else now - sent_at)
             self._merge(reply["actions"], int(reply["start_step"]), tick)
         if self._outstanding is not None and now - self._outstanding[1] > self.config.request_timeout:
             self.stats["timeouts"] += 1

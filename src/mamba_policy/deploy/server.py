@@ -64,6 +64,7 @@ class Session:
     history: OrderedDict = field(default_factory=OrderedDict)  # tick → {key: (…) array}
     generator: torch.Generator = field(default_factory=torch.Generator)
     requests: int = 0
+    last_request_id: int = -1
 
     def reset(self, seed: int | None) -> None:
         self.history.clear()
@@ -133,7 +134,7 @@ class PolicyService:
             "inference": backend, "precision": precision,
         }
         self.sessions: dict[str, Session] = {}
-        self.counts = {"requests": 0, "results": 0, **{f"error_{code}": 0 for code in P.ERROR_CODES}}
+        self.counts = {"requests": 0, "results": 0, "ignored_old_requests": 0, **{f"error_{code}": 0 for code in P.ERROR_CODES}}
         self._pending: OrderedDict[str, _Job] = OrderedDict()
         self._cv = threading.Condition()
         self._closed = False
@@ -168,6 +169,10 @@ class PolicyService:
                 session.reset(seed)
                 self._drop_pending(session.id)
                 return conn.send(P.message("reset", sid, rid))
+            if isinstance(rid, int) and rid <= session.last_request_id:
+                self.counts["ignored_old_requests"] += 1  # a duplicate or overtaken copy: answered once already
+                return None
+            session.last_request_id = rid if isinstance(rid, int) else session.last_request_id
             self._queue(self._infer_job(msg, conn, session, t_recv))
         except P.ProtocolError as err:
             self.counts[f"error_{err.code}"] += 1
@@ -282,7 +287,7 @@ class InProcessClient(ClientBase):
     def _open(self, timeout: float) -> None:
         self._inbox = queue.Queue()
         inbox = self._inbox
-        self._conn = Connection(lambda msg: inbox.put(P.pack(msg)))
+        self._conn = Connection(lambda msg: inbox.put((time.monotonic(), P.pack(msg))))
         self.connected = True
 
     def _send_bytes(self, data: bytes) -> None:
