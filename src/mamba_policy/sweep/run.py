@@ -65,10 +65,10 @@ def _print_table(rows: list[list[str]], header: list[str], log) -> None:
         log("  ".join(str(v).ljust(w) for v, w in zip(r, widths)).rstrip())
 
 
-def sweep(experiment: str, options: SweepOptions = SweepOptions(), log: Callable[..., None] = print
+def sweep(experiment: str, options: SweepOptions | None = None, log: Callable[..., None] = print
           ) -> list[Outcome]:
     """Plan the experiment's cells, print them (dry run) or run the ones not done yet."""
-    o = options
+    o = options or SweepOptions()
     plan = make_plan(experiment, o.out, o.budget, o.tasks, o.methods, o.sets)
     exp, out_dir, cells, statuses, missing, blocked = (plan.experiment, plan.out, plan.cells, plan.statuses,
                                                        plan.missing, plan.blocked)
