@@ -1,0 +1,137 @@
+"""Success through the robot runtime, on the same seeded episodes as `mamba-policy eval`.
+
+    # the server over loopback versus direct eval (same noise per episode, chunk by chunk)
+    python benchmarks/robot_eval.py CKPT --mode server --episodes 50
+    # SimRobot at a fixed 10 Hz in wall-clock time through the fault proxy, per injected round trip
+    python benchmarks/robot_eval.py CKPT --mode simrobot --hz 10 --latency-ms 0 100 300 --episodes 50
+
+`--mode server` runs `evaluate.rollout` twice, once with the sampler in-process and once with every chunk
+requested from a `PolicyServer` through `PolicyClient` (the episode's generator draws the noise and sends
+it along), and prints both success rates. `--mode simrobot` drives a `SimRobot` with the `Runner` (latency
+compensation, crossfade, safety layer) and prints a table of success, ticks with an empty queue, dropped
+in-flight steps and round trips per latency. Episodes seeded as in eval (`eval_seed`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import numpy as np
+import torch
+
+
+class ServerChunkPolicy:
+    """evaluate.ChunkPolicy whose chunks come from the policy server."""
+
+    def __init__(self, client, n_obs_steps: int, n_action_steps: int, noise_shape: tuple[int, int]) -> None:
+        self.client, self.n_obs_steps, self.n_action_steps = client, n_obs_steps, n_action_steps
+        self.noise_shape, self.step = noise_shape, 0
+
+    def act(self, obs, generators):
+        out = []
+        for i, g in enumerate(generators):
+            noise = torch.randn(self.noise_shape, generator=g).numpy()
+            reply = self.client.infer_blocking({k: obs[k][i] for k in ("point_cloud", "agent_pos")}, self.step,
+                                               noise=noise, timeout=60)
+            out.append(reply["actions"][: self.n_action_steps])
+            self.step += 1
+        return np.stack(out)
+
+
+def server_mode(args, policy) -> dict:
+    from mamba_policy.deploy.client import PolicyClient
+    from mamba_policy.deploy.server import PolicyServer, PolicyService
+    from mamba_policy.evaluate import DiffusionChunkPolicy, rollout
+
+    c = policy.config
+    task = args.task or c.task
+    direct, _ = rollout(DiffusionChunkPolicy(policy), task, args.episodes, envs=1, seed=args.seed,
+                        num_points=c.num_points)
+    service = PolicyService(policy, checkpoint=args.checkpoint)
+    server = PolicyServer(service)
+    client = PolicyClient(server.start_in_thread())
+    client.connect()
+    try:
+        via, _ = rollout(ServerChunkPolicy(client, c.n_obs_steps, c.n_action_steps, (c.horizon, c.action_dim)),
+                         task, args.episodes, envs=1, seed=args.seed, num_points=c.num_points)
+    finally:
+        client.close()
+        server.stop()
+        service.close()
+    same = sum(a["success"] == b["success"] for a, b in zip(direct.per_episode, via.per_episode))
+    return {"task": task, "episodes": args.episodes, "direct_success": direct.success_rate,
+            "server_success": via.success_rate, "episodes_with_the_same_outcome": same}
+
+
+def simrobot_mode(args, policy) -> dict:
+    from mamba_policy.deploy.client import PolicyClient
+    from mamba_policy.deploy.fault_proxy import FaultProxy, Faults
+    from mamba_policy.deploy.runner import Runner, RunnerConfig
+    from mamba_policy.deploy.server import PolicyServer, PolicyService
+    from mamba_policy.deploy.sim_robot import SimRobot
+    from mamba_policy.evaluate import eval_seed
+
+    c = policy.config
+    task = args.task or c.task
+    service = PolicyService(policy, checkpoint=args.checkpoint)
+    server = PolicyServer(service)
+    url = server.start_in_thread()
+    robot = SimRobot(task, control_hz=args.hz, num_points=c.num_points, render_mode=None)
+    rows = []
+    try:
+        for ms in args.latency_ms:
+            proxy = FaultProxy(url, Faults(rtt_s=ms / 1e3, jitter_s=args.jitter_ms / 1e3))
+            client = PolicyClient(proxy.start())
+            runner = Runner(client, robot, config=RunnerConfig(seed=args.seed))
+            successes, empty, dropped, rtts, t0 = [], 0, 0, [], time.monotonic()
+            covers = True
+            for e in range(args.episodes):
+                robot.reset(seed=eval_seed(args.seed, e))
+                runner.client.reset(eval_seed(args.seed, e))
+                out = runner.run(until=lambda: robot.done)
+                covers = covers and out["covers_delay"]
+                successes.append(robot.success)
+                empty += out["runner"].get("empty_queue_ticks", 0)
+                dropped += out["runner"].get("dropped_steps", 0)
+                rtts.append(out["rtt_ms_p50"])
+                runner.stats.clear()
+            client.close()
+            proxy.stop()
+            rows.append({"latency_ms": ms, "success": float(np.mean(successes)), "empty_queue_ticks": empty,
+                         "dropped_steps": dropped, "rtt_ms_p50": float(np.median(rtts)), "covers_delay": covers,
+                         "seconds": round(time.monotonic() - t0, 1)})
+            print(json.dumps(rows[-1]), flush=True)
+    finally:
+        robot.close()
+        server.stop()
+        service.close()
+    print("| injected RTT | success | empty-queue ticks | dropped in-flight steps | RTT p50 |")
+    print("|---|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['latency_ms']} ms | {r['success']:.0%} | {r['empty_queue_ticks']} | {r['dropped_steps']} | "
+              f"{r['rtt_ms_p50']:.0f} ms |")
+    return {"task": task, "hz": args.hz, "episodes": args.episodes, "rows": rows}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("checkpoint")
+    p.add_argument("--mode", choices=("server", "simrobot"), required=True)
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--task")
+    p.add_argument("--hz", type=float, default=10.0)
+    p.add_argument("--latency-ms", type=float, nargs="+", default=[0, 100, 300])
+    p.add_argument("--jitter-ms", type=float, default=0.0)
+    args = p.parse_args()
+    from mamba_policy.policy import DiffusionPolicy
+
+    policy = DiffusionPolicy.from_pretrained(args.checkpoint).eval()
+    result = server_mode(args, policy) if args.mode == "server" else simrobot_mode(args, policy)
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
