@@ -3,7 +3,8 @@
 It collects expert demonstrations of a MetaWorld task that needs perception, trains a CPU-sized Mamba
 Policy for a fixed number of steps, evaluates the EMA policy on 50 seeded episodes, runs the constant
 mean-demo action on the same episodes (the baseline that shows the task is not solvable blind) and
-writes report.md, report.json and plots into its output folder.
+writes report.md, report.json, plots and a frame strip and video of one evaluated episode into its output
+folder.
 """
 
 from __future__ import annotations
@@ -76,6 +77,46 @@ def _plots(run_dir: Path, history: list[dict], final: dict, out: Path) -> list[s
     return paths
 
 
+def episode_media(frames: list[np.ndarray], record: dict, out: Path, columns: int = 8, fps: int = 20) -> dict:
+    """A strip of evenly spaced frames of one evaluated episode (episode.png) and its video (episode.mp4).
+
+    The numbers say how often the policy succeeded; the strip shows what it did. Frame k is the scene after
+    k environment steps. A video that cannot be encoded (no ffmpeg) costs the report its link, not the run.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not frames:
+        raise ValueError("no frames were recorded for the episode")
+    outcome = "success" if record["success"] else "failure"
+    caption = (f"Evaluation episode {record['index']} (seed {record['seed']}): {outcome} "
+               f"after {record['steps']} steps")
+    picks = np.unique(np.linspace(0, len(frames) - 1, columns).round().astype(int))
+    h, w = frames[0].shape[:2]
+    fig, axes = plt.subplots(1, len(picks), figsize=(1.8 * len(picks), 1.8 * h / w + 0.5), squeeze=False)
+    for ax, k in zip(axes[0], picks):
+        ax.imshow(frames[k])
+        ax.set_title(f"step {k}", fontsize=8)
+        ax.axis("off")
+    fig.suptitle(caption, fontsize=9)
+    fig.tight_layout()
+    strip = out / "episode.png"
+    fig.savefig(strip, dpi=80)
+    plt.close(fig)
+    media = {"caption": caption, "strip": str(strip), "video": None, "video_error": None}
+    try:
+        import imageio.v2 as imageio
+
+        video = out / "episode.mp4"
+        imageio.mimsave(video, frames, fps=fps, macro_block_size=1)
+        media["video"] = str(video)
+    except Exception as err:  # noqa: BLE001 - any encoder failure only drops the video
+        media["video_error"] = f"{type(err).__name__}: {err}"
+    return media
+
+
 def chunk_latency_ms(policy, repeats: int = 20) -> dict[str, float]:
     """Latency of one action chunk at batch 1 (observation dict → unnormalised actions), p50 and p95."""
     import torch
@@ -120,8 +161,9 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
     ckpt = Path(summary["checkpoint"])
     ema_policy = DiffusionPolicy.from_pretrained(ckpt)
     say(f"evaluating the EMA policy on {episodes} episodes ({envs} environment processes)")
-    result, _ = rollout(DiffusionChunkPolicy(ema_policy), task, episodes, envs=envs, seed=seed + 1000,
-                        num_points=run.policy.num_points, progress=progress)
+    result, frames = rollout(DiffusionChunkPolicy(ema_policy), task, episodes, envs=envs, seed=seed + 1000,
+                             num_points=run.policy.num_points, progress=progress, video_episodes=1)
+    media = episode_media(frames[0], result.per_episode[0], out)
     buffer = ReplayBuffer.load(run.data, keys=["action"])
     mean_action = buffer.data["action"].mean(0).astype(np.float32)
     say("running the constant mean-demo action on the same episodes")
@@ -148,6 +190,7 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
                    {"steps": summary["steps"], "success_rate": agg["success_rate"], "ci95": agg["ci95"],
                     "episodes": agg["episodes"], "constant_action_success": const.success_rate}, out)
     report["plots"] = plots
+    report["episode_media"] = media
     atomic_write_text(out / "report.json", json.dumps(report, indent=2))
     lo, hi = agg["ci95"]
     md = [
@@ -168,10 +211,17 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
         "",
         "![success rate](success_rate.png)",
         "",
+        f"## {media['caption']}",
+        "",
+        "![frames of one evaluated episode](episode.png)",
+        "",
+        *(["Video: [episode.mp4](episode.mp4)", ""] if media["video"] else
+          [f"No video: {media['video_error']}", ""]),
     ]
     atomic_write_text(out / "report.md", "\n".join(md))
     say("\n".join(md[:8]))
-    say(f"wrote {out / 'report.md'}, {out / 'report.json'} and {', '.join(Path(p).name for p in plots)}")
+    written = [Path(p).name for p in [*plots, media["strip"], media["video"]] if p]
+    say(f"wrote {out / 'report.md'}, {out / 'report.json'} and {', '.join(written)}")
     return report
 
 
@@ -186,7 +236,7 @@ def add_cli(sub) -> None:
         "quickstart", help="collect demos, train, evaluate and report, on a laptop CPU",
         description="The main job: collect expert demonstrations of a MetaWorld task that needs perception, "
         "train a CPU-sized Mamba Policy, evaluate it on 50 seeded episodes next to the constant mean-demo "
-        "action, and write report.md, report.json and plots.",
+        "action, and write report.md, report.json, plots and one evaluated episode's frames and video.",
     )
     p.add_argument("--out", default="outputs/quickstart", help="output folder (default outputs/quickstart)")
     p.add_argument("--task", default=DEFAULT_TASK, help=f"task id, MetaWorld or Adroit (default {DEFAULT_TASK})")
