@@ -89,9 +89,11 @@ def simrobot_mode(args, policy) -> dict:
             covers = True
             for e in range(args.episodes):
                 robot.reset(seed=eval_seed(args.seed, e))
-                runner.client.reset(eval_seed(args.seed, e))
-                out = runner.run(until=lambda: robot.done)
-                covers = covers and out["covers_delay"]
+                runner.config.seed = eval_seed(args.seed, e)  # the episode's noise, sent with each reset
+                info = runner.start()
+                robot.resync()  # the round-trip probes are not part of the episode
+                out = runner.run(until=lambda: robot.done, start=False)
+                covers = covers and info["covers_delay"]
                 successes.append(robot.success)
                 empty += out["runner"].get("empty_queue_ticks", 0)
                 dropped += out["runner"].get("dropped_steps", 0)

@@ -110,7 +110,8 @@ class Runner:
         self.rtts.append(rtt)
 
     def start(self) -> dict:
-        """Reset the session, measure the round trip with the robot still, and say whether a chunk covers it."""
+        """Reset the session, measure the round trip with the robot still, say whether a chunk covers it,
+        and fetch the first chunk (for tick 0 of :meth:`run`)."""
         c = self.config
         self.client.reset(c.seed)
         obs, _ = self.safety.observe()
@@ -138,6 +139,12 @@ class Runner:
         log.info("runner start: %s", info)
         self.client.reset(c.seed)
         self._reset_state()
+        # the first chunk is fetched with the robot still, so the timeline starts with a full queue
+        obs, _ = self.safety.observe()
+        self.history.append((0, {k: np.asarray(v, np.float32) for k, v in obs.data.items()}))
+        reply = self.client.infer_blocking({k: v[None] for k, v in self.history[-1][1].items()}, 0, timeout=10.0)
+        self._warmup_left = 0
+        self._merge(reply["actions"], 0, 0)
         self.safety.arm()
         return info
 

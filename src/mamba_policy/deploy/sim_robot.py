@@ -76,6 +76,10 @@ class SimRobot:
             self._step(self._hold_action())
         self._t_last = now
 
+    def resync(self) -> None:
+        """Start the wall clock afresh (after a pause that is not part of the episode, e.g. runner.start)."""
+        self._t_last = self.clock()
+
     # ------------------------------------------------------------------ the Robot protocol
 
     def get_observation(self) -> Observation:
