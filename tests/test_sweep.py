@@ -15,9 +15,9 @@ import pytest
 from mamba_policy.evaluate import wilson_interval
 from mamba_policy.layout import RunLayout
 from mamba_policy.report import make_report
-from mamba_policy.sweep import (CELL_DONE, LocalExecutor, SlurmExecutor, SweepOptions, cell_status, list_experiments,
-                                load_experiment, make_executor, make_plan, plan_cells, simulator_missing, sweep,
-                                write_cell_spec)
+from mamba_policy.sweep import (CELL_DONE, LocalExecutor, SlurmExecutor, SweepOptions, cell_status,
+                                cluster_resources, list_experiments, load_experiment, make_executor, make_plan,
+                                plan_cells, simulator_missing, sweep, write_cell_spec)
 from test_report import _csv
 from test_train import TINY, synthetic_demos
 
@@ -246,6 +246,18 @@ def test_executors_refuse_before_running_and_map_the_experiment_resources(tmp_pa
     # submitit's local backend takes no cpus_per_task; one job at a time leaves the parallelism to SLURM
     one = make_executor(SweepOptions(executor="slurm", cluster="local"), exp, tmp_path)
     assert "cpus_per_task" not in one.parameters() and one.jobs is None
+
+
+def test_the_cluster_profile_gives_the_resources_and_the_experiment_changes_them(tmp_path):
+    pytest.importorskip("submitit")
+    exp = make_plan(str(tiny_experiment(tmp_path)), out=str(tmp_path / "s"),
+                    sets=["slurm.qos=high", "slurm.additional={constraint: a100}"]).experiment
+    r = cluster_resources("gpu", exp.slurm)
+    assert (r.cpus_per_task, r.gpus_per_node, r.timeout_min, r.qos, r.additional) == (8, 1, 2880, "high",
+                                                                                       {"constraint": "a100"})
+    assert cluster_resources("local").gpus_per_node == 0
+    params = SlurmExecutor(exp, tmp_path, profile="gpu").parameters()
+    assert params["slurm_qos"] == "high" and params["gpus_per_node"] == 1 and "slurm_partition" not in params
 
 
 def test_the_cell_entry_point_refuses_what_is_not_a_cell(tmp_path):

@@ -90,6 +90,10 @@ PRESET_KINDS: dict[str, PresetKind] = {
                              "unknown experiment {name!r}; presets: {names} (or pass a YAML file)",
                              "invalid experiment {source}: {err}",
                              "--set takes key=value (e.g. seeds=[0], final_eval_episodes=20), got {bad}"),
+    "cluster": PresetKind("clusters", "cluster profile", "mamba_policy.sweep.cluster:ClusterProfile",
+                          "unknown cluster profile {name!r}; profiles: {names} (or pass a YAML file)",
+                          "invalid cluster profile {source}: {err}",
+                          "overrides must look like key=value, got {bad}", named=True),
 }
 
 
@@ -159,7 +163,7 @@ def apply_overrides(config: Any, overrides: list[str] | tuple[str, ...], kind: s
 
 
 def load_preset(kind: str, name_or_path: str | os.PathLike, overrides: list[str] | tuple[str, ...] = ()) -> Any:
-    """A preset of ``kind`` (policy, train, experiment) by name or YAML path, its ``base`` chain, then
+    """A preset of ``kind`` (policy, train, experiment, cluster) by name or YAML path, its ``base`` chain, then
     ``key=value`` overrides; returns the kind's dataclass."""
     k = _kind(kind)
     schema = _schema(kind)

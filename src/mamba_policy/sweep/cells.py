@@ -75,6 +75,8 @@ class Outcome:
     ok: bool
     message: str
     seconds: float = 0.0
+    job_id: str | None = None  # the SLURM job that ran (or will run) it
+    submitted: bool = False  # only submitted (--no-wait): how it ends is not known yet
 
 
 def cell_name(task: str, method: str, seed: int) -> str:

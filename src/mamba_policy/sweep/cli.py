@@ -17,16 +17,23 @@ def _run(args: argparse.Namespace) -> int:
 
     options = SweepOptions(executor=args.executor, jobs=args.jobs, dry_run=args.dry_run, out=args.out,
                            budget=args.budget, tasks=_split(args.tasks), methods=_split(args.methods),
-                           sets=args.set or (), cluster=args.slurm_cluster, wait=not args.no_wait)
+                           sets=args.set or (), cluster=args.slurm_cluster, wait=not args.no_wait,
+                           cluster_profile=args.cluster_profile)
+    from .slurm import SlurmSubmitError
+
     try:
         outcomes = sweep(args.experiment, options, log=lambda *a: print(*a, flush=True))
     except KeyboardInterrupt:
         print("mamba-policy sweep: interrupted; the same command resumes", file=sys.stderr)
         return 130
+    except SlurmSubmitError as err:
+        print(f"mamba-policy sweep: {err}", file=sys.stderr)
+        return 1
     return 1 if any(not o.ok for o in outcomes) else 0
 
 
 def add_cli(sub) -> None:
+    from .cluster import list_cluster_profiles
     from .experiment import list_experiments
 
     p = sub.add_parser(
@@ -50,6 +57,10 @@ def add_cli(sub) -> None:
     p.add_argument("--slurm-cluster", choices=("slurm", "local", "debug"), default="slurm",
                    help="submitit backend for --executor slurm (local/debug run here, for testing)")
     p.add_argument("--no-wait", action="store_true", help="slurm: submit and return without waiting")
+    p.add_argument("--cluster-profile", metavar="NAME|YAML",
+                   help="slurm: each cell's resources (partition, CPUs, GPUs, memory, time, account, QOS): a profile "
+                   f"({', '.join(list_cluster_profiles())}; default gpu) or a YAML file; the experiment's "
+                   "slurm: fields and --set slurm.KEY=VALUE change it")
     p.set_defaults(func=_run)
 
 

@@ -46,14 +46,17 @@ class Budget:
 
 @dataclass
 class SlurmConfig:
-    """Resources of one cell's SLURM job (submitit's AutoExecutor parameters)."""
+    """An experiment's changes to the cluster profile's resources (``--cluster-profile``); unset fields keep the
+    profile's, so experiments stay cluster-neutral."""
 
     partition: Optional[str] = None
-    timeout_min: int = 2880
-    cpus_per_task: int = 8
-    gpus_per_node: int = 1
+    timeout_min: Optional[int] = None
+    cpus_per_task: Optional[int] = None
+    gpus_per_node: Optional[int] = None
     mem_gb: Optional[float] = None
-    additional: dict[str, Any] = field(default_factory=dict)  # extra sbatch options, e.g. {account: foo}
+    account: Optional[str] = None
+    qos: Optional[str] = None
+    additional: dict[str, Any] = field(default_factory=dict)  # extra sbatch options, merged over the profile's
 
 
 @dataclass

@@ -35,6 +35,7 @@ class SweepOptions:
     sets: Sequence[str] = ()  # key=value overrides of experiment fields
     cluster: str = "slurm"  # submitit backend for the slurm executor (local/debug run here)
     wait: bool = True  # slurm: wait for the jobs
+    cluster_profile: Optional[str] = None  # slurm: resources per cell (presets/clusters; default gpu)
 
 
 def make_executor(options: SweepOptions, exp: Experiment, out_dir: Path, log: Callable[..., None] = print):
@@ -43,7 +44,7 @@ def make_executor(options: SweepOptions, exp: Experiment, out_dir: Path, log: Ca
         return LocalExecutor(options.jobs, log)
     if options.executor == "slurm":
         return SlurmExecutor(exp, SweepLayout(out_dir).submitit, options.jobs if options.jobs > 1 else None,
-                             options.cluster, options.wait, log)
+                             options.cluster, options.wait, log, options.cluster_profile)
     raise ValueError(f"--executor must be local or slurm, got {options.executor!r}")
 
 
@@ -100,27 +101,37 @@ def sweep(experiment: str, options: SweepOptions | None = None, log: Callable[..
     if changed:
         raise ValueError(f"{len(changed)} cell(s) in {out_dir} were started with a different configuration "
                          f"(e.g. {changed[0]}); delete them or sweep into another --out")
+    todo = [c for c in cells if statuses[c.key] != "done"]
+    executor = None
+    if todo:  # refuse what cannot run before anything is written
+        executor = make_executor(o, exp, out_dir, log)
+        executor.check(todo)
     out_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_text(SweepLayout(out_dir).spec, json.dumps(
         {"experiment": OmegaConf.to_container(OmegaConf.structured(exp)), "source": str(experiment),
          "command": " ".join(sys.argv)}, indent=2))
-    todo = []
     for c in cells:
         if statuses[c.key] == "done":
             log(f"skipped {c.key}: done")
-            continue
+    for c in todo:
         write_cell_spec(c)
-        todo.append(c)
-    if not todo:
+    if executor is None:
         log("every cell is done; `mamba-policy report " + str(out_dir) + "` makes the tables")
         return []
     resumed = sum(statuses[c.key].startswith('resume') or statuses[c.key] == 'trained' for c in todo)
     log(f"{len(todo)} cell(s) to run ({resumed} resumed)")
-    executor = make_executor(o, exp, out_dir, log)
-    executor.check(todo)
     outcomes = executor.run(todo)
+    submitted = [x for x in outcomes if x.submitted]
+    if submitted:
+        ids = [x.job_id for x in submitted]
+        log(f"submitted {_plural(len(submitted), 'job')} (ids {', '.join(ids)}); not waiting for them: "
+            f"`squeue -j {','.join(sorted({i.split('_')[0] for i in ids}))}` shows where they stand; once they "
+            f"have ended, `mamba-policy report {out_dir}` makes the tables and rerunning this command retries the "
+            f"cells that did not finish")
+        return outcomes
     failed = [x for x in outcomes if not x.ok]
     log(f"{len(outcomes) - len(failed)} of {len(outcomes)} cell(s) finished"
-        + (f"; {len(failed)} failed (rerun to retry)" if failed else "")
+        + (f"; {len(failed)} did not ({', '.join(f'{x.cell.key}: {x.message}' for x in failed)}); rerun to retry"
+           if failed else "")
         + f"; `mamba-policy report {out_dir}` makes the tables")
     return outcomes

@@ -13,7 +13,6 @@ seeds: [0, 1, 2]
 train_preset: paper
 final_eval_episodes: 100
 final_eval_envs: 4
-slurm: {timeout_min: 2880, cpus_per_task: 8, gpus_per_node: 1}
 budgets:
   cpu:
     description: "2-core CPU: both UNets at down_dims [64,128,256], train preset cpu (300 epochs of batch 64), 100 final episodes"

@@ -15,7 +15,6 @@ seeds: [0, 1, 2]
 train_preset: paper
 final_eval_episodes: 100
 final_eval_envs: 4
-slurm: {timeout_min: 2880, cpus_per_task: 8, gpus_per_node: 1}
 budgets:
   cpu:
     description: "2-core CPU (14–46 min a cell there, two cells at a time under load): both UNets at down_dims [64,128,256] (= mamba_policy_small / dp3_small), train preset cpu (batch 64, lr 1e-3) cut to 400 optimizer steps, 10 evaluation episodes every 9 epochs, 100 final episodes"
