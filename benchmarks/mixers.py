@@ -5,7 +5,8 @@
 
 Every configuration is timed once per round, rounds interleaved, and the median is reported, so slow
 phases of a noisy machine hit all mixers alike. ``mamba1_naive`` is Mamba-1 with the textbook ``x[:, t]``
-indexing scan (what transformers' and mamba_ssm's reference loops do), as a reference point.
+indexing scan (what transformers' and mamba_ssm's reference loops do), as a reference point. Mixers run
+with their fast paths (``nn.fast.use_fast_paths``) unless ``--plain``.
 """
 
 from __future__ import annotations
@@ -18,15 +19,16 @@ import time
 
 import torch
 
+from mamba_policy.nn.fast import use_fast_paths
 from mamba_policy.nn.mixers import BiMamba, Hydra, Mamba, Mamba2, naive_selective_scan
 
 
-def make(kind: str, d: int) -> torch.nn.Module:
+def make(kind: str, d: int, fast: bool = True) -> torch.nn.Module:
     if kind == "mamba1_naive":
-        m = Mamba(d)
-        m.scan = naive_selective_scan
+        m = use_fast_paths(Mamba(d), fast)
+        m.scan = naive_selective_scan  # on the instance: wins over the fast scan too
         return m
-    return {"mamba1": Mamba, "mamba2": Mamba2, "bimamba": BiMamba, "hydra": Hydra}[kind](d)
+    return use_fast_paths({"mamba1": Mamba, "mamba2": Mamba2, "bimamba": BiMamba, "hydra": Hydra}[kind](d), fast)
 
 
 def time_once(m: torch.nn.Module, u: torch.Tensor, backward: bool) -> float:
@@ -55,13 +57,14 @@ def main() -> None:
     ap.add_argument("--mixers", nargs="+", default=["mamba1", "mamba1_naive", "mamba2", "bimamba", "hydra"])
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", help="also write the results to this file")
+    ap.add_argument("--plain", action="store_true", help="time the plain modules, without nn.fast's paths")
     args = ap.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
 
     configs = [(k, d, L) for d in args.d for L in args.L for k in args.mixers]
-    modules = {(k, d): make(k, d) for k, d, _ in configs}
+    modules = {(k, d): make(k, d, not args.plain) for k, d, _ in configs}
     inputs = {(d, L): torch.randn(args.batch, L, d) for _, d, L in configs}
     times: dict[tuple, dict[str, list[float]]] = {c: {"fwd": [], "fwd_bwd": []} for c in configs}
     for k, d, L in configs:  # warm-up
@@ -75,7 +78,8 @@ def main() -> None:
 
     med = {c: {m: statistics.median(v) for m, v in t.items()} for c, t in times.items()}
     print(f"# Mixer times, batch {args.batch}, median of {args.rounds} interleaved rounds, "
-          f"{torch.get_num_threads()} threads, torch {torch.__version__}, {platform.processor() or platform.machine()}")
+          f"{torch.get_num_threads()} threads, torch {torch.__version__}, {platform.processor() or platform.machine()}"
+          + (", plain modules" if args.plain else ""))
     print()
     print("| d | L | " + " | ".join(f"{k} fwd / fwd+bwd ms" for k in args.mixers) + " |")
     print("|---|---|" + "---|" * len(args.mixers))

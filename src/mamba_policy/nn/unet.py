@@ -1,4 +1,4 @@
-"""The conditional 1-D UNet over the action horizon, with a pluggable residual block (reference-spec §1.4).
+"""The conditional 1-D UNet over the action horizon, with a pluggable residual block (docs/reference.md §1.4).
 
 Wiring as the reference: len(down_dims) down levels of two blocks each (the last without downsampling),
 two mid blocks, len(down_dims)−1 up levels that all upsample, and the first level's skip never used.
