@@ -168,7 +168,7 @@ def test_mamba2_and_hydra_parameter_layout():
     assert s["conv1d.weight"] == (di + 2 * N, 1, 4)
     assert s["dt_bias"] == s["A_log"] == s["D"] == (H,)
     assert s["norm.weight"] == (di,)
-    # Hydra's count per mixer at d=128 is 137,484 (reference-spec §2.5)
+    # Hydra's count per mixer at d=128 is 137,484 (docs/reference.md §2.5)
     assert sum(p.numel() for p in Hydra(128).parameters()) == 137_484
     assert sum(p.numel() for p in Hydra(256).parameters()) == 473_624
 

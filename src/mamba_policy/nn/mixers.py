@@ -176,6 +176,7 @@ class Mamba(nn.Module):
         return y * F.silu(z)
 
     def _scan(self, x: Tensor, dt: Tensor, dt_proj: nn.Linear, A: Tensor, B: Tensor, C: Tensor, D: Tensor) -> Tensor:
+        """Takes dt before dt_proj and softplus: mamba_ssm's fused kernel (a fast path) applies both itself."""
         return self.scan(x, F.softplus(dt_proj(dt)), A, B, C, D)
 
     def forward(self, u: Tensor) -> Tensor:
