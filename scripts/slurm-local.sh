@@ -8,7 +8,7 @@
 #   scripts/slurm-local.sh env      the line to eval so sinfo/sbatch find it: export SLURM_CONF=...
 #
 # Everything it writes lives in $MAMBA_POLICY_SLURM_DIR (default /tmp/mamba-policy-slurm): slurm.conf, state, spool,
-# logs and the pids of the daemons it started. The node and the controller are `hostname -s`; the node gets this
+# logs and the pids of the daemons it started; where /etc/slurm/slurm.conf is absent it links it there too. The node and the controller are `hostname -s`; the node gets this
 # machine's CPUs and at most the memory `slurmd -C` reports; one partition `debug` (the default). Needs root.
 # Exit codes: 0 done, 1 not running (status), 2 usage, 3 cannot run here (not root, no apt, a daemon failed).
 set -uo pipefail
@@ -124,6 +124,10 @@ start() {
     install_missing
     stop quiet  # leftovers of an earlier start that died half way
     write_conf
+    # the clients' default path, so sinfo/sbatch find this cluster without SLURM_CONF (undone by stop)
+    if [ ! -e /etc/slurm/slurm.conf ] && [ ! -L /etc/slurm/slurm.conf ]; then
+        mkdir -p /etc/slurm && ln -s "$CONF" /etc/slurm/slurm.conf && echo "link /etc/slurm/slurm.conf" >>"$PIDS"
+    fi
     start_munge
     start_daemon slurmctld
     start_daemon slurmd
@@ -155,6 +159,9 @@ stop() {
         alive "$pid" "$name" && kill -KILL "$pid"
         [ -n "$quiet" ] || say "stopped $name ($pid)"
     done
+    if [ "$(recorded link)" = /etc/slurm/slurm.conf ] && [ "$(readlink /etc/slurm/slurm.conf)" = "$CONF" ]; then
+        rm -f /etc/slurm/slurm.conf
+    fi
     rm -f "$PIDS"
 }
 
