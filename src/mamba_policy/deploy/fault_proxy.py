@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import asyncio
 import random
-import threading
 import time
 from collections import Counter
 from dataclasses import dataclass
+
+from .background import BackgroundServer
 
 
 @dataclass
@@ -27,14 +28,12 @@ class Faults:
     seed: int = 0
 
 
-class FaultProxy:
+class FaultProxy(BackgroundServer):
     def __init__(self, upstream: str, faults: Faults | None = None, host: str = "127.0.0.1", port: int = 0) -> None:
+        super().__init__()
         self.upstream, self.faults, self.host, self.port = upstream, faults or Faults(), host, port
         self.counts: Counter[str] = Counter()
         self._rng = random.Random(self.faults.seed)
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._stop: asyncio.Event | None = None
-        self._thread: threading.Thread | None = None
 
     async def _pump(self, source, sink, direction: str) -> None:
         f = self.faults
@@ -99,27 +98,16 @@ class FaultProxy:
         except Exception:  # upstream down or gone: the client sees its connection close
             self.counts["upstream_failures"] += 1
 
-    async def _serve(self, ready: threading.Event) -> None:
+    async def serve(self, ready) -> None:
         from websockets.asyncio.server import serve
 
-        self._loop, self._stop = asyncio.get_running_loop(), asyncio.Event()
+        stop = self._serving()
         async with serve(self._handler, self.host, self.port, compression=None, max_size=None) as server:
             self.port = server.sockets[0].getsockname()[1]
-            ready.set()
-            await self._stop.wait()
+            ready(self.port)
+            await stop.wait()
 
     def start(self) -> str:
         """Run in a background thread; returns the URL the robot should connect to."""
-        ready = threading.Event()
-        self._thread = threading.Thread(target=lambda: asyncio.run(self._serve(ready)), daemon=True,
-                                        name="fault-proxy")
-        self._thread.start()
-        if not ready.wait(10):
-            raise RuntimeError("the fault proxy did not start")
+        self.start_in_thread(name="fault proxy")
         return f"ws://{self.host}:{self.port}"
-
-    def stop(self) -> None:
-        if self._loop is not None and self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
-        if self._thread is not None:
-            self._thread.join(10)

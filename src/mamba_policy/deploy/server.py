@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from . import protocol as P
+from .background import BackgroundServer
 from .client import ClientBase
 
 log = logging.getLogger("mamba_policy.serve")
@@ -301,16 +302,14 @@ class InProcessClient(ClientBase):
         self._conn = None
 
 
-class PolicyServer:
+class PolicyServer(BackgroundServer):
     """The service on a websocket: binary msgpack messages on any path, ``GET /healthz`` as JSON."""
 
     def __init__(self, service: PolicyService, host: str = "127.0.0.1", port: int = 0) -> None:
+        super().__init__()
         self.service, self.host, self.port = service, host, port
         if host not in ("127.0.0.1", "localhost", "::1") and service.token is None:
             log.warning("serving on %s without a token: anyone who can reach this port can drive the robot", host)
-        self._loop: asyncio.AbstractEventLoop | None = None
-        self._stop: asyncio.Event | None = None
-        self._thread: threading.Thread | None = None
         self._loop_thread = -1
 
     async def _handler(self, ws) -> None:
@@ -348,33 +347,21 @@ class PolicyServer:
     async def serve(self, ready: Callable[[int], None] | None = None) -> None:
         from websockets.asyncio.server import serve
 
-        self._loop = asyncio.get_running_loop()
+        stop = self._serving()
         self._loop_thread = threading.get_ident()
-        self._stop = asyncio.Event()
         async with serve(self._handler, self.host, self.port, process_request=self._health, compression=None,
                          max_size=2 * self.service.max_bytes) as server:
             self.port = server.sockets[0].getsockname()[1]
             log.info("serving %s on ws://%s:%d", self.service.info["policy"], self.host, self.port)
             if ready:
                 ready(self.port)
-            await self._stop.wait()
+            await stop.wait()
 
-    def start_in_thread(self, timeout: float = 10.0) -> str:
+    def start_in_thread(self, timeout: float = 10.0, name: str = "policy server") -> str:
         """Serve from a background thread (tests, benchmarks, a simulator); returns the ws:// URL."""
-        started = threading.Event()
-        self._thread = threading.Thread(target=lambda: asyncio.run(self.serve(lambda _: started.set())),
-                                        daemon=True, name="policy-server")
-        self._thread.start()
-        if not started.wait(timeout):
-            raise RuntimeError("the policy server did not start")
+        super().start_in_thread(timeout, name)
         return self.url
 
     @property
     def url(self) -> str:
         return f"ws://{self.host}:{self.port}"
-
-    def stop(self) -> None:
-        if self._loop is not None and self._stop is not None:
-            self._loop.call_soon_threadsafe(self._stop.set)
-        if self._thread is not None:
-            self._thread.join(10)
