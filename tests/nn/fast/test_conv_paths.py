@@ -85,3 +85,16 @@ def test_short_conv_matrix_places_each_tap():
     for t in range(2):
         for s in range(2):
             torch.testing.assert_close(same[:, t, :, s], w[:, :, s - t + 1])
+
+
+def test_training_after_a_first_call_under_inference_mode():
+    """The tap index is cached per device: made first under inference_mode it must still serve autograd."""
+    from mamba_policy.nn.fast.conv import _tap_index
+
+    _tap_index.cache_clear()
+    conv = use_fast_paths(Downsample1d(16))
+    x = torch.randn(2, 16, 2)
+    with torch.inference_mode():
+        conv(x)
+    conv(x).sum().backward()  # raised "Inference tensors cannot be saved for backward" before
+    assert conv.weight.grad is not None and conv.weight.grad.abs().sum() > 0

@@ -36,8 +36,11 @@ def _tap_grid(k: int, L: int, stride: int, padding: int, transposed: bool) -> tu
 
 @functools.lru_cache(maxsize=None)
 def _tap_index(taps: tuple[int, ...], device: torch.device) -> Tensor:
-    # made once per device: building it per call would be a host-to-device copy in every CUDA training step
-    return torch.tensor(taps, device=device)
+    # made once per device: building it per call would be a host-to-device copy in every CUDA training step;
+    # outside inference mode, or a first call under torch.inference_mode() would cache a tensor that autograd
+    # refuses to save for any later training step
+    with torch.inference_mode(False):
+        return torch.tensor(taps, device=device)
 
 
 def conv_matrix(weight: Tensor, L: int, stride: int, padding: int, transposed: bool = False) -> Tensor:
