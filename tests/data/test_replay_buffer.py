@@ -154,5 +154,23 @@ def test_missing_files_arrays_and_corrupt_chunks(tmp_path):
         ReplayBuffer.load(path, keys=["img"])
     chunk = next(p for p in (path / "data" / "state").rglob("*") if p.is_file() and p.name != "zarr.json")
     chunk.write_bytes(b"garbage, not blosc")
-    with pytest.raises(ValueError, match=r"d.zarr: cannot read array data/state"):
+    with pytest.raises(ValueError, match=r"d.zarr: array data/state chunk c/\d/0 \(steps .*\) is truncated or corrupt"):
         ReplayBuffer.load(path)
+
+
+@pytest.mark.parametrize("fmt", [2, 3])
+def test_missing_and_truncated_chunks_name_the_array_and_the_chunk(tmp_path, fmt):
+    data, ends = _arrays(lengths=(120, 90), points=4)
+    path = tmp_path / "d.zarr"
+    write_dp3_v2(path, data, ends) if fmt == 2 else write_zarr(path, data, ends)
+    chunk = path / "data" / "action" / ("1.0" if fmt == 2 else "c/1/0")
+    good = chunk.read_bytes()
+    chunk.unlink()
+    with pytest.raises(ValueError, match=rf"array data/action chunk {chunk.relative_to(path / 'data/action')} "
+                       r"\(steps 100-\d+\) is missing"):
+        ReplayBuffer.load(path)
+    chunk.write_bytes(good[: len(good) // 2])
+    with pytest.raises(ValueError, match=r"array data/action chunk .* is truncated or corrupt"):
+        ReplayBuffer.load(path)
+    chunk.write_bytes(good)
+    assert np.array_equal(ReplayBuffer.load(path).data["action"], data["action"])

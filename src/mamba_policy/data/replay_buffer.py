@@ -145,10 +145,55 @@ def validate(data: Mapping[str, np.ndarray], episode_ends: np.ndarray, path: str
 
 def _read(path: Path, name: str, arr: Any) -> np.ndarray:
     """Read a whole zarr array, turning codec and chunk errors into a message naming file and array."""
+    check_chunks(path, name, arr)
     try:
         return np.asarray(arr[...])
     except Exception as err:  # noqa: BLE001 - any decode failure means a corrupt file
         raise ValueError(f"{path}: cannot read array {name}: {type(err).__name__}: {err}") from err
+
+
+def check_chunks(path: Path, name: str, arr: Any) -> None:
+    """Every chunk file present and, where Blosc is the outer codec, exactly as long as its header says.
+
+    zarr reads a missing chunk as the fill value (silent zeros), and Blosc trusts a chunk's header: a
+    truncated chunk makes it read past the end of the buffer in zarr's decode threads, which crashes the
+    process at random. Both are checked here, before zarr decodes anything.
+    """
+    meta = arr.metadata
+    chunks = tuple(int(c) for c in arr.chunks)
+    grid = tuple(-(-int(n) // c) if c else 0 for n, c in zip(arr.shape, chunks))
+    blosc = _outer_blosc(meta)
+    expected = int(np.prod(chunks)) * np.dtype(arr.dtype).itemsize if blosc else 0
+    root = Path(path) / name
+    for coords in np.ndindex(*grid):
+        key = meta.encode_chunk_key(coords)
+        where = f"{path}: array {name} chunk {key}"
+        if len(chunks) and chunks[0]:
+            where += f" (steps {coords[0] * chunks[0]}-{min((coords[0] + 1) * chunks[0], arr.shape[0]) - 1})"
+        file = root / key
+        try:
+            size = file.stat().st_size
+        except FileNotFoundError:
+            raise ValueError(f"{where} is missing: the file is incomplete (zarr would silently read "
+                             f"it as fill values)") from None
+        if not blosc:
+            continue
+        with open(file, "rb") as f:
+            header = f.read(16)
+        if len(header) < 16:
+            raise ValueError(f"{where} is truncated: {size} bytes, shorter than a Blosc header")
+        nbytes, cbytes = (int.from_bytes(header[i:i + 4], "little") for i in (4, 12))
+        if cbytes != size or nbytes != expected:
+            raise ValueError(f"{where} is truncated or corrupt: {size} bytes on disk, its header says "
+                             f"{cbytes} compressed / {nbytes} raw (expected {expected} raw)")
+
+
+def _outer_blosc(meta: Any) -> bool:
+    """Whether the bytes on disk are one Blosc frame (zarr v3: Blosc last; v2: Blosc compressor)."""
+    codecs = getattr(meta, "codecs", None)
+    if codecs is not None:
+        return bool(codecs) and type(codecs[-1]).__name__ == "BloscCodec"
+    return type(getattr(meta, "compressor", None)).__name__ == "Blosc"
 
 
 def write_zarr(
