@@ -21,7 +21,7 @@ from typing import Any, Iterator
 
 import numpy as np
 
-from .fileio import package_versions
+from .fileio import check_writable, exclusive, package_versions, recover_leftovers
 
 # Expert success is below 100 % on some tasks; give up after this many attempts per wanted demo (+10).
 ATTEMPTS_PER_DEMO = 3
@@ -258,7 +258,7 @@ def collect_demos(
     Raises ValueError for bad arguments or an existing `out` (without `overwrite`), CollectError when the
     expert fails too often.
     """
-    from .data.replay_buffer import write_zarr
+    from .data.replay_buffer import check_replaceable
 
     t0 = time.perf_counter()
     suite = _collect_suite(task)
@@ -269,9 +269,26 @@ def collect_demos(
         raise ValueError(f"success_steps must be positive, got {success_steps}")
     if fps not in ("bucket", "exact"):
         raise ValueError(f"--fps must be 'bucket' or 'exact', got {fps!r}")
+    if episodes <= 0:
+        raise ValueError(f"--episodes must be positive, got {episodes}")
+    if workers <= 0:
+        raise ValueError(f"--workers must be positive, got {workers}")
+    if max_attempts is not None and max_attempts < episodes:
+        raise ValueError(f"--max-attempts must be at least --episodes ({episodes}), got {max_attempts}")
     target = Path(out)
-    if target.exists() and not overwrite:
-        raise ValueError(f"{target} already exists; pass --overwrite to replace it")
+    check_writable(target)
+    check_replaceable(target, overwrite)  # before an hour of collecting, not after
+    with exclusive(target):
+        recover_leftovers(target)
+        check_replaceable(target, overwrite)
+        return _collect_into(target, suite, name, episodes, points, seed, workers, overwrite, success_steps,
+                             full_episodes, use_rgb, fps, max_attempts, progress, t0)
+
+
+def _collect_into(target, suite, name, episodes, points, seed, workers, overwrite, success_steps,  # noqa: ANN001
+                  full_episodes, use_rgb, fps, max_attempts, progress, t0) -> CollectSummary:
+    from .data.replay_buffer import write_zarr
+
     settings = CollectSettings(f"{suite.name}/{name}", points, success_steps, full_episodes, use_rgb, fps)
     kept, attempts = collect_episodes(settings, episodes, seed, workers, max_attempts, progress)
     data = {

@@ -16,7 +16,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from ..fileio import replace_dir
+from ..fileio import recover_leftovers, replace_dir
 
 DATA_GROUP = "data"
 EPISODE_ENDS = "meta/episode_ends"
@@ -196,6 +196,30 @@ def _outer_blosc(meta: Any) -> bool:
     return type(getattr(meta, "compressor", None)).__name__ == "Blosc"
 
 
+def is_dataset(path: str | os.PathLike) -> bool:
+    """Whether ``path`` looks like a demonstration file (zarr v2 or v3 with ``data/`` and ``meta/episode_ends``)."""
+    p = Path(path)
+    if not p.is_dir() or not ((p / "zarr.json").is_file() or (p / ".zgroup").is_file()):
+        return False
+    return (p / DATA_GROUP).is_dir() and (p / EPISODE_ENDS).is_dir()
+
+
+def check_replaceable(target: Path, overwrite: bool) -> None:
+    """An existing ``target`` may be replaced only with ``overwrite`` and only when it is a dataset: the
+    directory named by a mistyped ``--out`` (a run, a folder of notes) is never deleted."""
+    target = Path(target)
+    if not target.exists():
+        return
+    if not overwrite:
+        raise ValueError(f"{target} already exists; pass overwrite=True (--overwrite) to replace it")
+    if not is_dataset(target):
+        kind = "directory" if target.is_dir() else "file"
+        listing = ", ".join(sorted(e.name for e in target.iterdir())[:5]) if target.is_dir() else ""
+        raise ValueError(f"--overwrite replaces only a demonstration dataset, and {target} is a {kind} that is "
+                         f"not one{f' (it holds {listing})' if listing else ''}; remove it yourself or "
+                         f"choose another --out")
+
+
 def write_zarr(
     path: str | os.PathLike,
     data: Mapping[str, np.ndarray],
@@ -215,8 +239,8 @@ def write_zarr(
     target = Path(path)
     ends = np.asarray(list(episode_ends), dtype=np.int64)
     validate(data, ends, str(target))
-    if target.exists() and not overwrite:
-        raise ValueError(f"{target} already exists; pass overwrite=True (--overwrite) to replace it")
+    check_replaceable(target, overwrite)
+    recover_leftovers(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = target.parent / f".{target.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
