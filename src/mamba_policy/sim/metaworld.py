@@ -107,6 +107,7 @@ class MetaWorldEnv(gym.Env):
         render_mode: str | None = "rgb_array",
         render_size: tuple[int, int] = (256, 256),
         observe_point_cloud: bool = True,
+        camera_noise: Any = None,
     ) -> None:
         super().__init__()
         import mujoco
@@ -135,9 +136,13 @@ class MetaWorldEnv(gym.Env):
         model.cam_pos[cam_id] = CAMERA_POS
         model.vis.quality.offsamples = 0  # no MSAA: faster on the CPU; depth is unchanged
         mujoco.mj_forward(model, self._mw.data)
+        from ..real.sources import DepthNoise
+
+        # With a noise model the camera behaves like a real depth sensor (docs/real-data.md).
+        self.camera_noise = DepthNoise.from_value(camera_noise)
         self._camera = PointCloudCamera(
             model,
-            CameraSpec(CAMERA, image_size, image_size, self.crop, num_points, use_rgb, fps),
+            CameraSpec(CAMERA, image_size, image_size, self.crop, num_points, use_rgb, fps, self.camera_noise),
         )
         self._frames = None  # video renderer, made on first render()
 
@@ -164,6 +169,7 @@ class MetaWorldEnv(gym.Env):
         super().reset(seed=seed)
         if seed is not None:
             self._mw.seed(int(seed))
+            self._camera.seed_noise(int(seed))
         full_state, _ = self._mw.reset()
         self._full_state = full_state
         self._steps = 0
@@ -297,7 +303,7 @@ class DemoRunner:
         self.settings = settings
         self.env = MetaWorldEnv(
             settings.task, settings.points, use_rgb=settings.use_rgb, fps=settings.fps,
-            observe_point_cloud=settings.observe_point_cloud,
+            observe_point_cloud=settings.observe_point_cloud, camera_noise=getattr(settings, "camera_noise", None),
         )
         self.expert = ScriptedExpert(settings.task)
 
@@ -344,7 +350,15 @@ def demo_attrs(settings: Any, kept: list) -> dict[str, Any]:  # noqa: ARG001 - e
         "keep_rule": f"info['success'] on >= {settings.success_steps} steps",
         "episode_end": f"full {EPISODE_STEPS} steps" if settings.full_episodes
         else f"after the {settings.success_steps}th success step (or {EPISODE_STEPS} steps)",
+        **_noise_attrs(settings),
     }
+
+
+def _noise_attrs(settings: Any) -> dict[str, Any]:
+    from ..real.sources import DepthNoise
+
+    noise = DepthNoise.from_value(getattr(settings, "camera_noise", None))
+    return {"camera_noise": noise.to_dict()} if noise is not None else {}
 
 
 def env_kwargs_from_attrs(attrs: dict[str, Any]) -> dict[str, Any]:

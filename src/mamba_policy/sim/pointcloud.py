@@ -8,65 +8,18 @@ camera-0 frame of the reference code (docs/reference.md §6.1).
 from __future__ import annotations
 
 import os
-import warnings
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..real.camera import CameraConfig, Intrinsics, mujoco_camera_pose
+from ..real.cloud import (  # noqa: F401 - re-exported: the sim's names for the shared geometry
+    _BUCKET_HEIGHT, CropBox, FpsMethod, PointCloudPaddingWarning, depth_to_cloud, farthest_point_sample,
+)
+
 if TYPE_CHECKING:  # mujoco is imported lazily so `mamba-policy --help` stays fast
     import mujoco
-
-FpsMethod = Literal["bucket", "exact"]
-
-# Height of the KD-tree used by fpsample's bucket FPS (bucket size 2**h). h=5 gave the same coverage
-# radius as exact FPS on 6k-point MetaWorld clouds at 1/8 of the time (docs/metaworld.md).
-_BUCKET_HEIGHT = 5
-
-
-class PointCloudPaddingWarning(UserWarning):
-    """Fewer points than requested survived the crop; the cloud was zero-padded."""
-
-
-@dataclass(frozen=True)
-class CropBox:
-    """Axis-aligned box in world coordinates (metres); a point is kept when strictly inside."""
-
-    low: tuple[float, float, float]
-    high: tuple[float, float, float]
-
-    def __post_init__(self) -> None:
-        low = tuple(float(v) for v in self.low)
-        high = tuple(float(v) for v in self.high)
-        if len(low) != 3 or len(high) != 3:
-            raise ValueError(f"crop box needs 3 lower and 3 upper bounds, got {self.low} and {self.high}")
-        if not all(lo < hi for lo, hi in zip(low, high)):
-            raise ValueError(f"crop box lower bounds {low} must be below the upper bounds {high}")
-        object.__setattr__(self, "low", low)
-        object.__setattr__(self, "high", high)
-
-    def contains(self, points: np.ndarray) -> np.ndarray:
-        """Boolean mask of the points (..., >=3) whose xyz lies strictly inside the box."""
-        xyz = points[..., :3]
-        return np.all((xyz > np.asarray(self.low)) & (xyz < np.asarray(self.high)), axis=-1)
-
-    def to_list(self) -> list[list[float]]:
-        """JSON-friendly ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``."""
-        return [list(self.low), list(self.high)]
-
-    @classmethod
-    def from_list(cls, bounds: Sequence[Sequence[float]]) -> "CropBox":
-        """Inverse of :meth:`to_list`."""
-        if len(bounds) != 2:
-            raise ValueError(f"crop box must be [[xmin, ymin, zmin], [xmax, ymax, zmax]], got {bounds!r}")
-        return cls(tuple(bounds[0]), tuple(bounds[1]))  # type: ignore[arg-type]
-
-    def corners(self) -> np.ndarray:
-        """The 8 corners (8, 3), for drawing."""
-        lo, hi = np.asarray(self.low), np.asarray(self.high)
-        idx = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
-        return np.where(idx == 0, lo, hi)
-
 
 def camera_kwargs_from_attrs(attrs: dict, suite: str, label: str) -> dict:
     """Env keyword arguments that reproduce the observations of a demo file of ``suite`` (from its attributes):
@@ -78,6 +31,7 @@ def camera_kwargs_from_attrs(attrs: dict, suite: str, label: str) -> dict:
         "use_rgb": attrs.get("point_cloud_channels") == "xyzrgb",
         "fps": attrs.get("fps", "bucket"),
         "crop": CropBox.from_list(attrs["crop_box"]),
+        **({"camera_noise": attrs["camera_noise"]} if attrs.get("camera_noise") else {}),
     }
 
 
@@ -122,46 +76,6 @@ def depth_to_world(
     return cam @ rot.T + np.asarray(cam_xpos, dtype=np.float64).reshape(1, 3)
 
 
-def farthest_point_sample(
-    points: np.ndarray, num_points: int, method: FpsMethod = "bucket", *, warn: bool = True
-) -> np.ndarray:
-    """Pick `num_points` rows of `points` (N, D) by farthest point sampling on xyz.
-
-    ``exact`` is vanilla FPS starting at row 0 (the reference's rule). ``bucket`` is fpsample's
-    KD-tree bucket FPS (QuickFPS): a different but equally even selection (same coverage radius on
-    MetaWorld clouds) at about 1/8 of the time. Both are deterministic: the start index is fixed (for
-    ``bucket`` it indexes fpsample's internal tree order). When N < num_points all points are kept and
-    zeros are appended (as the reference does), with a :class:`PointCloudPaddingWarning`.
-    """
-    import fpsample
-
-    if num_points <= 0:
-        raise ValueError(f"number of points must be positive, got {num_points}")
-    points = np.asarray(points, dtype=np.float32)
-    n = points.shape[0]
-    if n < num_points:
-        if warn:
-            warnings.warn(
-                f"only {n} points survived the crop, fewer than the {num_points} requested; "
-                f"zero-padding {num_points - n} points",
-                PointCloudPaddingWarning,
-                stacklevel=2,
-            )
-        out = np.zeros((num_points, points.shape[1]), dtype=np.float32)
-        out[:n] = points
-        return out
-    if n == num_points:
-        return points.copy()
-    xyz = np.ascontiguousarray(points[:, :3])
-    if method == "exact":
-        idx = fpsample.fps_sampling(xyz, num_points, start_idx=0)
-    elif method == "bucket":
-        idx = fpsample.bucket_fps_kdline_sampling(xyz, num_points, h=_BUCKET_HEIGHT, start_idx=0)
-    else:
-        raise ValueError(f"unknown FPS method {method!r}; use 'bucket' or 'exact'")
-    return points[np.asarray(idx, dtype=np.int64)]
-
-
 @dataclass(frozen=True)
 class CameraSpec:
     """Which camera to render and how the cloud is made from it."""
@@ -173,6 +87,7 @@ class CameraSpec:
     num_points: int = 512
     rgb: bool = False
     fps: FpsMethod = "bucket"
+    noise: Any = None  # a real.sources.DepthNoise: render like a real depth sensor (uint16, noisy, holes)
 
 
 @dataclass
@@ -181,8 +96,9 @@ class CloudFrame:
 
     points: np.ndarray  # (P, 3) xyz, or (P, 6) xyz + rgb in 0..255
     num_cropped: int  # points inside the crop box before sampling
-    depth: np.ndarray  # (H, W) metres, row 0 at the top
+    depth: np.ndarray  # (H, W) metres, row 0 at the top (after the noise model, when there is one)
     rgb: np.ndarray | None = None  # (H, W, 3) uint8 when colour was requested
+    raw_depth: np.ndarray | None = None  # (H, W) uint16 sensor units, with a noise model
 
 
 def ensure_gl_backend() -> None:
@@ -195,6 +111,9 @@ def ensure_gl_backend() -> None:
 class PointCloudCamera:
     """Owns a `mujoco.Renderer` for one camera and turns the current `MjData` into a point cloud.
 
+    The cloud comes from :func:`mamba_policy.real.cloud.depth_to_cloud`, the function real cameras use,
+    with the camera's pose read from `MjData` at every frame. With a noise model (``spec.noise``) the depth
+    is first turned into what a real sensor would give (:class:`mamba_policy.real.sources.DepthNoise`).
     Call :meth:`close` (or use it as a context manager) to free the GL context; EGL complains at exit
     about renderers that were never closed.
     """
@@ -217,8 +136,33 @@ class PointCloudCamera:
         fit_offscreen_buffer(model, spec.height, spec.width)
         self._renderer = mujoco.Renderer(model, spec.height, spec.width)
         disable_costly_lighting(self._renderer)
-        self._rays = pixel_rays(spec.height, spec.width, float(model.cam_fovy[cam_id]))
         self._fovy = float(model.cam_fovy[cam_id])
+        self._rays = pixel_rays(spec.height, spec.width, self._fovy)
+        self._rng = np.random.default_rng()
+        self.config = self.camera_config()
+
+    def camera_config(self, data: "mujoco.MjData | None" = None) -> CameraConfig:
+        """This camera as a real one: intrinsics from fovy, pose from `data` (identity without it).
+
+        Background pixels read the far clipping plane and are dropped like a real sensor's out-of-range
+        pixels: ``far`` is just below it. With a noise model, depth is uint16 in its unit.
+        """
+        noise = self.spec.noise
+        scale = 1.0 if noise is None else float(noise.unit)
+        pose = {} if data is None else {"T_base_cam": self.pose(data)}
+        return CameraConfig(
+            Intrinsics.from_fovy(self._fovy, self.spec.width, self.spec.height, scale),
+            near=0.0, far=0.999 * self.far, crop=self.spec.crop, voxel=None, num_points=self.spec.num_points,
+            fps=self.spec.fps, too_few="pad", name=self.spec.camera, **pose,
+        )
+
+    def pose(self, data: "mujoco.MjData") -> np.ndarray:
+        """``T_base_cam`` now (OpenCV axes), from the camera's world pose."""
+        return mujoco_camera_pose(data.cam_xmat[self.cam_id], data.cam_xpos[self.cam_id])
+
+    def seed_noise(self, seed: int | None) -> None:
+        """Restart the noise model's random stream (an env reset with a seed calls this)."""
+        self._rng = np.random.default_rng(seed)
 
     @property
     def far(self) -> float:
@@ -226,7 +170,7 @@ class PointCloudCamera:
         return float(self.model.vis.map.zfar * self.model.stat.extent)
 
     def render_depth(self, data: "mujoco.MjData") -> np.ndarray:
-        """Linear depth in metres (H, W), row 0 at the top."""
+        """Linear depth in metres (H, W), row 0 at the top (noise-free)."""
         r = self._renderer
         r.enable_depth_rendering()
         r.update_scene(data, camera=self.cam_id)
@@ -240,6 +184,13 @@ class PointCloudCamera:
         r.update_scene(data, camera=self.cam_id)
         return r.render()
 
+    def sensor_depth(self, data: "mujoco.MjData") -> np.ndarray:
+        """What the sensor gives: float metres without a noise model, uint16 units with one."""
+        depth = self.render_depth(data)
+        if self.spec.noise is None:
+            return depth
+        return self.spec.noise.apply(depth, self._rng, far=0.999 * self.far)
+
     def world_points(self, data: "mujoco.MjData", depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """All non-background pixels as world points (M, 3) and their flat pixel indices (M,)."""
         pts = depth_to_world(
@@ -251,18 +202,12 @@ class PointCloudCamera:
     def capture(self, data: "mujoco.MjData") -> CloudFrame:
         """Render, unproject, crop and sample the current state into a (P, 3|6) cloud."""
         spec = self.spec
-        depth = self.render_depth(data)
-        pts, pix = self.world_points(data, depth)
-        if spec.crop is not None:
-            keep = spec.crop.contains(pts)
-            pts, pix = pts[keep], pix[keep]
-        rgb = None
-        if spec.rgb:
-            rgb = self.render_rgb(data)
-            colours = rgb.reshape(-1, 3)[pix].astype(np.float32)
-            pts = np.concatenate([pts.astype(np.float32), colours], axis=1)
-        cloud = farthest_point_sample(pts, spec.num_points, spec.fps)
-        return CloudFrame(points=cloud, num_cropped=int(pts.shape[0]), depth=depth, rgb=rgb)
+        depth = self.sensor_depth(data)
+        rgb = self.render_rgb(data) if spec.rgb else None
+        cloud = depth_to_cloud(depth, self.config, T_base_cam=self.pose(data), rgb=rgb)
+        raw = depth if spec.noise is not None else None
+        metres = depth * self.config.intrinsics.depth_scale if raw is not None else depth
+        return CloudFrame(points=cloud.points, num_cropped=cloud.num_cropped, depth=metres, rgb=rgb, raw_depth=raw)
 
     def close(self) -> None:
         """Free the GL context now rather than at interpreter exit."""

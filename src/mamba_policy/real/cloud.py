@@ -1,0 +1,252 @@
+"""The one depth -> point cloud function, shared by the sim cameras, recording, import, training and the
+robot runner: depth image -> camera-frame points (pinhole, OpenCV axes: x right, y down, z forward) ->
+base frame -> near/far and crop box -> optional voxel grid -> farthest point sampling to a fixed count.
+
+Extrinsics are ``T_base_cam`` (4x4, column vectors): ``p_base = R @ p_cam + t``. DP3's scripts multiply
+row vectors (``points @ T``), which is the transpose of this; :meth:`CameraConfig.from_row_vector_transform`
+converts.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import TYPE_CHECKING, Literal, Sequence
+
+import numpy as np
+
+from .errors import EmptyCropError, IntrinsicsMismatchError, TooFewPointsError, WrongEncodingError
+
+if TYPE_CHECKING:
+    from .camera import CameraConfig, Intrinsics
+
+FpsMethod = Literal["bucket", "exact"]
+
+# Height of the KD-tree used by fpsample's bucket FPS (bucket size 2**h). h=5 gave the same coverage
+# radius as exact FPS on 6k-point MetaWorld clouds at 1/8 of the time (docs/metaworld.md).
+_BUCKET_HEIGHT = 5
+# A dense voxel grid above this many cells falls back to sorting (slower, no memory spike).
+_MAX_GRID_CELLS = 64_000_000
+
+
+class PointCloudPaddingWarning(UserWarning):
+    """Fewer points than requested survived the crop; the cloud was zero-padded."""
+
+
+@dataclass(frozen=True)
+class CropBox:
+    """Axis-aligned box in world (base) coordinates, metres; a point is kept when strictly inside."""
+
+    low: tuple[float, float, float]
+    high: tuple[float, float, float]
+
+    def __post_init__(self) -> None:
+        low = tuple(float(v) for v in self.low)
+        high = tuple(float(v) for v in self.high)
+        if len(low) != 3 or len(high) != 3:
+            raise ValueError(f"crop box needs 3 lower and 3 upper bounds, got {self.low} and {self.high}")
+        if not all(lo < hi for lo, hi in zip(low, high)):
+            raise ValueError(f"crop box lower bounds {low} must be below the upper bounds {high}")
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """Boolean mask of the points (..., >=3) whose xyz lies strictly inside the box."""
+        xyz = points[..., :3]
+        return np.all((xyz > np.asarray(self.low)) & (xyz < np.asarray(self.high)), axis=-1)
+
+    def to_list(self) -> list[list[float]]:
+        """JSON-friendly ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``."""
+        return [list(self.low), list(self.high)]
+
+    @classmethod
+    def from_list(cls, bounds: Sequence[Sequence[float]]) -> "CropBox":
+        """Inverse of :meth:`to_list`."""
+        if len(bounds) != 2:
+            raise ValueError(f"crop box must be [[xmin, ymin, zmin], [xmax, ymax, zmax]], got {bounds!r}")
+        return cls(tuple(bounds[0]), tuple(bounds[1]))  # type: ignore[arg-type]
+
+    def corners(self) -> np.ndarray:
+        """The 8 corners (8, 3), for drawing."""
+        lo, hi = np.asarray(self.low), np.asarray(self.high)
+        idx = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+        return np.where(idx == 0, lo, hi)
+
+
+def farthest_point_sample(
+    points: np.ndarray, num_points: int, method: FpsMethod = "bucket", *, warn: bool = True
+) -> np.ndarray:
+    """Pick `num_points` rows of `points` (N, D) by farthest point sampling on xyz.
+
+    ``exact`` is vanilla FPS starting at row 0 (the reference's rule). ``bucket`` is fpsample's
+    KD-tree bucket FPS (QuickFPS): a different but equally even selection at about 1/8 of the time. Both
+    are deterministic. When N < num_points all points are kept and zeros are appended (as the reference
+    does), with a :class:`PointCloudPaddingWarning`.
+    """
+    import fpsample
+
+    if num_points <= 0:
+        raise ValueError(f"number of points must be positive, got {num_points}")
+    points = np.asarray(points, dtype=np.float32)
+    n = points.shape[0]
+    if n < num_points:
+        if warn:
+            warnings.warn(
+                f"only {n} points survived the crop, fewer than the {num_points} requested; "
+                f"zero-padding {num_points - n} points",
+                PointCloudPaddingWarning,
+                stacklevel=2,
+            )
+        out = np.zeros((num_points, points.shape[1]), dtype=np.float32)
+        out[:n] = points
+        return out
+    if n == num_points:
+        return points.copy()
+    xyz = np.ascontiguousarray(points[:, :3])
+    if method == "exact":
+        idx = fpsample.fps_sampling(xyz, num_points, start_idx=0)
+    elif method == "bucket":
+        idx = fpsample.bucket_fps_kdline_sampling(xyz, num_points, h=_BUCKET_HEIGHT, start_idx=0)
+    else:
+        raise ValueError(f"unknown FPS method {method!r}; use 'bucket' or 'exact'")
+    return points[np.asarray(idx, dtype=np.int64)]
+
+
+@lru_cache(maxsize=8)
+def _rays(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    u = (np.arange(width) - cx) / fx
+    v = (np.arange(height) - cy) / fy
+    uu, vv = np.meshgrid(u, v)
+    rays = np.stack([uu, vv, np.ones_like(uu)], axis=-1).reshape(-1, 3)
+    rays.setflags(write=False)
+    return rays
+
+
+def pixel_rays_cv(intrinsics: "Intrinsics") -> np.ndarray:
+    """Camera-frame ray of every pixel (H*W, 3), OpenCV axes, unit z: a pixel at depth z is ``z * ray``.
+
+    Pixel (row v, column u) has its centre at (u, v), as in OpenCV and the RealSense SDK.
+    """
+    i = intrinsics
+    return _rays(int(i.width), int(i.height), float(i.fx), float(i.fy), float(i.cx), float(i.cy))
+
+
+def depth_in_metres(depth: np.ndarray, intrinsics: "Intrinsics") -> np.ndarray:
+    """uint16 (times ``depth_scale``) or float metres -> metres, checked against the intrinsics' size."""
+    depth = np.asarray(depth)
+    if depth.ndim != 2:
+        raise WrongEncodingError(f"a depth image must be (H, W), got shape {depth.shape}")
+    if depth.shape != (intrinsics.height, intrinsics.width):
+        raise IntrinsicsMismatchError(
+            f"depth frame is {depth.shape[1]}x{depth.shape[0]} but the intrinsics are for "
+            f"{intrinsics.width}x{intrinsics.height}"
+        )
+    if depth.dtype == np.uint16:
+        return depth * float(intrinsics.depth_scale)
+    if np.issubdtype(depth.dtype, np.floating):
+        return depth
+    raise WrongEncodingError(f"depth must be uint16 (with a depth scale) or float metres, got {depth.dtype}")
+
+
+def unproject(depth_m: np.ndarray, intrinsics: "Intrinsics", T_base_cam: np.ndarray) -> np.ndarray:
+    """Every pixel as a base-frame point (H*W, 3) float64, row-major (background and holes included)."""
+    T = np.asarray(T_base_cam, dtype=np.float64)
+    cam = pixel_rays_cv(intrinsics) * depth_m.reshape(-1, 1)
+    return cam @ T[:3, :3].T + T[:3, 3].reshape(1, 3)
+
+
+def voxel_downsample(points: np.ndarray, voxel: float, crop: CropBox | None = None) -> np.ndarray:
+    """Indices (sorted) of one point per occupied voxel of side `voxel`: the last one in row order.
+
+    A dense grid over the crop box (or the points' bounds) finds the voxels in one scatter and one gather,
+    about 10x faster than sorting the keys on a full frame.
+    """
+    if voxel <= 0:
+        raise ValueError(f"voxel size must be positive, got {voxel}")
+    n = len(points)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    xyz = points[:, :3]
+    low = np.asarray(crop.low) if crop is not None else xyz.min(0)
+    high = np.asarray(crop.high) if crop is not None else xyz.max(0)
+    dims = np.maximum(np.ceil((high - low) / voxel).astype(np.int64), 1) + 1
+    cell = np.clip(((xyz - low) / voxel).astype(np.int64), 0, dims - 1)
+    keys = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    cells = int(np.prod(dims))
+    if cells > _MAX_GRID_CELLS:
+        order = np.unique(keys[::-1], return_index=True)[1]
+        return np.sort(n - 1 - order)
+    grid = _grid(cells)
+    own = np.arange(n, dtype=np.int32)
+    grid[keys] = own  # numpy keeps the last write to a repeated index
+    return np.flatnonzero(grid[keys] == own)
+
+
+_GRID: list[np.ndarray] = []
+
+
+def _grid(cells: int) -> np.ndarray:
+    """A reused scratch grid: only cells written in this call are ever read, so it is never cleared."""
+    if not _GRID or _GRID[0].size < cells:
+        _GRID[:] = [np.empty(cells, dtype=np.int32)]
+    return _GRID[0][:cells]
+
+
+@dataclass
+class Cloud:
+    """One frame's fixed-size cloud and what it was made from."""
+
+    points: np.ndarray  # (P, 3) xyz, or (P, 6) xyz + rgb 0..255, float32
+    num_valid: int  # pixels with near < depth < far
+    num_cropped: int  # of those, inside the crop box
+    num_sampled_from: int  # after the voxel grid (= num_cropped without one)
+    pixels: np.ndarray  # flat pixel index of every cropped point (num_cropped,)
+
+
+def depth_to_cloud(
+    depth: np.ndarray,
+    camera: "CameraConfig",
+    *,
+    T_base_cam: np.ndarray | None = None,
+    rgb: np.ndarray | None = None,
+    warn: bool = True,
+) -> Cloud:
+    """A depth image (uint16 with the intrinsics' depth scale, or float metres) -> a (P, 3|6) cloud.
+
+    `T_base_cam` overrides the camera's extrinsics (a camera that moves, such as a simulator's). Zero and
+    NaN depths are holes. With ``camera.too_few == "error"`` a frame with fewer points than
+    ``camera.num_points`` after the crop raises :class:`TooFewPointsError` (:class:`EmptyCropError` when
+    none); with ``"pad"`` it is zero-padded with a :class:`PointCloudPaddingWarning`.
+    """
+    intr = camera.intrinsics
+    d = depth_in_metres(depth, intr)
+    T = camera.T_base_cam if T_base_cam is None else T_base_cam
+    pts = unproject(d, intr, T)
+    flat = d.reshape(-1)
+    pix = np.flatnonzero((flat > camera.near) & (flat < camera.far))
+    pts = pts[pix]
+    num_valid = len(pix)
+    if camera.crop is not None:
+        keep = camera.crop.contains(pts)
+        pts, pix = pts[keep], pix[keep]
+    num_cropped = len(pix)
+    if rgb is not None:
+        rgb = np.asarray(rgb)
+        if rgb.shape != (intr.height, intr.width, 3):
+            raise IntrinsicsMismatchError(f"colour image is {rgb.shape}, depth is {(intr.height, intr.width)}")
+        pts = np.concatenate([pts.astype(np.float32), rgb.reshape(-1, 3)[pix].astype(np.float32)], axis=1)
+    if camera.voxel:
+        pts = pts[voxel_downsample(pts, camera.voxel, camera.crop)]
+    if len(pts) < camera.num_points and camera.too_few == "error":
+        cls = EmptyCropError if len(pts) == 0 else TooFewPointsError
+        raise cls(f"only {len(pts)} points survived near/far {camera.near}..{camera.far} m and the crop box "
+                  f"{camera.crop.to_list() if camera.crop else None}; the cloud needs {camera.num_points}")
+    points = farthest_point_sample(pts, camera.num_points, camera.fps, warn=warn)
+    return Cloud(points, num_valid, num_cropped, len(pts), pix)
+
+
+__all__ = [
+    "Cloud", "CropBox", "FpsMethod", "PointCloudPaddingWarning", "depth_in_metres", "depth_to_cloud",
+    "farthest_point_sample", "pixel_rays_cv", "unproject", "voxel_downsample",
+]
