@@ -1,0 +1,162 @@
+"""LeRobot datasets (v2.1 and v3 layouts) -> dataset, without lerobot: ``meta/info.json``, parquet through
+``pyarrow`` and videos through PyAV (extra ``real``).
+
+Depth comes from a video feature (lossless ``gray12le`` / ``gray16le``, e.g. FFV1) or an image column
+(16-bit PNG or TIFF bytes). LeRobot keeps no intrinsics, so the camera file supplies them (and the depth
+unit); they are checked against the frame size.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .camera import CameraConfig
+from .errors import MissingTopicError, RealDataError, TruncatedRecordingError, WrongEncodingError
+from .recorder import write_dataset
+
+DEPTH_PIX_FMTS = ("gray12le", "gray16le", "gray16be", "gray12be", "gray")
+
+
+def _info(root: Path) -> dict:
+    p = root / "meta" / "info.json"
+    if not p.exists():
+        raise MissingTopicError(f"{root} is not a LeRobot dataset: no meta/info.json")
+    info = json.loads(p.read_text())
+    version = str(info.get("codebase_version", ""))
+    if not version.startswith(("v2.1", "v3")):
+        raise RealDataError(f"{p}: codebase_version {version!r}; this reader knows v2.1 and v3.x")
+    return info
+
+
+def _table(path: Path):  # noqa: ANN202 - a pyarrow.Table
+    import pyarrow.parquet as pq
+
+    if not path.exists():
+        raise TruncatedRecordingError(f"missing file {path}")
+    try:
+        return pq.read_table(path)
+    except Exception as err:  # noqa: BLE001 - any parquet failure means a broken file
+        raise TruncatedRecordingError(f"cannot read {path}: {type(err).__name__}: {err}") from err
+
+
+def _episodes(root: Path, info: dict) -> list[dict[str, Any]]:
+    """Per episode: index, length, data file, first row, and per video key (file, from_timestamp)."""
+    if str(info["codebase_version"]).startswith("v2.1"):
+        rows = [json.loads(line) for line in (root / "meta" / "episodes.jsonl").read_text().splitlines() if line]
+        size = int(info.get("chunks_size", 1000))
+        out = []
+        for r in rows:
+            i = int(r["episode_index"])
+            chunk = i // size
+            out.append({"index": i, "length": int(r["length"]), "from_row": None,
+                        "data": root / info["data_path"].format(episode_chunk=chunk, episode_index=i),
+                        "video": lambda key, i=i, chunk=chunk: (root / info["video_path"].format(
+                            episode_chunk=chunk, video_key=key, episode_index=i), 0.0)})
+        return out
+    files = sorted((root / "meta" / "episodes").rglob("*.parquet"))
+    if not files:
+        raise MissingTopicError(f"{root}: no meta/episodes/*.parquet")
+    out = []
+    for f in files:
+        for r in _table(f).to_pylist():
+            def video(key: str, r=r) -> tuple[Path, float]:
+                path = root / info["video_path"].format(video_key=key, chunk_index=r[f"videos/{key}/chunk_index"],
+                                                        file_index=r[f"videos/{key}/file_index"])
+                return path, float(r[f"videos/{key}/from_timestamp"])
+            out.append({"index": int(r["episode_index"]), "length": int(r["length"]),
+                        "from_row": int(r["dataset_from_index"]),
+                        "data": root / info["data_path"].format(chunk_index=r["data/chunk_index"],
+                                                                file_index=r["data/file_index"]),
+                        "video": video})
+    return sorted(out, key=lambda e: e["index"])
+
+
+def decode_depth_video(path: Path, start: float, count: int, fps: float) -> np.ndarray:
+    """`count` frames from `start` seconds of a lossless grey video, as uint16 (L, H, W)."""
+    import av
+
+    if not path.exists():
+        raise TruncatedRecordingError(f"missing video {path}")
+    frames = []
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            fmt = stream.codec_context.pix_fmt
+            if fmt not in DEPTH_PIX_FMTS:
+                raise WrongEncodingError(f"{path}: pixel format {fmt}; depth needs a lossless grey format "
+                                         f"({', '.join(DEPTH_PIX_FMTS[:2])})")
+            for frame in container.decode(stream):
+                t = float(frame.pts * stream.time_base)
+                if t < start - 0.5 / fps:
+                    continue
+                frames.append(frame.to_ndarray().astype(np.uint16))
+                if len(frames) == count:
+                    break
+    except RealDataError:
+        raise
+    except Exception as err:  # noqa: BLE001 - a cut or corrupt container
+        raise TruncatedRecordingError(f"{path}: cannot decode ({type(err).__name__}: {err})") from err
+    if len(frames) < count:
+        raise TruncatedRecordingError(f"{path}: {len(frames)} frames from t={start:.3f} s, {count} expected")
+    return np.stack(frames)
+
+
+def _image(value: Any, what: str) -> np.ndarray:
+    from PIL import Image
+
+    data = value.get("bytes") if isinstance(value, dict) else value
+    if not data:
+        raise MissingTopicError(f"{what}: image cell holds no bytes")
+    img = np.asarray(Image.open(io.BytesIO(data)))
+    if img.dtype != np.uint16 or img.ndim != 2:
+        raise WrongEncodingError(f"{what}: depth image is {img.dtype} {img.shape}; expected 16-bit grey")
+    return img
+
+
+def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, camera: CameraConfig, *, depth_key: str,
+                   state_key: str = "observation.state", action_key: str = "action", attrs: dict | None = None,
+                   overwrite: bool = False) -> Path:
+    """Import every episode of a LeRobot dataset at `src` into a dataset at `out`."""
+    root = Path(src)
+    info = _info(root)
+    features = info.get("features", {})
+    for key in (depth_key, state_key, action_key):
+        if key not in features:
+            raise MissingTopicError(f"{root}: no feature {key!r} (it has: {', '.join(features)})")
+    fps = float(info["fps"])
+    is_video = features[depth_key].get("dtype") == "video"
+    episodes = []
+    tables: dict[Path, Any] = {}
+    for ep in _episodes(root, info):
+        if ep["data"] not in tables:
+            tables[ep["data"]] = _table(ep["data"])
+        table = tables[ep["data"]]
+        idx = np.asarray(table.column("episode_index").to_numpy())
+        rows = np.flatnonzero(idx == ep["index"])
+        if len(rows) != ep["length"]:
+            raise TruncatedRecordingError(f"{ep['data']}: episode {ep['index']} has {len(rows)} rows, "
+                                          f"{ep['length']} in its metadata")
+        part = table.take(rows)
+        state = np.asarray(part.column(state_key).to_pylist(), np.float32)
+        action = np.asarray(part.column(action_key).to_pylist(), np.float32)
+        stamps = np.asarray(part.column("timestamp").to_numpy(), np.float64)
+        if is_video:
+            path, start = ep["video"](depth_key)
+            depth = decode_depth_video(path, start + float(stamps[0]), ep["length"], fps)
+        else:
+            depth = np.stack([_image(v, f"{depth_key}, episode {ep['index']}")
+                              for v in part.column(depth_key).to_pylist()])
+        camera.intrinsics.check_frame(depth.shape[1:], f"{depth_key} frames")
+        episodes.append({"depth": depth, "state": state, "action": action, "timestamp": stamps})
+    meta = {"source": f"lerobot {info['codebase_version']}", "source_paths": [str(root)],
+            "columns": {"depth": depth_key, "state": state_key, "action": action_key}, **(attrs or {})}
+    return write_dataset(out, episodes, camera, meta, overwrite=overwrite)
+
+
+__all__ = ["decode_depth_video", "import_lerobot"]
