@@ -63,7 +63,9 @@ def write_dataset(out: str | os.PathLike, episodes: Sequence[Mapping[str, np.nda
             raise RealDataError(f"episode {i}: {n} depth frames but {len(state)} states and {len(action)} actions")
         ext = np.asarray(ep["extrinsics"], np.float64) if "extrinsics" in ep else np.broadcast_to(camera.extrinsics, (n, 4, 4))
         rgb = np.asarray(ep["rgb"], np.uint8) if use_rgb else None
-        columns["point_cloud"].append(episode_clouds(camera, depth, ext, rgb, f"episode {i}"))
+        clouds = ep.get("point_cloud")  # the Recorder computes each episode's clouds once
+        columns["point_cloud"].append(clouds if clouds is not None else episode_clouds(camera, depth, ext, rgb,
+                                                                                        f"episode {i}"))
         columns["state"].append(state)
         columns["action"].append(action)
         columns["timestamp"].append(np.asarray(ep.get("timestamp", np.arange(n, dtype=np.float64)), np.float64))
@@ -130,6 +132,8 @@ class Recorder:
             return None
         keys = self._steps[0].keys()
         episode = {k: np.stack([np.asarray(s[k]) for s in self._steps]) for k in keys}
+        episode["point_cloud"] = episode_clouds(self.camera, episode["depth"], episode["extrinsics"],
+                                                episode.get("rgb"), f"episode {len(self.episodes)}")
         write_dataset(self.out, [*self.episodes, episode], self.camera, self.attrs, overwrite=True)
         self.episodes.append(episode)
         self._steps = []
