@@ -149,10 +149,12 @@ def depth_in_metres(depth: np.ndarray, intrinsics: "Intrinsics") -> np.ndarray:
     raise WrongEncodingError(f"depth must be uint16 (with a depth scale) or float metres, got {depth.dtype}")
 
 
-def unproject(depth_m: np.ndarray, intrinsics: "Intrinsics", T_base_cam: np.ndarray) -> np.ndarray:
-    """Every pixel as a base-frame point (H*W, 3) float64, row-major (background and holes included)."""
+def unproject(depth_m: np.ndarray, intrinsics: "Intrinsics", T_base_cam: np.ndarray,
+              pixels: np.ndarray | None = None) -> np.ndarray:
+    """Pixels as base-frame points (M, 3) float64: all of them row-major, or the flat indices `pixels`."""
     T = np.asarray(T_base_cam, dtype=np.float64)
-    cam = pixel_rays_cv(intrinsics) * depth_m.reshape(-1, 1)
+    rays, d = pixel_rays_cv(intrinsics), depth_m.reshape(-1, 1)
+    cam = rays * d if pixels is None else rays[pixels] * d[pixels]
     return cam @ T[:3, :3].T + T[:3, 3].reshape(1, 3)
 
 
@@ -222,10 +224,9 @@ def depth_to_cloud(
     intr = camera.intrinsics
     d = depth_in_metres(depth, intr)
     T = camera.T_base_cam if T_base_cam is None else T_base_cam
-    pts = unproject(d, intr, T)
     flat = d.reshape(-1)
     pix = np.flatnonzero((flat > camera.near) & (flat < camera.far))
-    pts = pts[pix]
+    pts = unproject(d, intr, T, pix)
     num_valid = len(pix)
     if camera.crop is not None:
         keep = camera.crop.contains(pts)
