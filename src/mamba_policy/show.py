@@ -3,6 +3,7 @@
 ``show PATH`` draws a few frames of one episode of a demo file (3-D scatter coloured by height, with the
 file's crop box); ``show --task ID`` renders a fresh reset of a task and shows the camera image, the
 whole unprojected cloud with the crop box, and the sampled cloud — the picture in docs/metaworld.md.
+Real data (recorded or imported) gets the cloud over its depth image, the crop box and the camera frustum.
 """
 
 from __future__ import annotations
@@ -103,6 +104,81 @@ def show_episode(path: str | Path, out: str | Path, episode: int = 0, frames: in
     return _save(fig, out)
 
 
+def project(points: np.ndarray, camera, T_base_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Base-frame points (N, 3) -> pixel coordinates (N, 2) and depth along the optical axis (N,)."""
+    T = np.linalg.inv(np.asarray(T_base_cam, float))
+    cam = points[:, :3] @ T[:3, :3].T + T[:3, 3]
+    i = camera.intrinsics
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([i.fx * cam[:, 0] / z + i.cx, i.fy * cam[:, 1] / z + i.cy], axis=1)
+    return uv, z
+
+
+def frustum(camera, T_base_cam: np.ndarray, depth: float) -> np.ndarray:
+    """The camera centre and the image corners at `depth` metres, base frame (5, 3)."""
+    i = camera.intrinsics
+    corners = np.array([[-0.5, -0.5], [i.width - 0.5, -0.5], [i.width - 0.5, i.height - 0.5], [-0.5, i.height - 0.5]])
+    cam = np.column_stack([(corners[:, 0] - i.cx) / i.fx, (corners[:, 1] - i.cy) / i.fy, np.ones(4)]) * depth
+    T = np.asarray(T_base_cam, float)
+    return np.vstack([T[:3, 3], cam @ T[:3, :3].T + T[:3, 3]])
+
+
+def show_real(path: str | Path, out: str | Path, episode: int = 0, step: int = 0) -> Path:
+    """A recorded or imported frame: the cloud and the crop box over the depth image, and in 3-D the cloud,
+    the crop box and the camera frustum, so a wrong calibration shows at once."""
+    from .data.replay_buffer import ReplayBuffer
+    from .real.camera import CameraConfig
+
+    buf = ReplayBuffer.load(path)
+    camera = CameraConfig.from_attrs(buf.attrs)
+    if "depth" not in buf.data:
+        raise ValueError(f"{path} keeps no raw depth (data/depth) to draw the cloud over")
+    span = buf.episode_slice(episode)
+    t = span.start + min(max(step, 0), span.stop - span.start - 1)
+    depth = buf.data["depth"][t] * camera.intrinsics.depth_scale
+    T = buf.data["extrinsics"][t] if "extrinsics" in buf.data else camera.extrinsics
+    cloud = buf.data["point_cloud"][t]
+    cloud = cloud[np.any(cloud[:, :3] != 0, axis=1)]
+    fig = _figure(10.0, 4.4)
+    fig.suptitle(f"{Path(path).name}: episode {episode % buf.n_episodes}, step {t - span.start}; camera "
+                 f"{camera.name} (config {camera.hash()})", fontsize=9)
+    ax = fig.add_subplot(1, 2, 1)
+    shown = np.where(depth > 0, depth, np.nan)
+    ax.imshow(shown, cmap="gray", vmin=np.nanpercentile(shown, 1), vmax=np.nanpercentile(shown, 99))
+    uv, z = project(cloud, camera, T)
+    ax.scatter(uv[:, 0], uv[:, 1], s=2, c=cloud[:, 2], cmap="viridis", linewidths=0)
+    if camera.crop is not None:
+        box = camera.crop.corners()
+        buv, bz = project(box, camera, T)
+        for a_, b_ in _box_edges():
+            if bz[a_] > 0 and bz[b_] > 0:
+                ax.plot(*zip(buv[a_], buv[b_]), color="tab:red", linewidth=0.8)
+    ax.set_xlim(-0.5, camera.intrinsics.width - 0.5)
+    ax.set_ylim(camera.intrinsics.height - 0.5, -0.5)
+    ax.set_title(f"depth with the {len(cloud)} cloud points (colour = height) and the crop box (red)", fontsize=8)
+    ax.axis("off")
+    ax = fig.add_subplot(1, 2, 2, projection="3d")
+    far = float(np.nanmedian(shown)) if np.isfinite(np.nanmedian(shown)) else 1.0
+    fr = frustum(camera, T, far)
+    crop = camera.crop.to_list() if camera.crop is not None else None
+    allpts = np.vstack([cloud[:, :3], fr] + ([np.asarray(crop)] if crop else []))
+    limits = np.stack([allpts.min(0) - 0.05, allpts.max(0) + 0.05])
+    draw_cloud(ax, cloud, limits, crop)
+    for k in range(1, 5):
+        ax.plot(*zip(fr[0], fr[k]), color="tab:blue", linewidth=0.7)
+        ax.plot(*zip(fr[k], fr[1 + k % 4]), color="tab:blue", linewidth=0.7)
+    ax.set_title("base frame: cloud, crop box (red), camera frustum to the median depth (blue)", fontsize=8)
+    fig.subplots_adjust(left=0.0, right=1.0, bottom=0.02, top=0.88, wspace=0.05)
+    return _save(fig, out)
+
+
+def _box_edges() -> list[tuple[int, int]]:
+    """Corner index pairs of CropBox.corners() that differ in exactly one axis."""
+    idx = [(i, j, k) for i in (0, 1) for j in (0, 1) for k in (0, 1)]
+    return [(a, b) for a in range(8) for b in range(a + 1, 8) if sum(x != y for x, y in zip(idx[a], idx[b])) == 1]
+
+
 def show_task(task: str, out: str | Path, seed: int = 0, points: int = 512, steps: int = 30) -> Path:
     """Camera image, whole cloud with the crop box, sampled cloud, for one task after `steps` expert steps."""
     from .sim.metaworld import MetaWorldEnv, ScriptedExpert
@@ -158,6 +234,8 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
         description="Draw what the policy sees.\n"
         "  with PATH:   a few frames of one episode of a demo file as 3-D scatter plots coloured by\n"
         "               height, with the stored crop box (red);\n"
+        "  real data (recorded or imported: raw depth and a camera config): the cloud and the crop box\n"
+        "               over the depth image, and the cloud, crop box and camera frustum in 3-D;\n"
         "  with --task: the task after a few expert steps: camera image, the whole depth cloud with the\n"
         "               crop box, and the sampled cloud the policy gets.",
         epilog="examples: mamba-policy show data/assembly.zarr --episode 0 --out ep0.png\n"
@@ -167,6 +245,7 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("path", nargs="?", help="demo file (zarr directory) written by `mamba-policy collect`")
     p.add_argument("--episode", type=int, default=0, help="episode index, negative from the end (default 0)")
     p.add_argument("--frames", type=int, default=4, help="frames to draw, evenly spaced (default 4)")
+    p.add_argument("--step", type=int, default=0, help="real data: the step of the episode to draw (default 0)")
     p.add_argument("--task", help="instead of a file: render this task, e.g. metaworld/assembly")
     p.add_argument("--seed", type=int, default=0, help="with --task: variation seed (default 0)")
     p.add_argument("--points", type=int, default=512, help="with --task: points after FPS (default 512)")
@@ -179,7 +258,21 @@ def _run_cli(args: argparse.Namespace) -> int:
         raise ValueError("give either a demo file PATH or --task TASK")
     if args.task is not None:
         out = show_task(args.task, args.out, seed=args.seed, points=args.points)
+    elif _is_real(args.path):
+        out = show_real(args.path, args.out, episode=args.episode, step=args.step)
     else:
         out = show_episode(args.path, args.out, episode=args.episode, frames=args.frames)
     print(f"wrote {out}")
     return 0
+
+
+def _is_real(path: str) -> bool:
+    """A dataset recorded or imported as real data (it stores its camera config and raw depth)."""
+    import json
+
+    meta = Path(path) / "zarr.json"
+    try:
+        attrs = json.loads(meta.read_text()).get("attributes", {})
+    except (OSError, ValueError):
+        return False
+    return "camera_config" in attrs and (Path(path) / "data" / "depth").exists()
