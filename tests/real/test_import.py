@@ -96,3 +96,45 @@ def test_frame_folder_imports_to_the_simulators_clouds(sim_episodes, tmp_path, f
     root = write_frames(tmp_path / "frames", sim_episodes.episodes, fmt)
     out = import_frames(root, tmp_path / "fr.zarr", sim_episodes.camera)
     check_against_simulator(out, sim_episodes)
+
+
+def test_import_and_rebuild_clouds_commands(sim_episodes, tmp_path, capsys):
+    from mamba_policy.cli import main
+
+    yaml = sim_episodes.camera.save(tmp_path / "camera.yaml")
+    bag = write_bag(tmp_path / "ep0", sim_episodes.episodes[0], sim_episodes.camera)
+    args = ["import", "rosbag", str(bag), "--out", str(tmp_path / "b.zarr"), "--camera", str(yaml),
+            "--depth-topic", "/depth", "--state-topic", "/joint_states"]
+    assert main([*args, "--action-topic", "/nope"]) == 2
+    assert "no topic /nope" in capsys.readouterr().err and not (tmp_path / "b.zarr").exists()
+    assert main([*args, "--action-topic", "/command"]) == 0
+    crop = ["-0.3", "0.3", "0.01", "0.3", "0.9", "0.5"]
+    assert main(["rebuild-clouds", str(tmp_path / "b.zarr"), "--out", str(tmp_path / "c.zarr"), "--crop", *crop,
+                 "--points", "32", "--voxel", "0.01"]) == 0
+    buf = ReplayBuffer.load(tmp_path / "c.zarr")
+    cam = CameraConfig.from_attrs(buf.attrs)
+    assert cam.num_points == 32 and cam.voxel == 0.01 and cam.crop.to_list()[0] == [-0.3, 0.3, 0.01]
+    assert buf.data["point_cloud"].shape == (5, 32, 3)
+    assert np.array_equal(buf.data["point_cloud"][1], depth_to_cloud(sim_episodes.episodes[0]["depth"][1], cam).points)
+
+
+def test_dp3_real_robot_zarr_is_read_as_it_is_with_colour(tmp_path):
+    import zarr
+
+    from mamba_policy.real.frames import import_dp3
+
+    rng = np.random.default_rng(0)
+    root = zarr.open_group(str(tmp_path / "dp3.zarr"), mode="w", zarr_format=2)
+    arrays = {"point_cloud": rng.normal(size=(7, 32, 6)).astype(np.float32),
+              "state": rng.normal(size=(7, 7)).astype(np.float32),
+              "action": rng.normal(size=(7, 7)).astype(np.float32),
+              "img": rng.integers(0, 255, (7, 8, 8, 3)).astype(np.uint8),
+              "depth": rng.uniform(0.3, 1.0, (7, 8, 8)).astype(np.float32)}
+    for k, v in arrays.items():
+        root.create_array(f"data/{k}", data=v, chunks=v.shape)
+    root.create_array("meta/episode_ends", data=np.array([3, 7]), chunks=(2,))
+    out = import_dp3(tmp_path / "dp3.zarr", tmp_path / "ours.zarr")
+    buf = ReplayBuffer.load(out)
+    assert buf.attrs["point_cloud_channels"] == "xyzrgb" and buf.n_episodes == 2
+    for k, v in arrays.items():
+        assert np.array_equal(buf.data[k], v), k
