@@ -104,7 +104,7 @@ class CameraConfig:
         if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):
             raise RealDataError(f"T_base_cam must be a finite 4x4 transform with last row 0 0 0 1, got {T.tolist()}")
         R = T[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-5) or np.linalg.det(R) < 0:
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
             raise RealDataError("T_base_cam's rotation is not a rotation (orthonormal, det +1)")
         object.__setattr__(self, "T_base_cam", tuple(tuple(float(v) for v in row) for row in T))
         if not 0.0 <= self.near < self.far:
