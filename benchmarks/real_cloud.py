@@ -10,12 +10,13 @@ crop keeps the table top and what stands on it; a 5 mm voxel grid (as iDP3) runs
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
 
 from mamba_policy.real import CameraConfig, CropBox, Intrinsics, depth_to_cloud, pose_matrix
-from mamba_policy.real.cloud import pixel_rays_cv, unproject, voxel_downsample
+from mamba_policy.real.cloud import pixel_rays_cv
 from mamba_policy.real.sources import DepthNoise
 
 
@@ -57,30 +58,18 @@ def main() -> None:
     cam = CameraConfig(intr, T_base_cam=T, near=0.2, far=3.0, crop=CropBox((-0.6, 0.1, 0.005), (0.6, 0.9, 0.5)),
                        voxel=args.voxel or None, num_points=args.points, too_few="error")
     depth = DepthNoise().apply(scene(intr, T), np.random.default_rng(0))
-    times = []
+    times, cpu = [], []
     for i in range(args.repeats + 5):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         cloud = depth_to_cloud(depth, cam)
         if i >= 5:
             times.append((time.perf_counter() - t0) * 1e3)
-    # where the time goes (one frame)
-    parts = {}
-    t0 = time.perf_counter()
-    pts = unproject(depth * intr.depth_scale, intr, T)
-    parts["unproject"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    flat = depth.reshape(-1) * intr.depth_scale
-    pts = pts[(flat > cam.near) & (flat < cam.far)]
-    pts = pts[cam.crop.contains(pts)]
-    parts["near/far + crop"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    keep = voxel_downsample(pts, args.voxel, cam.crop) if args.voxel else np.arange(len(pts))
-    parts["voxel"] = time.perf_counter() - t0
+            cpu.append((time.process_time() - c0) * 1e3)
     print(f"848x480 frame: {cloud.num_valid} valid pixels, {cloud.num_cropped} in the crop, "
           f"{cloud.num_sampled_from} after the {args.voxel * 1e3:.0f} mm voxel grid -> {args.points} points")
-    print(f"depth_to_cloud: p50 {np.percentile(times, 50):.2f} ms, p95 {np.percentile(times, 95):.2f} ms "
-          f"over {args.repeats} frames")
-    print("one frame: " + ", ".join(f"{k} {v * 1e3:.2f} ms" for k, v in parts.items()) + f" ({len(keep)} voxels)")
+    print(f"depth_to_cloud: p50 {np.percentile(times, 50):.2f} ms, p95 {np.percentile(times, 95):.2f} ms wall "
+          f"(CPU time p50 {np.percentile(cpu, 50):.2f} ms) over {args.repeats} frames; "
+          f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
 
 
 if __name__ == "__main__":

@@ -147,3 +147,24 @@ def test_the_noisy_sim_camera_is_the_shared_function_on_noisy_depth():
         assert np.array_equal(o1["point_cloud"], o2["point_cloud"])  # the noise follows the reset seed
     finally:
         env.close()
+
+
+def test_the_sensor_path_crops_exactly_like_unprojecting_every_pixel():
+    from mamba_policy.real.cloud import unproject_sensor
+
+    rng = np.random.default_rng(1)
+    depth = rng.integers(300, 1700, (48, 64)).astype(np.uint16)
+    depth[rng.random((48, 64)) < 0.1] = 0
+    T = pose_matrix(np.array([[1, 0, 0], [0, -0.6, 0.8], [0, -0.8, -0.6]]), [0.1, -0.2, 0.9])
+    for crop in (CropBox((-0.2, 0.0, 0.0), (0.3, 0.6, 0.4)), CropBox((-5, -5, -5), (5, 5, 5))):
+        cam = CameraConfig(INTR, T_base_cam=T, near=0.1, far=3.0, crop=crop, num_points=10**5)
+        flat = depth.reshape(-1) * INTR.depth_scale
+        pix = np.flatnonzero((flat > 0.1) & (flat < 3.0))
+        pts = unproject_sensor(depth * INTR.depth_scale, INTR, T, pix)
+        keep = crop.contains(pts)
+        cloud = depth_to_cloud(depth, cam, warn=False)
+        assert np.array_equal(cloud.pixels, pix[keep]) and 0 < cloud.num_cropped
+        assert np.array_equal(cloud.points[: cloud.num_cropped], pts[keep].astype(np.float32))
+        # and the float32 path agrees with the float64 one to float32 rounding
+        ref = depth_to_cloud(depth * INTR.depth_scale, cam, warn=False)
+        assert abs(ref.num_cropped - cloud.num_cropped) <= 2

@@ -53,8 +53,11 @@ class CropBox:
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """Boolean mask of the points (..., >=3) whose xyz lies strictly inside the box."""
-        xyz = points[..., :3]
-        return np.all((xyz > np.asarray(self.low)) & (xyz < np.asarray(self.high)), axis=-1)
+        mask = (points[..., 0] > self.low[0]) & (points[..., 0] < self.high[0])
+        for k in (1, 2):
+            mask &= points[..., k] > self.low[k]
+            mask &= points[..., k] < self.high[k]
+        return mask
 
     def to_list(self) -> list[list[float]]:
         """JSON-friendly ``[[xmin, ymin, zmin], [xmax, ymax, zmax]]``."""
@@ -158,6 +161,49 @@ def unproject(depth_m: np.ndarray, intrinsics: "Intrinsics", T_base_cam: np.ndar
     return cam @ T[:3, :3].T + T[:3, 3].reshape(1, 3)
 
 
+@lru_cache(maxsize=4)
+def _base_rays(intr: tuple, T: tuple) -> tuple[np.ndarray, np.ndarray]:
+    rays = _rays(*intr) @ np.asarray(T)[:3, :3].T
+    rays = rays.astype(np.float32)
+    t = np.asarray(T)[:3, 3].astype(np.float32)
+    rays.setflags(write=False)
+    return rays, t
+
+
+def unproject_sensor(depth_m: np.ndarray, intrinsics: "Intrinsics", T_base_cam: np.ndarray,
+                     pixels: np.ndarray) -> np.ndarray:
+    """The float32 path for sensor (uint16) frames: rays turned into the base frame once per camera pose,
+    then one gather, one product and one sum per point (a 848x480 frame in about 2 ms)."""
+    i = intrinsics
+    key = (int(i.width), int(i.height), float(i.fx), float(i.fy), float(i.cx), float(i.cy))
+    rays, t = _base_rays(key, tuple(map(tuple, np.asarray(T_base_cam, dtype=np.float64))))
+    d = depth_m.reshape(-1)[pixels].astype(np.float32)
+    return np.take(rays, pixels, axis=0) * d[:, None] + t
+
+
+@lru_cache(maxsize=4)
+def _crop_depths(intr: tuple, T: tuple, low: tuple, high: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """Per pixel, the depths between which its ray is inside the box (slab test), slightly widened: a
+    superset of the pixels that pass the crop, so only those are unprojected (the crop still decides)."""
+    T_ = np.asarray(T)
+    rays = _rays(*intr) @ T_[:3, :3].T
+    o = T_[:3, 3]
+    lo_d = np.full(len(rays), -np.inf)
+    hi_d = np.full(len(rays), np.inf)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for k in range(3):
+            a, b = (low[k] - o[k]) / rays[:, k], (high[k] - o[k]) / rays[:, k]
+            flat = rays[:, k] == 0
+            inside = low[k] < o[k] < high[k]
+            lo_d = np.maximum(lo_d, np.where(flat, -np.inf if inside else np.inf, np.minimum(a, b)))
+            hi_d = np.minimum(hi_d, np.where(flat, np.inf if inside else -np.inf, np.maximum(a, b)))
+    margin = 1e-4 + 1e-4 * np.abs(lo_d)
+    lo_d, hi_d = lo_d - margin, hi_d + 1e-4 + 1e-4 * np.abs(hi_d)
+    lo_d.setflags(write=False)
+    hi_d.setflags(write=False)
+    return lo_d, hi_d
+
+
 def voxel_downsample(points: np.ndarray, voxel: float, crop: CropBox | None = None) -> np.ndarray:
     """Indices (sorted) of one point per occupied voxel of side `voxel`: the last one in row order.
 
@@ -225,9 +271,20 @@ def depth_to_cloud(
     d = depth_in_metres(depth, intr)
     T = camera.T_base_cam if T_base_cam is None else T_base_cam
     flat = d.reshape(-1)
-    pix = np.flatnonzero((flat > camera.near) & (flat < camera.far))
-    pts = unproject(d, intr, T, pix)
-    num_valid = len(pix)
+    valid = (flat > camera.near) & (flat < camera.far)
+    num_valid = int(np.count_nonzero(valid))
+    # Float depth (simulators) keeps float64 and the unprojection the sim cameras always had, so their clouds
+    # stay bit for bit the same; uint16 sensor depth (1 mm or coarser) takes the float32 path, which first
+    # drops the pixels whose depth cannot be inside the crop box (a per-pixel depth range, cached per pose).
+    sensor = np.asarray(depth).dtype == np.uint16
+    if sensor and camera.crop is not None:
+        i = intr
+        lo_d, hi_d = _crop_depths((i.width, i.height, i.fx, i.fy, i.cx, i.cy),
+                                  tuple(map(tuple, np.asarray(T, dtype=np.float64))), camera.crop.low, camera.crop.high)
+        valid &= flat > lo_d
+        valid &= flat < hi_d
+    pix = np.flatnonzero(valid)
+    pts = unproject_sensor(d, intr, T, pix) if sensor else unproject(d, intr, T, pix)
     if camera.crop is not None:
         keep = camera.crop.contains(pts)
         pts, pix = pts[keep], pix[keep]
