@@ -9,7 +9,8 @@ import numpy as np
 
 
 def write_bag(path: Path, episode: dict, camera, *, encoding: str = "16UC1", camera_info: bool = True,
-              skip_topics: tuple = ()) -> Path:
+              skip_topics: tuple = (), markers: tuple = ()) -> Path:
+    """One episode per bag, or several back to back with a /episode_end message at each of `markers` (s)."""
     from rosbags.rosbag2 import Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -41,6 +42,11 @@ def write_bag(path: Path, episode: dict, camera, *, encoding: str = "16UC1", cam
                         step=payload.nbytes // h, data=np.frombuffer(payload.tobytes(), np.uint8))
             if "/depth" in conns:
                 w.write(conns["/depth"], ns, ts.serialize_cdr(img, "sensor_msgs/msg/Image"))
+            if t == 0 and markers:
+                conns["/episode_end"] = w.add_connection("/episode_end", "std_msgs/msg/String", typestore=ts)
+                for m in markers:
+                    w.write(conns["/episode_end"], int(round(m * 1e9)),
+                            ts.serialize_cdr(ts.types["std_msgs/msg/String"](data="end"), "std_msgs/msg/String"))
             if t == 0 and "/camera_info" in conns:
                 k = np.array([intr.fx, 0, intr.cx, 0, intr.fy, intr.cy, 0, 0, 1], np.float64)
                 info = CameraInfo(header=hdr, height=intr.height, width=intr.width, distortion_model="plumb_bob",

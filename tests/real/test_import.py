@@ -138,3 +138,16 @@ def test_dp3_real_robot_zarr_is_read_as_it_is_with_colour(tmp_path):
     assert buf.attrs["point_cloud_channels"] == "xyzrgb" and buf.n_episodes == 2
     for k, v in arrays.items():
         assert np.array_equal(buf.data[k], v), k
+
+
+def test_one_bag_cut_into_episodes_by_a_marker_topic(sim_episodes, tmp_path):
+    a, b = sim_episodes.episodes
+    both = {k: np.concatenate([a[k], b[k] + (10.0 if k == "timestamp" else 0)]) for k in ("depth", "state", "action",
+                                                                                          "timestamp")}
+    bag = write_bag(tmp_path / "all", both, sim_episodes.camera, markers=(a["timestamp"][-1] + 0.05, 20.0))
+    out = import_rosbag([bag], tmp_path / "m.zarr", sim_episodes.camera, depth_topic="/depth",
+                        state_topic="/joint_states", action_topic="/command", marker_topic="/episode_end")
+    buf = ReplayBuffer.load(out)
+    assert buf.episode_lengths.tolist() == [len(a["depth"]), len(b["depth"])]
+    assert np.array_equal(buf.episode(1)["action"], b["action"])
+    assert np.allclose(buf.episode(1)["timestamp"], b["timestamp"] + 10.0)
