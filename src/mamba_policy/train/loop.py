@@ -82,6 +82,17 @@ def ensure_demos(run: RunConfig, log=print) -> Path:
     return path
 
 
+def dataset_camera(path: Path) -> dict:
+    """``camera_config`` and ``camera_config_hash`` of a recorded or imported dataset ({} otherwise)."""
+    try:
+        import zarr
+
+        attrs = dict(zarr.open_group(str(path), mode="r").attrs)
+    except Exception:  # noqa: BLE001 - unreadable files are reported by the dataset loader
+        return {}
+    return {k: attrs[k] for k in ("camera_config", "camera_config_hash") if k in attrs}
+
+
 class _Logger:
     def __init__(self, layout: RunLayout, enabled: bool) -> None:
         self.enabled = enabled
@@ -145,6 +156,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     data_path = ensure_demos(run, say) if main else None
     acc.wait_for_everyone()
     data_path = data_path or (Path(run.data) if run.data else default_data_path(run.task, run.policy.num_points))
+    camera = dataset_camera(data_path)  # real data: the checkpoint records the camera its clouds came from
     pc = run.policy
     train_set, _ = make_datasets(data_path, WindowSpec(pc.horizon, pc.n_obs_steps, pc.n_action_steps),
                                  cfg.val_ratio, cfg.max_train_episodes, pc.use_pc_color)
@@ -198,9 +210,11 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
         if not main:
             return
         sync_ema()
-        save_checkpoint(last_dir, policy, ema_policy, optimizer, scheduler, ema, progress, with_state=True)
+        save_checkpoint(last_dir, policy, ema_policy, optimizer, scheduler, ema, progress, with_state=True,
+                        extra_config=camera)
         if with_best:
-            save_checkpoint(best_dir, policy, ema_policy, optimizer, scheduler, ema, progress, with_state=False)
+            save_checkpoint(best_dir, policy, ema_policy, optimizer, scheduler, ema, progress, with_state=False,
+                            extra_config=camera)
 
     def evaluate_now(epoch: int) -> bool:
         from ..evaluate import DiffusionChunkPolicy, rollout

@@ -55,7 +55,7 @@ class Progress:
 
 
 def save_checkpoint(target: Path, policy, ema_policy, optimizer, scheduler, ema, progress: Progress,
-                    with_state: bool) -> None:
+                    with_state: bool, extra_config: dict | None = None) -> None:
     from safetensors.torch import save_file
 
     tmp = temp_dir_beside(target)
@@ -64,6 +64,9 @@ def save_checkpoint(target: Path, policy, ema_policy, optimizer, scheduler, ema,
         for f in saved.iterdir():
             os.replace(f, tmp / f.name)
         saved.rmdir()
+        if extra_config:  # e.g. the dataset's camera config and hash, checked by the robot runtime
+            cfg_path = tmp / "config.json"
+            cfg_path.write_text(json.dumps({**json.loads(cfg_path.read_text()), **extra_config}, indent=2))
         if with_state:
             sd = RunLayout.state_dir(tmp)
             sd.mkdir()
