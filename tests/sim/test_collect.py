@@ -82,7 +82,7 @@ def test_bad_arguments_and_existing_output(tmp_path):
     with pytest.raises(ValueError, match="episodes must be positive"):
         collect_demos("metaworld/reach", 0, tmp_path / "x.zarr", progress=False)
     (tmp_path / "exists.zarr").mkdir()
-    with pytest.raises(ValueError, match="already exists; pass --overwrite"):
+    with pytest.raises(ValueError, match=r"already exists; pass overwrite=True \(--overwrite\)"):
         collect_demos("metaworld/reach", 1, tmp_path / "exists.zarr", progress=False)
 
 
@@ -107,7 +107,12 @@ def test_an_interrupted_collect_leaves_no_dataset(tmp_path, monkeypatch):
     monkeypatch.setattr(collect_mod.EpisodeRunner, "run", interrupted)
     with pytest.raises(KeyboardInterrupt):
         collect_demos("metaworld/reach", 3, tmp_path / "x.zarr", points=32, progress=False)
-    assert list(tmp_path.iterdir()) == []
+    # no dataset and no temporary directory; at most the (released) lock file beside --out
+    assert [p.name for p in tmp_path.iterdir() if p.name != ".x.zarr.lock"] == []
+    from mamba_policy.fileio import exclusive
+
+    with exclusive(tmp_path / "x.zarr"):  # the lock was released
+        pass
 
 
 @pytest.mark.slow
