@@ -46,6 +46,9 @@ class PolicyConfig:
     # diffusion
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
+    timestep_spacing: str = "leading"  # DDIM: "leading" (1 step at t = 0, the reference's) or "trailing" (t = 99)
+    sampler: str = "ddim"  # "lcm": a consistency-distilled policy, sampled as diffusers' LCMScheduler
+    lcm_grid_steps: int = 10  # lcm: the distillation grid (LCMScheduler's original_inference_steps)
     beta_schedule: str = "squaredcos_cap_v2"
     clip_sample: bool = True
     prediction_type: str = "sample"  # "sample" (x0, the reference) or "epsilon"

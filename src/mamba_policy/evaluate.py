@@ -291,11 +291,13 @@ def write_videos(frames: dict[int, list[np.ndarray]], out_dir: Path, fps: int = 
 def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs: int = 1, seed: int = 0,
                         video: bool = False, video_episodes: int = 3, out: str | os.PathLike | None = None,
                         task: str | None = None, num_points: int | None = None, progress: bool = True,
-                        inference: str = "torch", precision: str = "fp32") -> dict:
-    """Evaluate a saved policy and write ``eval_info.json`` (and videos) next to it or into ``out``."""
+                        inference: str = "torch", precision: str = "fp32", steps: int | None = None,
+                        spacing: str | None = None) -> dict:
+    """Evaluate a saved policy and write ``eval_info.json`` (and videos) next to it or into ``out``;
+    ``steps``/``spacing`` override the checkpoint's sampling (None keeps it)."""
     from .policy import DiffusionPolicy
 
-    policy = DiffusionPolicy.from_pretrained(checkpoint)
+    policy = DiffusionPolicy.from_pretrained(checkpoint).set_sampling(steps, spacing)
     task = task or policy.config.task
     if task is None:
         raise ValueError(f"{checkpoint} does not say which task it was trained on; pass --task")
@@ -304,7 +306,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
                              video_episodes=video_episodes if video else 0, progress=progress)
     out_dir = Path(out) if out else Path(checkpoint) / "eval"
     info = {"task": task, "checkpoint": str(checkpoint), "seed": seed, "envs": envs, "inference": inference,
-            "precision": precision,
+            "precision": precision, "sampler": policy.config.sampler, "steps": policy.config.num_inference_steps,
+            "spacing": policy.config.timestep_spacing,
             "per_episode": result.per_episode, "aggregated": result.aggregated(),
             "versions": package_versions(), "command": " ".join(sys.argv)}
     if video:
@@ -317,7 +320,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
 def _run(args: argparse.Namespace) -> int:
     info = evaluate_checkpoint(args.checkpoint, args.episodes, args.envs, args.seed, args.video,
                                args.video_episodes, args.out, args.task, args.points, inference=args.inference,
-                               precision=args.precision)
+                               precision=args.precision, steps=args.steps, spacing=args.spacing)
     agg = info["aggregated"]
     lo, hi = agg["ci95"]
     print(f"{info['task']}: success {agg['success_rate']:.1%} over {agg['episodes']} episodes "
@@ -351,4 +354,8 @@ def add_cli(sub) -> None:
     p.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
                    help="fp32 (default), or int8 weights with --inference openvino (the int8 extra): faster "
                         "chunks, actions no longer equal to fp32's; compare success rates of both")
+    p.add_argument("--steps", type=int, metavar="K", help="denoising steps (default: the checkpoint's, 10 for DDIM)")
+    p.add_argument("--spacing", choices=("leading", "trailing"),
+                   help="DDIM timestep spacing (default: the checkpoint's): leading runs 1 step at t = 0, "
+                        "trailing at t = 99")
     p.set_defaults(func=_run)

@@ -7,6 +7,8 @@ denoiser's blocks. Checkpoints are a directory of ``config.json`` + ``model.safe
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import json
 import os
 import shutil
@@ -26,6 +28,7 @@ from .nn.encoders import DP3Encoder
 from .nn.fast import use_fast_paths
 from .nn.unet import ConditionalUnet1D
 from .normalizer import LinearNormalizer
+from .sampling import lcm_step, lcm_table, make_scheduler, renoise_draws
 
 OBS_KEYS = ("point_cloud", "agent_pos")
 CHECKPOINT_FORMAT = 1
@@ -72,21 +75,71 @@ class DiffusionPolicy(nn.Module):
 
     # ------------------------------------------------------------------ diffusion
 
-    def _make_scheduler(self):
-        from diffusers import DDIMScheduler
+    def _make_scheduler(self, config: PolicyConfig | None = None):
+        return make_scheduler(config or self.config)  # DDIM (either spacing) or LCM: sampling.py
 
-        c = self.config
-        sched = DDIMScheduler(
-            num_train_timesteps=c.num_train_timesteps, beta_schedule=c.beta_schedule,
-            clip_sample=c.clip_sample, set_alpha_to_one=True, steps_offset=0, prediction_type=c.prediction_type,
-        )
-        sched.set_timesteps(c.num_inference_steps)
-        return sched
+    @property
+    def num_inference_steps(self) -> int:
+        return self.config.num_inference_steps
+
+    @num_inference_steps.setter
+    def num_inference_steps(self, steps: int) -> None:
+        self.set_sampling(steps=steps)
+
+    def set_sampling(self, steps: int | None = None, spacing: str | None = None,
+                     sampler: str | None = None) -> "DiffusionPolicy":
+        """Sample with ``steps`` denoiser calls, DDIM timestep ``spacing`` and ``sampler`` (ddim, lcm) from
+        now on (None keeps a setting). The config follows (a new object: an EMA twin may share the old one),
+        so a checkpoint saved afterwards samples the same way; samplers made earlier follow too."""
+        changes = {k: v for k, v in (("num_inference_steps", steps), ("timestep_spacing", spacing),
+                                     ("sampler", sampler)) if v is not None}
+        if changes:
+            config = dataclasses.replace(self.config, **changes)
+            self.noise_scheduler = self._make_scheduler(config)
+            self.config = config
+        return self
+
+    def with_sampling(self, steps: int | None = None, spacing: str | None = None,
+                      sampler: str | None = None) -> "DiffusionPolicy":
+        """A second view of this policy, sharing its weights, that samples with other settings."""
+        view = copy.copy(self)
+        view.reset()
+        return view.set_sampling(steps, spacing, sampler)
+
+    def sampling_table(self) -> list[tuple[float, ...]] | None:
+        """Per-step coefficients of :meth:`sampling_step`, computed once per sampler: :meth:`ddim_alphas`,
+        or for ``sampler="lcm"`` (ᾱ_t, ᾱ_next, c_skip, c_out)."""
+        return lcm_table(self.noise_scheduler) if self.config.sampler == "lcm" else self.ddim_alphas()
+
+    def sampling_noise(self, noise: Tensor) -> Tensor | None:
+        """The re-noising draws of multi-step consistency sampling (sampling.renoise_draws); None where
+        there are none (DDIM, one step)."""
+        steps = len(self.noise_scheduler.timesteps)
+        return renoise_draws(noise, steps) if self.config.sampler == "lcm" and steps > 1 else None
+
+    def predicted_x0(self, model_out: Tensor, x: Tensor, a_t) -> Tensor:
+        """x̂0 from the denoiser's output at ᾱ_t (a float or a tensor broadcastable against x), unclipped."""
+        if self.config.prediction_type == "epsilon":
+            return (x - (1 - a_t) ** 0.5 * model_out) / a_t ** 0.5
+        return model_out
+
+    def sampling_step(self, model_out: Tensor, i: int, x: Tensor, table: list | None,
+                      renoise: Tensor | None = None) -> Tensor:
+        """Step i of the policy's sampler given :meth:`sampling_table`: :meth:`ddim_update`, or for
+        ``sampler="lcm"`` LCMScheduler.step's update (sampling.lcm_step) with the re-noising draws ``renoise``."""
+        if self.config.sampler != "lcm":
+            return self.ddim_update(model_out, i, x, table)
+        x0 = self.predicted_x0(model_out, x, table[i][0])
+        if self.config.clip_sample:
+            clip = self.noise_scheduler.config.clip_sample_range
+            x0 = x0.clamp(-clip, clip)
+        return lcm_step(x0, i, x, table, renoise)
 
     def ddim_alphas(self) -> list[tuple[float, float]] | None:
         """(ᾱ_t, ᾱ_prev) for every inference step, computed once per sampler; None where
         :meth:`ddim_update`'s closed form does not cover the scheduler's configuration (thresholding, other
-        prediction types), which then falls back to diffusers' ``step()``."""
+        prediction types), which then falls back to diffusers' ``step()``. prev = t − T // steps for both
+        spacings (diffusers' rule), below 0 after the last step, where ᾱ_prev is the final ᾱ = 1."""
         sched, c = self.noise_scheduler, self.config
         released_x0 = c.ddim_released_bug and c.prediction_type == "sample"  # 0.11.1 had no thresholding
         if not released_x0 and (sched.config.thresholding or c.prediction_type not in ("sample", "epsilon")):
@@ -103,7 +156,8 @@ class DiffusionPolicy(nn.Module):
 
         With ``ddim_released_bug`` and x0 prediction it is the update of the released code, diffusers 0.11.1
         (huggingface/diffusers#1486), which used the raw model output as the direction term:
-        x_prev = √ᾱ_prev·clip(x̂0) + √(1−ᾱ_prev)·x̂0."""
+        x_prev = √ᾱ_prev·clip(x̂0) + √(1−ᾱ_prev)·x̂0. The alphas may be tensors broadcastable against x
+        (a batch at different steps: distillation's teacher solve)."""
         sched, c = self.noise_scheduler, self.config
         if alphas is None:
             return sched.step(model_out, int(sched.timesteps[i]), x).prev_sample
@@ -200,9 +254,9 @@ class DiffusionPolicy(nn.Module):
         B = obs["point_cloud"].shape[0]
         cond = self.encode_obs(obs)
         x = self.initial_noise(B, noise, generator)
-        alphas = self.ddim_alphas()
+        table, renoise = self.sampling_table(), self.sampling_noise(x)
         for i, t in enumerate(self.noise_scheduler.timesteps.tolist()):
-            x = self.ddim_update(self.model(x, torch.full((B,), t, device=self.device), cond), i, x, alphas)
+            x = self.sampling_step(self.model(x, torch.full((B,), t, device=self.device), cond), i, x, table, renoise)
         return self.normalizer.unnormalize("action", x)
 
     def initial_noise(self, batch: int, noise: Tensor | None = None,

@@ -46,7 +46,8 @@ def make_sampler(policy: DiffusionPolicy, backend: str = "torch", precision: str
 
 
 class FastSampler:
-    """The same DDIM sampling as :meth:`DiffusionPolicy.predict_trajectory`, with less work per chunk.
+    """The same sampling as :meth:`DiffusionPolicy.predict_trajectory` (DDIM at the policy's step count and
+    spacing, or LCM for a distilled policy), with less work per chunk.
 
     The timestep embeddings of all inference steps and every block's FiLM scale and bias for all of them
     are computed up front in one batched matmul per block (the condition is fixed during sampling, only
@@ -62,8 +63,16 @@ class FastSampler:
         model = policy.model
         self.films = [blk.film for blk in model.residual_blocks()]
         self.body = torch.compile(model.forward_with_cond, dynamic=False) if compile else model.forward_with_cond
-        self.timesteps = policy.noise_scheduler.timesteps.tolist()
-        self.alphas = policy.ddim_alphas()
+        self._scheduler = None
+        self._schedule()
+
+    def _schedule(self) -> None:
+        # the policy's step count or spacing may change after the sampler is made (policy.set_sampling)
+        sched = self.policy.noise_scheduler
+        if sched is not self._scheduler or sched.timesteps.tolist() != self.timesteps:
+            self._scheduler = sched
+            self.timesteps = sched.timesteps.tolist()
+            self.table = self.policy.sampling_table()
 
     @torch.no_grad()
     def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,
@@ -77,11 +86,12 @@ class FastSampler:
         """Checked observations (B, To, P, C), (B, To, Ds) and noise (B, T, Da) → unnormalised trajectory.
         Subclasses may run :meth:`denoise_step` elsewhere (in onnxruntime or OpenVINO)."""
         pol = self.policy
+        self._schedule()
         feats = pol.encode_obs({"point_cloud": point_cloud, "agent_pos": agent_pos})  # (B, F)
         films = self.film_table(feats)
-        x = noise
+        x, renoise = noise, pol.sampling_noise(noise)
         for i in range(len(self.timesteps)):
-            x = pol.ddim_update(self.denoise_step(x, films[i]), i, x, self.alphas)
+            x = pol.sampling_step(self.denoise_step(x, films[i]), i, x, self.table, renoise)
         return pol.normalizer.unnormalize("action", x)
 
     def film_table(self, feats: Tensor) -> Tensor:
