@@ -41,14 +41,7 @@ install: $(VENV)/.installed
 # A single-node SLURM runs for the sweep tests (scripts/slurm-local.sh, needs root; started here and stopped after,
 # even when tests fail; one already running is left as it is). Where it cannot start they skip, except under CI.
 test: install
-	@own=0; require=; \
-	if bash scripts/slurm-local.sh status >/dev/null 2>&1; then require=1; \
-	elif bash scripts/slurm-local.sh start; then own=1; require=1; \
-	elif [ -n "$${CI:-}" ]; then echo "CI: the local SLURM must start for the sweep tests" >&2; exit 1; \
-	else echo "no local SLURM: its tests will skip"; fi; \
-	if [ -n "$$require" ] && [ -z "$${SLURM_CONF:-}" ]; then eval "$$(bash scripts/slurm-local.sh env)"; fi; \
-	MAMBA_POLICY_REQUIRE_SLURM=$$require $(PY) -m pytest -q; rc=$$?; \
-	if [ $$own = 1 ]; then bash scripts/slurm-local.sh stop; fi; exit $$rc
+	bash scripts/run-tests.sh $(PY)
 
 quickstart: install
 	$(VENV)/bin/mamba-policy quickstart
