@@ -19,6 +19,7 @@ COMMAND_MODULES = (
     "mamba_policy.show",
     "mamba_policy.real.cli",
     "mamba_policy.train",
+    "mamba_policy.train.distill",
     "mamba_policy.evaluate",
     "mamba_policy.deploy.serve",
     "mamba_policy.quickstart",

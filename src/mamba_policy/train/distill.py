@@ -1,0 +1,340 @@
+"""`mamba-policy distill`: consistency distillation of a trained policy into a few-step student (ManiCM's recipe).
+
+A DDIM teacher needs ten denoiser calls per action chunk; a consistency model maps any point of the
+teacher's probability-flow trajectory straight to its end, so one call suffices. The recipe
+(docs/few-step.md): the teacher and its observation encoder are frozen; the student (trained) and the
+target (an EMA of the student, decay 0.95 every step) start as copies of the teacher. Each sample draws a
+start time on the teacher's 10-step grid (t = 10·i + 9), noises the demonstration's actions to it, and
+the teacher takes one DDIM step to the previous grid point with the update it is evaluated with
+(:meth:`DiffusionPolicy.ddim_update`). The student's consistency output f = c_skip(t)·x_t + c_out(t)·x̂0
+at the start is pulled (MSE) towards the target's at the end, where c_skip(0) = 1 makes f the identity.
+
+The run directory, log, resume and checkpoints are those of ``train`` (:class:`RunLayout`, its logger and
+:mod:`.state`); the result, ``checkpoints/last``, is an ordinary checkpoint (the target's weights) whose
+config samples with ``sampler="lcm"`` at ``--steps`` steps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from omegaconf import OmegaConf
+
+from ..config import PolicyConfig
+from ..fileio import atomic_write_text
+from ..layout import RunLayout
+from ..sampling import consistency_scalings
+from .config import default_data_path
+from .loop import _Logger, make_ema, make_optimizer, sr_k
+from .state import Progress, load_training_state, save_checkpoint
+
+
+@dataclass
+class DistillConfig:
+    """Optimisation settings of a distillation (defaults: ManiCM's, docs/few-step.md)."""
+
+    seed: int = 0
+    epochs: int = 3000
+    max_steps: Optional[int] = None  # stop after this many optimizer steps (the schedule spans them)
+    batch_size: int = 128
+    lr: float = 5.0e-5
+    betas: list[float] = field(default_factory=lambda: [0.95, 0.999])
+    eps: float = 1.0e-8
+    weight_decay: float = 1.0e-6
+    lr_scheduler: str = "cosine"
+    warmup_steps: int = 500
+    grad_clip: float = 1.0
+    ema_decay: float = 0.95  # the target network, every step
+    grid_steps: int = 10  # the teacher's DDIM grid the start times lie on
+    eval_every: int = 0  # epochs; 0 = no evaluation while distilling
+    eval_episodes: int = 20
+    eval_envs: int = 1
+    eval_seed: int = 0
+    eval_at_end: bool = False
+    checkpoint_every: int = 200  # epochs
+    log_every: int = 10  # optimizer steps
+    val_ratio: float = 0.02
+    max_train_episodes: Optional[int] = 90
+    threads: Optional[int] = None
+    progress: bool = True
+
+
+@dataclass
+class DistillRun:
+    """What a distillation run is, stored as its run.json."""
+
+    teacher: str
+    teacher_sha256: str
+    task: str
+    data: str
+    student: PolicyConfig
+    distill: DistillConfig = field(default_factory=DistillConfig)
+
+
+def student_config(teacher: PolicyConfig, steps: int, grid_steps: int = 10) -> PolicyConfig:
+    """The teacher's config, sampling as a consistency model with ``steps`` steps on the distillation grid."""
+    if teacher.sampler != "ddim":
+        raise ValueError(f"the teacher must sample with DDIM, not {teacher.sampler!r} (it is distilled already)")
+    if teacher.num_train_timesteps % grid_steps:
+        raise ValueError(f"grid_steps {grid_steps} must divide num_train_timesteps {teacher.num_train_timesteps}")
+    config = dataclasses.replace(teacher, sampler="lcm", num_inference_steps=steps, lcm_grid_steps=grid_steps)
+    from ..sampling import make_scheduler
+
+    make_scheduler(config)  # refuses a step count the grid does not hold
+    return config
+
+
+def consistency_output(policy, x: torch.Tensor, t: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    """f(x_t, t) = c_skip(t)·x_t + c_out(t)·x̂0(x_t, t), unclipped (the sampler clips x̂0)."""
+    a_t = policy.noise_scheduler.alphas_cumprod.to(x.device)[t].view(-1, 1, 1)
+    c_skip, c_out = consistency_scalings(t.to(x.dtype).view(-1, 1, 1))
+    return c_skip * x + c_out * policy.predicted_x0(policy.model(x, t, cond), x, a_t)
+
+
+def consistency_loss(student, target, teacher, batch: dict, grid_steps: int = 10) -> torch.Tensor:
+    """The distillation loss on a batch of windows; draws grid indices and noise from torch's global RNG."""
+    obs = teacher.check_obs(batch, exact=False)
+    x0 = teacher.normalizer.normalize("action", batch["action"].to(teacher.device, torch.float32))
+    B, k = x0.shape[0], teacher.config.num_train_timesteps // grid_steps
+    t = torch.randint(0, grid_steps, (B,)).to(x0.device) * k + (k - 1)
+    t_end = (t - k).clamp(min=0)
+    x_t = teacher.noise_scheduler.add_noise(x0, torch.randn_like(x0), t)
+    acp = teacher.noise_scheduler.alphas_cumprod.to(x0.device)
+    with torch.no_grad():
+        cond = teacher.encode_obs(obs)
+        # one teacher DDIM step from t to the previous grid point, per sample, with its own update
+        alphas = [(acp[t].view(-1, 1, 1), acp[t_end].view(-1, 1, 1))]
+        x_end = teacher.ddim_update(teacher.model(x_t, t, cond), 0, x_t, alphas)
+        goal = consistency_output(target, x_end, t_end, cond)
+    return F.mse_loss(consistency_output(student, x_t, t, cond), goal)
+
+
+@torch.no_grad()
+def sync_target(ema, target) -> None:
+    """The EMA's weights into the target network, in place with version bumps: EMAModel.copy_to writes
+    through ``.data``, which the fast paths' inference weight cache (nn.fast.common) cannot see."""
+    for p, s in zip(target.parameters(), ema.shadow_params):
+        p.copy_(s)
+
+
+def teacher_data(teacher_ckpt: Path, task: str, num_points: int) -> Path:
+    """The demonstrations the teacher was trained on: its run's run.json, else the task's default path."""
+    spec = RunLayout(Path(teacher_ckpt).parent.parent).run_spec
+    if spec.is_file():
+        data = json.loads(spec.read_text()).get("data")
+        if data:
+            return Path(data)
+    return default_data_path(task, num_points)
+
+
+def make_run(teacher_ckpt: str | os.PathLike, steps: int = 1, overrides: list[str] = (),
+             data: str | None = None) -> DistillRun:
+    from ..deploy.server import checkpoint_sha256
+    from ..policy import DiffusionPolicy
+
+    bad = [o for o in overrides if "=" not in o]
+    if bad:
+        raise ValueError(f"overrides must look like key=value (e.g. lr=1e-4, max_steps=2000), got {bad}")
+    try:
+        cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(DistillConfig),
+                                                  OmegaConf.from_dotlist(list(overrides))))
+    except Exception as err:  # omegaconf's own error types
+        raise ValueError(f"invalid distillation setting: {err}") from None
+    teacher = DiffusionPolicy.from_pretrained(teacher_ckpt)
+    c = teacher.config
+    if c.task is None:
+        raise ValueError(f"{teacher_ckpt} does not say which task it was trained on")
+    path = Path(data) if data else teacher_data(Path(teacher_ckpt), c.task, c.num_points)
+    return DistillRun(str(teacher_ckpt), checkpoint_sha256(teacher_ckpt), c.task, str(path),
+                      student_config(c, steps, cfg.grid_steps), cfg)
+
+
+def run_from_dict(d: dict) -> DistillRun:
+    return DistillRun(d["teacher"], d["teacher_sha256"], d["task"], d["data"], PolicyConfig.from_dict(d["student"]),
+                      OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(DistillConfig), d["distill"])))
+
+
+def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
+            stop_after_epochs: int | None = None) -> dict:
+    """Distil (or resume) a run; returns a summary. ``stop_after_epochs`` ends early (tests, budgets)."""
+    from diffusers.optimization import get_scheduler
+    from tqdm.auto import tqdm
+
+    from ..allocator import keep_freed_memory
+    from ..data.dataset import WindowSpec, make_datasets
+    from ..deploy.server import checkpoint_sha256
+    from ..policy import DiffusionPolicy
+
+    t_start = time.perf_counter()
+    cfg, sc = run.distill, run.student
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    keep_freed_memory()
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    run_dir = Path(run_dir)
+    layout = RunLayout(run_dir)
+    if checkpoint_sha256(run.teacher) != run.teacher_sha256:
+        raise ValueError(f"the teacher {run.teacher} changed since this run started (its sha256 differs)")
+    teacher = DiffusionPolicy.from_pretrained(run.teacher, map_location=device).eval().requires_grad_(False)
+    train_set, _ = make_datasets(run.data, WindowSpec(sc.horizon, sc.n_obs_steps, sc.n_action_steps),
+                                 cfg.val_ratio, cfg.max_train_episodes, sc.use_pc_color)
+    shapes = train_set.shapes
+    if shapes["agent_pos"] != (sc.state_dim,) or shapes["action"] != (sc.action_dim,):
+        raise ValueError(f"{run.data}: state/action sizes {shapes['agent_pos']}/{shapes['action']} do not match "
+                         f"the teacher's ({sc.state_dim}/{sc.action_dim})")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if not resume:
+        atomic_write_text(layout.run_spec, json.dumps(dataclasses.asdict(run), indent=2))
+    say = (lambda *a: print(*a, flush=True))
+
+    torch.manual_seed(cfg.seed)
+    student = DiffusionPolicy(sc, teacher.normalizer).to(device)
+    student.load_state_dict(teacher.state_dict())
+    student.encoder.requires_grad_(False)  # frozen: the condition is the teacher's
+    target = DiffusionPolicy(sc, teacher.normalizer).to(device).eval().requires_grad_(False)
+    target.load_state_dict(teacher.state_dict())
+    trained = [p for p in student.parameters() if p.requires_grad]
+    optimizer = make_optimizer(trained, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps,
+                               weight_decay=cfg.weight_decay)
+    n_windows = len(train_set)
+    total_steps = math.ceil(n_windows / cfg.batch_size) * cfg.epochs
+    if cfg.max_steps is not None:
+        total_steps = min(total_steps, cfg.max_steps)
+    scheduler = get_scheduler(cfg.lr_scheduler, optimizer, num_warmup_steps=cfg.warmup_steps,
+                              num_training_steps=total_steps)
+    # a constant decay from the first step (update_after_step=-1 skips EMAModel's copy-at-step-1 rule)
+    ema = make_ema(student.parameters(), decay=cfg.ema_decay, min_decay=cfg.ema_decay, update_after_step=-1,
+                   use_ema_warmup=False)
+    progress = Progress()
+    if resume:
+        progress = load_training_state(layout.last, student, optimizer, scheduler, ema)
+        sync_target(ema, target)
+        say(f"resumed {run_dir} at epoch {progress.epoch}, step {progress.step}")
+    logger = _Logger(layout, True)
+
+    def evaluate_now(epoch: int) -> bool:
+        from ..evaluate import DiffusionChunkPolicy, rollout
+
+        res, _ = rollout(DiffusionChunkPolicy(target), run.task, cfg.eval_episodes, envs=cfg.eval_envs,
+                         seed=cfg.eval_seed, num_points=sc.num_points, progress=False)
+        progress.eval_history.append({"epoch": epoch, "step": progress.step, "success_rate": res.success_rate,
+                                      "episodes": len(res.per_episode), "eval_seconds": res.seconds})
+        logger.log(progress.step, epoch=epoch, eval_success=res.success_rate)
+        say(f"epoch {epoch} step {progress.step}: success {res.success_rate:.0%}")
+        better = res.success_rate > progress.best_success
+        progress.best_success = max(progress.best_success, res.success_rate)
+        return better
+
+    bar = tqdm(total=total_steps, initial=progress.step, desc=f"distill {sc.name} on {run.task}",
+               disable=not cfg.progress, dynamic_ncols=True)
+    first_epoch, steps_at_start, seconds_at_start = progress.epoch, progress.step, progress.train_seconds
+    done = progress.step >= total_steps
+    epoch = progress.epoch
+    while not done and epoch < cfg.epochs:
+        t_epoch = time.perf_counter()
+        student.train()
+        order = np.random.default_rng([cfg.seed, epoch]).permutation(n_windows)
+        for start in range(0, n_windows, cfg.batch_size):
+            batch = train_set.get_batch(order[start:start + cfg.batch_size])
+            if device.type != "cpu":
+                batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+            loss = consistency_loss(student, target, teacher, batch, cfg.grid_steps)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(trained, cfg.grad_clip)
+            optimizer.step()
+            scheduler.step()
+            optimizer.zero_grad(set_to_none=True)
+            ema.step(student.parameters())
+            sync_target(ema, target)
+            progress.step += 1
+            bar.update(1)
+            if progress.step % cfg.log_every == 0 or progress.step == total_steps:
+                elapsed = progress.train_seconds - seconds_at_start + time.perf_counter() - t_epoch
+                rate = (progress.step - steps_at_start) / max(1e-9, elapsed)
+                lr, value = scheduler.get_last_lr()[0], float(loss.detach())
+                bar.set_postfix(loss=f"{value:.5f}", lr=f"{lr:.2e}", steps_s=f"{rate:.2f}")
+                logger.log(progress.step, loss=value, lr=lr, grad_norm=float(grad_norm), epoch=epoch,
+                           steps_per_s=rate)
+            if progress.step >= total_steps:
+                done = True
+                break
+        progress.train_seconds += time.perf_counter() - t_epoch
+        epoch += 1
+        progress.epoch = epoch
+        stopping = stop_after_epochs is not None and epoch - first_epoch >= stop_after_epochs
+        final = done or epoch >= cfg.epochs or stopping
+        improved = False
+        if cfg.eval_every and (epoch % cfg.eval_every == 0 or (final and cfg.eval_at_end)):
+            improved = evaluate_now(epoch)
+        if (cfg.checkpoint_every and epoch % cfg.checkpoint_every == 0) or final or improved:
+            save_checkpoint(layout.last, student, target, optimizer, scheduler, ema, progress, with_state=True)
+            if improved or not cfg.eval_every:
+                save_checkpoint(layout.best, student, target, optimizer, scheduler, ema, progress, with_state=False)
+        if stopping:
+            break
+    bar.close()
+    logger.close()
+    summary = {"run_dir": str(run_dir), "teacher": run.teacher, "steps": progress.step, "epochs": progress.epoch,
+               "sampling_steps": sc.num_inference_steps, "eval_history": progress.eval_history,
+               **{f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)},
+               "train_seconds": progress.train_seconds, "wall_seconds": time.perf_counter() - t_start,
+               "checkpoint": str(layout.last)}
+    atomic_write_text(layout.summary, json.dumps(summary, indent=2))
+    return summary
+
+
+# ------------------------------------------------------------------------------------------------ the command
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.resume:
+        run_dir = Path(args.resume)
+        layout = RunLayout(run_dir)
+        if not layout.run_spec.is_file():
+            raise FileNotFoundError(f"{run_dir} is not a run directory (no {RunLayout.RUN_SPEC})")
+        run = run_from_dict(json.loads(layout.run_spec.read_text()))
+        started = layout.state_dir(layout.last).is_dir()
+        if not started:
+            print(f"{run_dir} has no checkpoint yet: starting it from the beginning", file=sys.stderr)
+        summary = distill(run, run_dir, resume=started)
+    else:
+        if not args.teacher:
+            raise ValueError("give the teacher checkpoint (or --resume RUN_DIR)")
+        run = make_run(args.teacher, args.steps, args.overrides, args.data)
+        run_dir = Path(args.out) if args.out else (
+            Path("runs") / f"{run.task.replace('/', '_')}_{run.student.name}_lcm{args.steps}_seed{run.distill.seed}")
+        if RunLayout(run_dir).run_spec.exists():
+            raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
+        summary = distill(run, run_dir)
+    print(json.dumps({k: v for k, v in summary.items() if k != "eval_history"}, indent=2))
+    return 0
+
+
+def add_cli(sub) -> None:
+    p = sub.add_parser(
+        "distill", help="distil a trained policy into a few-step consistency policy",
+        description="Consistency distillation (ManiCM's recipe) of a trained checkpoint: frozen teacher and "
+        "encoder, one teacher DDIM step between points of its 10-step grid, an EMA target, AdamW lr 5e-5 with "
+        "warm-up and cosine decay. Writes a run directory like `train` (checkpoints/last is the student, an "
+        "ordinary checkpoint that samples in --steps steps). Overrides: lr=1e-4, max_steps=2000, epochs=300, "
+        "batch_size=64, warmup_steps=100, ema_decay=0.95, checkpoint_every=50, eval_every=50.",
+    )
+    p.add_argument("teacher", nargs="?", help="the teacher's checkpoint directory, e.g. runs/<run>/checkpoints/last")
+    p.add_argument("--steps", type=int, default=1, help="sampling steps of the student, 1 to 10 (default 1)")
+    p.add_argument("--data", help="demonstrations (zarr); default: the teacher run's")
+    p.add_argument("--out", help="run directory (default runs/<task>_<policy>_lcm<steps>_seed<seed>)")
+    p.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped distillation from its last checkpoint")
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="distillation settings")
+    p.set_defaults(func=_run)
