@@ -133,7 +133,7 @@ def test_bad_training_input_is_a_clear_error(mutate, message):
 def test_prediction_needs_exactly_the_observation_steps():
     policy = make_policy().eval()
     obs = {k: v[:, :3] for k, v in make_batch().items() if k != "action"}
-    with pytest.raises(ValueError, match=r"\(B, 2, P, 3\+\)"):
+    with pytest.raises(ValueError, match=r"\(B, 2, P, 3 or 6\)"):
         policy.predict_action_chunk(obs)
 
 

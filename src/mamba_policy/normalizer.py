@@ -61,22 +61,43 @@ class LinearNormalizer(nn.Module):
     def stats(self, key: str) -> dict[str, Tensor]:
         return {s: self._get(key, s) for s in ("min", "max", "mean", "std", "scale", "offset")}
 
+    def check(self, dims: Mapping[str, int], where: str) -> None:
+        """Raise ValueError naming ``where`` and the key unless every key of ``dims`` has finite
+        statistics of that length and a non-zero scale (a zero or NaN scale makes every action NaN)."""
+        for key, dim in dims.items():
+            if key not in self.keys:
+                raise ValueError(f"{where}: normalizer has no statistics for {key!r} (has: {self.keys})")
+            for stat in ("scale", "offset", "min", "max", "mean", "std"):
+                name = f"{key}__{stat}"
+                if name not in self._buffers:
+                    if stat in ("scale", "offset"):
+                        raise ValueError(f"{where}: normalizer lacks {name}")
+                    continue
+                value = self._buffers[name]
+                if tuple(value.shape) != (dim,):
+                    raise ValueError(f"{where}: normalizer {name} has shape {tuple(value.shape)}, "
+                                     f"expected ({dim},)")
+                if not torch.isfinite(value).all():
+                    raise ValueError(f"{where}: normalizer {name} contains NaN or inf")
+            if (self._buffers[f"{key}__scale"] == 0).any():
+                raise ValueError(f"{where}: normalizer {key}__scale has a zero entry (actions would be inf/NaN)")
+
     # flat tensors for safetensors; the key list is recoverable from the names
     def to_tensors(self) -> dict[str, Tensor]:
         return {name: buf.contiguous().cpu() for name, buf in self._buffers.items()}
 
     @classmethod
-    def from_tensors(cls, tensors: Mapping[str, Tensor]) -> "LinearNormalizer":
+    def from_tensors(cls, tensors: Mapping[str, Tensor], where: str = "normalizer file") -> "LinearNormalizer":
         norm = cls()
         grouped: dict[str, dict[str, Tensor]] = {}
         for name, value in tensors.items():
             key, sep, stat = name.rpartition("__")
             if not sep:
-                raise ValueError(f"normalizer file has an unexpected tensor {name!r}")
+                raise ValueError(f"{where} has an unexpected tensor {name!r}")
             grouped.setdefault(key, {})[stat] = value
         for key, stats in grouped.items():
             missing = {"scale", "offset"} - stats.keys()
             if missing:
-                raise ValueError(f"normalizer file lacks {sorted(missing)} for key {key!r}")
+                raise ValueError(f"{where} lacks {sorted(missing)} for key {key!r}")
             norm._set(key, **stats)
         return norm

@@ -44,23 +44,48 @@ def _as_float_tensor(name: str, value: Any, device: torch.device) -> Tensor:
     return value.to(device=device, dtype=torch.float32)
 
 
+BETA_SCHEDULES = ("linear", "scaled_linear", "squaredcos_cap_v2")
+
+
+def check_policy_config(config: PolicyConfig) -> None:
+    """Raise ValueError naming the setting when ``config`` cannot make a working policy; run before any
+    work (collecting, loading data), so a bad override is not found an hour later."""
+    c = config
+    if c.state_dim is None or c.action_dim is None:
+        raise ValueError("PolicyConfig needs state_dim and action_dim: load it with task=... "
+                         "(e.g. load_policy_config('mamba_policy', task='metaworld/assembly'))")
+    positive = {"state_dim": c.state_dim, "action_dim": c.action_dim, "num_points": c.num_points,
+                "encoder_output_dim": c.encoder_output_dim, "diffusion_step_embed_dim": c.diffusion_step_embed_dim,
+                "num_train_timesteps": c.num_train_timesteps, "num_inference_steps": c.num_inference_steps}
+    for name, value in positive.items():
+        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+            raise ValueError(f"policy.{name} must be a positive integer, got {value!r}")
+    for name, dims in (("down_dims", c.down_dims), ("state_mlp", c.state_mlp)):
+        if not dims or any(isinstance(d, bool) or not isinstance(d, int) or d <= 0 for d in dims):
+            raise ValueError(f"policy.{name} must be a non-empty list of positive integers, got {list(dims)}")
+    T, To, Ta = c.horizon, c.n_obs_steps, c.n_action_steps
+    if not (1 <= To <= T and Ta >= 1 and To - 1 + Ta <= T):
+        raise ValueError(f"need 1 ≤ n_obs_steps ≤ horizon and n_obs_steps−1+n_action_steps ≤ horizon; "
+                         f"got horizon {T}, n_obs_steps {To}, n_action_steps {Ta}")
+    multiple = 2 ** (len(c.down_dims) - 1)
+    if T % multiple:
+        raise ValueError(f"horizon {T} must be divisible by {multiple} for {len(c.down_dims)} UNet levels")
+    if c.prediction_type not in ("sample", "epsilon"):
+        raise ValueError(f"prediction_type must be 'sample' or 'epsilon', got {c.prediction_type!r}")
+    if c.num_inference_steps > c.num_train_timesteps:
+        raise ValueError(f"policy.num_inference_steps ({c.num_inference_steps}) cannot exceed "
+                         f"policy.num_train_timesteps ({c.num_train_timesteps})")
+    if c.beta_schedule not in BETA_SCHEDULES:
+        raise ValueError(f"policy.beta_schedule must be one of {', '.join(BETA_SCHEDULES)}, got {c.beta_schedule!r}")
+
+
 class DiffusionPolicy(nn.Module):
     def __init__(self, config: PolicyConfig, normalizer: LinearNormalizer | None = None, fast: bool = True) -> None:
         """``fast=False`` keeps the plain modules of ``nn`` (the reference math, e.g. to count FLOPs);
         the default switches on their CPU fast paths (``nn.fast``), which compute the same values."""
         super().__init__()
-        if config.state_dim is None or config.action_dim is None:
-            raise ValueError("PolicyConfig needs state_dim and action_dim: load it with task=... "
-                             "(e.g. load_policy_config('mamba_policy', task='metaworld/assembly'))")
-        T, To, Ta = config.horizon, config.n_obs_steps, config.n_action_steps
-        if not (1 <= To <= T and Ta >= 1 and To - 1 + Ta <= T):
-            raise ValueError(f"need 1 ≤ n_obs_steps ≤ horizon and n_obs_steps−1+n_action_steps ≤ horizon; "
-                             f"got horizon {T}, n_obs_steps {To}, n_action_steps {Ta}")
-        multiple = 2 ** (len(config.down_dims) - 1)
-        if T % multiple:
-            raise ValueError(f"horizon {T} must be divisible by {multiple} for {len(config.down_dims)} UNet levels")
-        if config.prediction_type not in ("sample", "epsilon"):
-            raise ValueError(f"prediction_type must be 'sample' or 'epsilon', got {config.prediction_type!r}")
+        check_policy_config(config)
+        To = config.n_obs_steps
         self.config = config
         self.encoder = DP3Encoder(config.state_dim, config.encoder_output_dim, tuple(config.state_mlp),
                                   use_pc_color=config.use_pc_color)
@@ -182,6 +207,8 @@ class DiffusionPolicy(nn.Module):
         c, device = self.config, self.device
         if min_steps is None:
             min_steps = c.n_obs_steps
+        if not isinstance(obs, Mapping):
+            raise ValueError(f"observation must be a dict with 'point_cloud' and 'agent_pos', got {type(obs).__name__}")
         missing = [k for k in OBS_KEYS if k not in obs]
         if missing:
             raise ValueError(f"observation is missing key(s) {missing}; expected 'point_cloud' (B, To, P, "
@@ -190,8 +217,10 @@ class DiffusionPolicy(nn.Module):
         pos = _as_float_tensor("agent_pos", obs["agent_pos"], device)
         steps = f"{c.n_obs_steps}" if exact else f"≥{min_steps}"
         channels = 6 if c.use_pc_color else 3
-        if pc.dim() != 4 or pc.shape[-1] < channels or (exact and pc.shape[1] != min_steps) or pc.shape[1] < min_steps:
-            raise ValueError(f"point_cloud must have shape (B, {steps}, P, {channels}+), got {tuple(pc.shape)}")
+        if (pc.dim() != 4 or pc.shape[-1] not in (channels, 6) or (exact and pc.shape[1] != min_steps)
+                or pc.shape[1] < min_steps or pc.shape[0] == 0 or pc.shape[2] == 0):
+            raise ValueError(f"point_cloud must have shape (B, {steps}, P, {channels if channels == 6 else '3 or 6'})"
+                             f" with B, P ≥ 1, got {tuple(pc.shape)}")
         if (pos.dim() != 3 or pos.shape[-1] != c.state_dim or pos.shape[:2] != pc.shape[:2]):
             raise ValueError(f"agent_pos must have shape ({pc.shape[0]}, {pc.shape[1]}, {c.state_dim}) to match "
                              f"point_cloud {tuple(pc.shape)}, got {tuple(pos.shape)}")
@@ -257,17 +286,26 @@ class DiffusionPolicy(nn.Module):
         table, renoise = self.sampling_table(), self.sampling_noise(x)
         for i, t in enumerate(self.noise_scheduler.timesteps.tolist()):
             x = self.sampling_step(self.model(x, torch.full((B,), t, device=self.device), cond), i, x, table, renoise)
-        return self.normalizer.unnormalize("action", x)
+        actions = self.normalizer.unnormalize("action", x)
+        if not torch.isfinite(actions).all():
+            raise ValueError("the policy produced NaN or inf actions: its weights or normalizer are broken "
+                             "(DiffusionPolicy.from_pretrained checks a saved checkpoint)")
+        return actions
 
     def initial_noise(self, batch: int, noise: Tensor | None = None,
                       generator: torch.Generator | None = None) -> Tensor:
         """The sampler's starting point: the given noise (checked) or a fresh draw, (B, T, Da) float32."""
         shape = (batch, self.config.horizon, self.config.action_dim)
+        if generator is not None and not isinstance(generator, torch.Generator):
+            raise ValueError(f"generator must be a torch.Generator, got {type(generator).__name__}")
         if noise is None:
             noise = torch.randn(shape, generator=generator, device=self.device if generator is None else "cpu")
-        elif tuple(noise.shape) != shape:
+        noise = _as_float_tensor("noise", noise, self.device)
+        if tuple(noise.shape) != shape:
             raise ValueError(f"noise must have shape {shape}, got {tuple(noise.shape)}")
-        return _as_float_tensor("noise", noise, self.device)
+        if not torch.isfinite(noise).all():
+            raise ValueError("noise contains NaN or inf")
+        return noise
 
     def predict_action_chunk(self, obs: Mapping[str, Any], noise: Tensor | None = None,
                              generator: torch.Generator | None = None) -> Tensor:
@@ -288,6 +326,8 @@ class DiffusionPolicy(nn.Module):
         obs: point_cloud (P, 3) or (B, P, 3), agent_pos (Ds,) or (B, Ds). After ``reset`` the first
         observation is repeated to fill the history, as DP3's multi-step wrapper does.
         """
+        if not isinstance(obs, Mapping):
+            raise ValueError(f"observation must be a dict with 'point_cloud' and 'agent_pos', got {type(obs).__name__}")
         missing = [k for k in OBS_KEYS if k not in obs]
         if missing:
             raise ValueError(f"observation is missing key(s) {missing}")
@@ -299,6 +339,12 @@ class DiffusionPolicy(nn.Module):
         if pc.dim() != 3 or pos.dim() != 2:
             raise ValueError(f"select_action takes one step: point_cloud (P, 3) or (B, P, 3) and agent_pos (Ds,) "
                              f"or (B, Ds); got {tuple(pc.shape)} and {tuple(pos.shape)}")
+        # Checked before it joins the history: a rejected step must not poison the next ones.
+        step = self.check_obs({"point_cloud": pc.unsqueeze(1), "agent_pos": pos.unsqueeze(1)}, min_steps=1)
+        pc, pos = step["point_cloud"][:, 0], step["agent_pos"][:, 0]
+        if self._obs_history and self._obs_history[-1][0].shape != pc.shape:
+            raise ValueError(f"observation shape {tuple(pc.shape)} differs from the previous step's "
+                             f"{tuple(self._obs_history[-1][0].shape)} (batch or points changed); call reset() first")
         if not self._obs_history:
             for _ in range(self.config.n_obs_steps - 1):
                 self._obs_history.append((pc, pos))
@@ -344,21 +390,46 @@ class DiffusionPolicy(nn.Module):
         for name in ("config.json", "model.safetensors", "normalizer.safetensors"):
             if not (root / name).is_file():
                 raise FileNotFoundError(f"{root} is not a policy checkpoint: {name} is missing")
+        where = root / "config.json"
         try:
-            meta = json.loads((root / "config.json").read_text())
+            meta = json.loads(where.read_text())
+            version = meta.get("format_version") if isinstance(meta, dict) else None
+            if version != CHECKPOINT_FORMAT:
+                raise ValueError(f"unknown format_version {version!r} (this version reads {CHECKPOINT_FORMAT})")
             config = PolicyConfig.from_dict(meta["policy"])
-        except (json.JSONDecodeError, KeyError, ValueError) as err:
-            raise ValueError(f"{root / 'config.json'} is not a valid policy config: {err}") from None
+            check_policy_config(config)
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"{where} is not a valid policy config: {_one_line(err)}") from None
         try:
-            normalizer = LinearNormalizer.from_tensors(load_file(str(root / "normalizer.safetensors")))
+            tensors = load_file(str(root / "normalizer.safetensors"))
             state = load_file(str(root / "model.safetensors"), device=str(map_location))
         except (SafetensorError, OSError) as err:
             raise ValueError(f"{root}: cannot read safetensors file: {err}") from None
+        normalizer = LinearNormalizer.from_tensors(tensors, where=str(root / "normalizer.safetensors"))
+        normalizer.check({"point_cloud": 6 if config.use_pc_color else 3, "agent_pos": config.state_dim,
+                          "action": config.action_dim}, str(root / "normalizer.safetensors"))
         policy = cls(config, normalizer, fast=fast)
-        result = policy.load_state_dict(state, strict=False)
-        missing = [k for k in result.missing_keys if not k.startswith("normalizer.")]
-        if missing or result.unexpected_keys:
-            raise ValueError(f"{root / 'model.safetensors'} does not match the config: "
-                             f"missing {missing[:5]}, unexpected {result.unexpected_keys[:5]}")
+        check_state(policy, state, root / "model.safetensors")
+        policy.load_state_dict(state, strict=False)
         return policy.to(map_location)
 
+
+def check_state(policy: nn.Module, state: Mapping[str, Tensor], where: Path | str) -> None:
+    """One line naming the first tensor of ``state`` (weights saved without the normalizer) that is
+    missing, unexpected, of another shape than ``policy``'s, or not finite."""
+    expected = {k: v for k, v in policy.state_dict().items() if not k.startswith("normalizer.")}
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    if missing or unexpected:
+        raise ValueError(f"{where} does not match the config: missing {missing[:5]}, unexpected {unexpected[:5]}")
+    for name, want in expected.items():
+        got = state[name]
+        if tuple(got.shape) != tuple(want.shape):
+            raise ValueError(f"{where}: tensor {name} has shape {tuple(got.shape)} but the config makes "
+                             f"{tuple(want.shape)}")
+        if got.is_floating_point() and not torch.isfinite(got).all():
+            raise ValueError(f"{where}: tensor {name} contains NaN or inf")
+
+
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split()) or type(err).__name__

@@ -7,6 +7,7 @@ import json
 import sys
 from pathlib import Path
 
+from ..fileio import recover_leftovers
 from ..layout import RunLayout
 
 
@@ -15,11 +16,20 @@ def _run(args: argparse.Namespace) -> int:
     from .loop import train
 
     if args.resume:
+        given = [f"--{n.replace('_', '-')}" for n in ("task", "policy", "train_preset", "data", "out")
+                 if getattr(args, n) is not None] + list(args.overrides)
+        if given:
+            raise ValueError(f"--resume continues the run exactly as it was configured (its run.json); "
+                             f"{', '.join(given)} would be ignored: drop them, or start a new run with --out")
         run_dir = Path(args.resume)
         layout = RunLayout(run_dir)
         if not layout.run_spec.is_file():
             raise FileNotFoundError(f"{run_dir} is not a run directory (no {RunLayout.RUN_SPEC})")
-        run = run_config_from_dict(json.loads(layout.run_spec.read_text()))
+        try:
+            run = run_config_from_dict(json.loads(layout.run_spec.read_text()))
+        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as err:
+            raise ValueError(f"{layout.run_spec} is damaged: {' '.join(str(err).split())[:300]}") from None
+        recover_leftovers(layout.last)
         if not layout.state_dir(layout.last).is_dir():
             print(f"{run_dir} has no checkpoint yet: starting it from the beginning", file=sys.stderr)
             summary = train(run, run_dir, resume=False)
@@ -28,7 +38,8 @@ def _run(args: argparse.Namespace) -> int:
     else:
         if not args.task:
             raise ValueError("--task is required (or --resume RUN_DIR)")
-        run = load_run_config(args.task, args.policy, args.train_preset, args.overrides, args.data, args.out)
+        run = load_run_config(args.task, args.policy or "mamba_policy", args.train_preset or "paper",
+                              args.overrides, args.data, args.out)
         run_dir = Path(args.out) if args.out else Path("runs") / f"{run.task.replace('/', '_')}_{run.preset}_seed{run.train.seed}"
         if RunLayout(run_dir).run_spec.exists():
             raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
@@ -46,9 +57,9 @@ def add_cli(sub) -> None:
         "Overrides address the policy (policy.down_dims=[64,128,256]) or the training loop (train.lr=3e-4, "
         "train.epochs=100, train.max_steps=2000, train.batch_size=64, train.eval_every=50).",
     )
-    p.add_argument("--policy", default="mamba_policy", help=f"policy preset: {', '.join(list_presets())}")
+    p.add_argument("--policy", help=f"policy preset (default mamba_policy): {', '.join(list_presets())}")
     p.add_argument("--task", help="task id, e.g. metaworld/assembly or adroit/door")
-    p.add_argument("--train-preset", default="paper", help="training preset: paper (3000 epochs), cpu, quickstart")
+    p.add_argument("--train-preset", help="training preset: paper (3000 epochs, the default), cpu, quickstart")
     p.add_argument("--data", help="demonstrations (zarr); default data/<suite>_<task>_<P>pts.zarr")
     p.add_argument("--out", help="run directory (default runs/<task>_<policy>_seed<seed>)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a killed run from its last checkpoint")

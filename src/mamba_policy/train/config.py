@@ -57,6 +57,53 @@ class RunConfig:
     train: TrainConfig = field(default_factory=TrainConfig)
 
 
+LR_SCHEDULERS = ("linear", "cosine", "cosine_with_restarts", "polynomial", "constant", "constant_with_warmup")
+# set from the task (and its demonstrations), so an override of them would be silently replaced
+TASK_SET = ("task", "state_dim", "action_dim")
+
+
+def check_train_config(cfg: TrainConfig) -> None:
+    """Raise ValueError naming the override when ``cfg`` would train nothing or break later; called
+    before any work (collecting demos, loading data)."""
+    def number(name: str, low: float, allow_none: bool = False, integer: bool = True, strict: bool = False) -> None:
+        value = getattr(cfg, name)
+        if value is None and allow_none:
+            return
+        kind = int if integer else (int, float)
+        ok = isinstance(value, kind) and not isinstance(value, bool) and (value > low if strict else value >= low)
+        if not ok:
+            bound = f"> {low}" if strict else f"≥ {low}"
+            raise ValueError(f"train.{name} must be {'an integer' if integer else 'a number'} {bound}, got {value!r}")
+
+    for name in ("epochs", "batch_size", "grad_accum", "log_every", "eval_episodes", "eval_envs", "demos",
+                 "collect_workers"):
+        number(name, 1)
+    number("max_steps", 1, allow_none=True)
+    number("max_train_episodes", 1, allow_none=True)
+    number("threads", 1, allow_none=True)
+    for name in ("eval_every", "checkpoint_every", "warmup_steps", "seed"):
+        number(name, 0)
+    number("lr", 0, integer=False, strict=True)
+    for name in ("eps", "weight_decay", "lr_min_ratio", "ema_inv_gamma", "ema_power"):
+        number(name, 0, integer=False)
+    if not 0 <= cfg.val_ratio < 1:
+        raise ValueError(f"train.val_ratio must be in [0, 1), got {cfg.val_ratio!r}")
+    if not 0 <= cfg.ema_max <= 1:
+        raise ValueError(f"train.ema_max must be in [0, 1], got {cfg.ema_max!r}")
+    if len(cfg.betas) != 2 or not all(0 <= b < 1 for b in cfg.betas):
+        raise ValueError(f"train.betas must be two numbers in [0, 1), got {list(cfg.betas)}")
+    if cfg.lr_scheduler not in LR_SCHEDULERS:
+        raise ValueError(f"train.lr_scheduler must be one of {', '.join(LR_SCHEDULERS)}, got {cfg.lr_scheduler!r}")
+
+
+def check_run_config(run: "RunConfig") -> None:
+    """Both halves of a run, checked before it does anything."""
+    from ..policy import check_policy_config
+
+    check_train_config(run.train)
+    check_policy_config(run.policy)
+
+
 def default_data_path(task: str, num_points: int) -> Path:
     suite, name = task.split("/", 1)
     return Path(os.environ.get("MAMBA_POLICY_DATA", "data")) / f"{suite}_{name}_{num_points}pts.zarr"
@@ -70,6 +117,9 @@ def load_run_config(task: str, preset: str, train_preset: str = "paper", overrid
     bad = [o for o in overrides if not o.startswith(("policy.", "train."))]
     if bad:
         raise ValueError(f"overrides must start with policy. or train., e.g. train.lr=3e-4; got {bad}")
+    ignored = [o for o in pol_over if o.split("=", 1)[0].strip() in TASK_SET]
+    if ignored:
+        raise ValueError(f"policy.{ignored[0]} cannot be overridden: {', '.join(TASK_SET)} come from --task")
     policy = load_policy_config(preset, pol_over, task=task)
     train: TrainConfig = load_preset("train", train_preset, train_over)
     return RunConfig(task=task, preset=preset, data=data, out=out, policy=policy, train=train)

@@ -20,9 +20,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..fileio import atomic_write_text
+from ..fileio import atomic_write_text, check_writable, recover_leftovers
 from ..layout import RunLayout
-from .config import RunConfig, default_data_path
+from .config import RunConfig, check_run_config, default_data_path
 from .state import Progress, load_training_state, save_checkpoint
 
 
@@ -93,6 +93,21 @@ def dataset_camera(path: Path) -> dict:
     return {k: attrs[k] for k in ("camera_config", "camera_config_hash") if k in attrs}
 
 
+def check_demos_match(train_set, run: RunConfig, data_path: Path) -> None:
+    """The demonstrations must be of the run's task (when the file says which) and of its sizes."""
+    pc, shapes = run.policy, train_set.shapes
+    stored = train_set.buffer.attrs.get("task_id")
+    if stored is not None and stored != run.task:
+        raise ValueError(f"{data_path} holds demonstrations of {stored}, not of --task {run.task}")
+    if shapes["agent_pos"] != (pc.state_dim,) or shapes["action"] != (pc.action_dim,):
+        raise ValueError(f"{data_path}: state/action sizes {shapes['agent_pos']}/{shapes['action']} do not match "
+                         f"task {run.task} ({pc.state_dim}/{pc.action_dim})")
+    points = shapes["point_cloud"][0]
+    if points != pc.num_points:
+        raise ValueError(f"{data_path}: clouds have {points} points but policy.num_points is {pc.num_points}; "
+                         f"collect with --points {pc.num_points} or set policy.num_points={points}")
+
+
 class _Logger:
     def __init__(self, layout: RunLayout, enabled: bool) -> None:
         self.enabled = enabled
@@ -139,6 +154,15 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
 
     t_start = time.perf_counter()
     cfg = run.train
+    check_run_config(run)
+    check_writable(Path(run_dir))
+    for ckpt in (RunLayout(run_dir).last, RunLayout(run_dir).best):
+        recover_leftovers(ckpt)  # a kill between the two renames of a checkpoint swap
+    if resume:
+        data = Path(run.data) if run.data else default_data_path(run.task, run.policy.num_points)
+        if not data.exists():
+            raise FileNotFoundError(f"the run's demonstrations {data} are gone (moved or deleted); resuming "
+                                    f"needs the same data: put them back or edit 'data' in {RunLayout(run_dir).run_spec}")
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     keep_freed_memory()  # no page faults on every step's activations (allocator.py)
@@ -160,10 +184,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     pc = run.policy
     train_set, _ = make_datasets(data_path, WindowSpec(pc.horizon, pc.n_obs_steps, pc.n_action_steps),
                                  cfg.val_ratio, cfg.max_train_episodes, pc.use_pc_color)
-    shapes = train_set.shapes
-    if shapes["agent_pos"] != (pc.state_dim,) or shapes["action"] != (pc.action_dim,):
-        raise ValueError(f"{data_path}: state/action sizes {shapes['agent_pos']}/{shapes['action']} do not match "
-                         f"task {run.task} ({pc.state_dim}/{pc.action_dim})")
+    check_demos_match(train_set, run, data_path)
     if main and not resume:
         atomic_write_text(layout.run_spec, json.dumps(dataclasses.asdict(run), indent=2))
 
@@ -184,6 +205,8 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     total_steps = steps_per_epoch * cfg.epochs
     if cfg.max_steps is not None:
         total_steps = min(total_steps, cfg.max_steps)
+    if total_steps <= 0:
+        raise ValueError(f"{data_path}: no training windows ({n_windows}), nothing to train on")
     scheduler = get_scheduler(cfg.lr_scheduler, optimizer, num_warmup_steps=cfg.warmup_steps,
                               num_training_steps=total_steps)
     if cfg.lr_min_ratio > 0:
@@ -197,7 +220,13 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     progress = Progress()
     last_dir, best_dir = layout.last, layout.best
     if resume:
-        progress = load_training_state(last_dir, policy, optimizer, scheduler, ema)
+        from safetensors import SafetensorError
+
+        try:
+            progress = load_training_state(last_dir, policy, optimizer, scheduler, ema)
+        except (OSError, KeyError, TypeError, RuntimeError, ValueError, SafetensorError) as err:
+            raise ValueError(f"{layout.state_dir(last_dir)} is damaged, cannot resume: "
+                             f"{type(err).__name__}: {' '.join(str(err).split())[:300]}") from None
         say(f"resumed {run_dir} at epoch {progress.epoch}, step {progress.step}")
     model = acc.prepare_model(policy) if acc.num_processes > 1 else policy
     logger = _Logger(layout, main)
