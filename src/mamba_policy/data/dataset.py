@@ -30,7 +30,30 @@ def normalizer_data(buffer: ReplayBuffer, use_pc_color: bool = False) -> dict[st
     """
     out = {key: buffer.data[name] for key, name in FILE_KEYS.items()}
     out["point_cloud"] = _pc_channels(out["point_cloud"], use_pc_color, buffer.path)
-    return {k: np.asarray(v, dtype=np.float32) for k, v in out.items()}
+    out = {k: np.asarray(v, dtype=np.float32) for k, v in out.items()}
+    for key in ("action", "agent_pos", "point_cloud"):
+        check_outliers(buffer, FILE_KEYS[key], out[key])
+    return out
+
+
+OUTLIER_FACTOR = 1000.0  # times the central 98 % range (at least 1): a sensor glitch, not a motion
+
+
+def check_outliers(buffer: ReplayBuffer, name: str, values: np.ndarray) -> None:
+    """Refuse a value so far outside the rest that the limits normaliser would squash every real value of
+    its dimension into a point (a single 1e30 action maps all others to -1), naming step and episode."""
+    flat = values.reshape(-1, values.shape[-1])
+    per_step = flat.shape[0] // max(1, values.shape[0])
+    lo, mid, hi = np.percentile(flat, [1, 50, 99], axis=0)
+    limit = OUTLIER_FACTOR * np.maximum(hi - lo, 1.0)
+    bad = np.abs(flat - mid) > limit
+    if bad.any():
+        row, dim = (int(i[0]) for i in np.nonzero(bad))
+        step = row // per_step
+        episode = int(np.searchsorted(buffer.episode_ends, step, side="right"))
+        raise ValueError(f"{buffer.path}: array data/{name} has an outlier {flat[row, dim]:.3g} at step {step} "
+                         f"(episode {episode}, dimension {dim}); the other values lie within "
+                         f"[{lo[dim]:.3g}, {hi[dim]:.3g}], and normalising to its range would flatten them")
 
 
 def _pc_channels(pc: np.ndarray, use_pc_color: bool, path: str) -> np.ndarray:

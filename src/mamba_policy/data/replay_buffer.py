@@ -21,6 +21,7 @@ from ..fileio import recover_leftovers, replace_dir
 DATA_GROUP = "data"
 EPISODE_ENDS = "meta/episode_ends"
 CHUNK_STEPS = 100  # as DP3
+FLOAT_ARRAYS = ("point_cloud", "state", "action", "full_state")  # measured quantities, never ints or text
 
 
 @dataclass
@@ -128,6 +129,8 @@ def validate(data: Mapping[str, np.ndarray], episode_ends: np.ndarray, path: str
         raise ValueError(f"{path}: no arrays under {DATA_GROUP}/")
     n = int(ends[-1])
     for name, arr in data.items():
+        if name in FLOAT_ARRAYS and not np.issubdtype(arr.dtype, np.floating):
+            raise ValueError(f"{path}: array {DATA_GROUP}/{name} must hold floats, got dtype {arr.dtype}")
         if arr.ndim == 0 or arr.shape[0] != n:
             length = arr.shape[0] if arr.ndim else "a scalar"
             raise ValueError(
