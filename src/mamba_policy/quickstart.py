@@ -137,7 +137,8 @@ def chunk_latency_ms(policy, repeats: int = 20) -> dict[str, float]:
 
 def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DEFAULT_TASK,
                    policy: str = DEFAULT_POLICY, train_preset: str = DEFAULT_TRAIN_PRESET, seed: int = 0,
-                   episodes: int = 50, envs: int = 2, overrides: list[str] = (), progress: bool = True) -> dict:
+                   episodes: int = 50, envs: int = 2, overrides: list[str] = (), progress: bool = True,
+                   steps: int | None = None, spacing: str | None = None) -> dict:
     from .data.replay_buffer import ReplayBuffer
     from .evaluate import ConstantChunkPolicy, DiffusionChunkPolicy, rollout, wilson_interval
     from .fileio import atomic_write_text, package_versions
@@ -148,7 +149,9 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    run = load_run_config(task, policy, train_preset, [f"train.seed={seed}", *overrides],
+    sampling = [*([f"policy.num_inference_steps={steps}"] if steps is not None else []),
+                *([f"policy.timestep_spacing={spacing}"] if spacing is not None else [])]
+    run = load_run_config(task, policy, train_preset, [f"train.seed={seed}", *overrides, *sampling],
                           data=str(out / f"demos_{task.replace('/', '_')}_seed{seed}.zarr"))
     run_dir = out / "run"
     if RunLayout(run_dir).run_spec.exists():
@@ -181,7 +184,8 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
         "constant_action_ci95": list(wilson_interval(sum(e["success"] for e in const.per_episode), episodes)),
         "wall_seconds": wall, "train_seconds": summary["train_seconds"],
         "train_job_seconds": train_done - t0, "eval_seconds": result.seconds, "baseline_seconds": const.seconds,
-        "steps": summary["steps"], "demos": run.train.demos, "batch_size": run.train.batch_size,
+        "steps": summary["steps"], "sampling_steps": run.policy.num_inference_steps,
+        "timestep_spacing": run.policy.timestep_spacing, "demos": run.train.demos, "batch_size": run.train.batch_size,
         "num_points": run.policy.num_points, "down_dims": list(run.policy.down_dims),
         "params": params, "chunk_latency_ms": latency, "eval_history": summary["eval_history"],
         "per_episode": result.per_episode, "checkpoint": str(ckpt), "versions": package_versions(),
@@ -227,7 +231,7 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
 
 def _run(args: argparse.Namespace) -> int:
     run_quickstart(args.out, args.task, args.policy, args.train_preset, args.seed, args.episodes, args.envs,
-                   args.overrides)
+                   args.overrides, steps=args.steps, spacing=args.spacing)
     return 0
 
 
@@ -245,5 +249,7 @@ def add_cli(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of demos, training and evaluation (default 0)")
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes (default 50)")
     p.add_argument("--envs", type=int, default=2, help="environment processes for evaluation (default 2)")
+    p.add_argument("--steps", type=int, metavar="K", help="denoising steps per action chunk (default: the preset's)")
+    p.add_argument("--spacing", choices=("leading", "trailing"), help="DDIM timestep spacing (default: the preset's)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="policy.* / train.* overrides")
     p.set_defaults(func=_run)

@@ -20,7 +20,7 @@ def _run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
-    policy = DiffusionPolicy.from_pretrained(args.checkpoint)
+    policy = DiffusionPolicy.from_pretrained(args.checkpoint).set_sampling(args.steps, args.spacing)
     meta = json.loads((Path(args.checkpoint) / "config.json").read_text())
     control_hz = args.control_hz if args.control_hz is not None else meta.get("control_hz")
     token = args.token or os.environ.get("MAMBA_POLICY_TOKEN") or None
@@ -55,6 +55,9 @@ def add_cli(sub) -> None:
                    help="sampler (as in `eval --inference`)")
     p.add_argument("--precision", choices=("fp32", "int8"), default="fp32", help="int8 needs --inference openvino")
     p.add_argument("--threads", type=int, help="CPU threads for inference (default: the library's)")
+    p.add_argument("--steps", type=int, metavar="K", help="denoising steps per chunk (default: the checkpoint's)")
+    p.add_argument("--spacing", choices=("leading", "trailing"),
+                   help="DDIM timestep spacing (default: the checkpoint's; trailing runs 1 step at t = 99)")
     p.add_argument("--token", help="shared secret every client must send in its hello")
     p.add_argument("--control-hz", type=float,
                    help="control rate announced to robots (default: the checkpoint's control_hz, if any)")

@@ -132,7 +132,8 @@ class PolicyService:
             "action_dim": c.action_dim,
             "action_bounds": {"low": stats["min"].tolist(), "high": stats["max"].tolist()},
             "control_hz": control_hz, "preprocessing": preprocessing_info(c, crop),
-            "inference": backend, "precision": precision,
+            "inference": backend, "precision": precision, "sampler": c.sampler, "steps": c.num_inference_steps,
+            "spacing": c.timestep_spacing,
         }
         self.sessions: dict[str, Session] = {}
         self.counts = {"requests": 0, "results": 0, "ignored_old_requests": 0, **{f"error_{code}": 0 for code in P.ERROR_CODES}}
