@@ -103,6 +103,11 @@ FIXES = {
 
 
 def run_doctor() -> int:
+    # The GL backend is fixed when mujoco is first imported (by any check below), so choose it first and
+    # as `collect` does (mamba_policy.sim): otherwise the doctor reports as broken what collect renders fine.
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):
+        os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     checks = [
         ("python", lambda: f"{sys.version.split()[0]} on {platform.platform()}"),
         ("torch", _torch),

@@ -23,7 +23,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from .fileio import atomic_write_text, package_versions
+from .fileio import atomic_write_text, check_writable, package_versions
 
 POLICY_KEYS = ("point_cloud", "agent_pos")
 
@@ -292,10 +292,22 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
                         video: bool = False, video_episodes: int = 3, out: str | os.PathLike | None = None,
                         task: str | None = None, num_points: int | None = None, progress: bool = True,
                         inference: str = "torch", precision: str = "fp32", steps: int | None = None,
-                        spacing: str | None = None) -> dict:
+                        spacing: str | None = None, overwrite: bool = True) -> dict:
     """Evaluate a saved policy and write ``eval_info.json`` (and videos) next to it or into ``out``;
-    ``steps``/``spacing`` override the checkpoint's sampling (None keeps it)."""
+    ``steps``/``spacing`` override the checkpoint's sampling (None keeps it). With ``overwrite=False`` an
+    existing ``eval_info.json`` there is an error, found before the rollouts."""
     from .policy import DiffusionPolicy
+
+    for name, value, low in (("--episodes", episodes, 1), ("--envs", envs, 1), ("--video-episodes", video_episodes, 0),
+                             ("--points", 1 if num_points is None else num_points, 1),
+                             ("--steps", 1 if steps is None else steps, 1)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+    out_dir = Path(out) if out else Path(checkpoint) / "eval"
+    check_writable(out_dir)
+    if not overwrite and (out_dir / "eval_info.json").exists():
+        raise ValueError(f"{out_dir / 'eval_info.json'} already exists (an earlier evaluation); pass --overwrite "
+                         f"to replace it or choose another --out")
 
     policy = DiffusionPolicy.from_pretrained(checkpoint).set_sampling(steps, spacing)
     task = task or policy.config.task
@@ -304,7 +316,6 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
     result, frames = rollout(DiffusionChunkPolicy(policy, inference, precision), task, episodes, envs=envs, seed=seed,
                              num_points=num_points or policy.config.num_points,
                              video_episodes=video_episodes if video else 0, progress=progress)
-    out_dir = Path(out) if out else Path(checkpoint) / "eval"
     info = {"task": task, "checkpoint": str(checkpoint), "seed": seed, "envs": envs, "inference": inference,
             "precision": precision, "sampler": policy.config.sampler, "steps": policy.config.num_inference_steps,
             "spacing": policy.config.timestep_spacing,
@@ -320,7 +331,8 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
 def _run(args: argparse.Namespace) -> int:
     info = evaluate_checkpoint(args.checkpoint, args.episodes, args.envs, args.seed, args.video,
                                args.video_episodes, args.out, args.task, args.points, inference=args.inference,
-                               precision=args.precision, steps=args.steps, spacing=args.spacing)
+                               precision=args.precision, steps=args.steps, spacing=args.spacing,
+                               overwrite=args.overwrite)
     agg = info["aggregated"]
     lo, hi = agg["ci95"]
     print(f"{info['task']}: success {agg['success_rate']:.1%} over {agg['episodes']} episodes "
@@ -345,6 +357,7 @@ def add_cli(sub) -> None:
     p.add_argument("--video", action="store_true", help="also write mp4 videos and a PNG strip")
     p.add_argument("--video-episodes", type=int, default=3, help="how many episodes to record (default 3)")
     p.add_argument("--out", help="output folder (default: CHECKPOINT/eval)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier eval_info.json in the output folder")
     p.add_argument("--task", help="task id (default: the checkpoint's)")
     p.add_argument("--points", type=int, help="points per cloud (default: the checkpoint's)")
     p.add_argument("--inference", choices=("torch", "onnx", "openvino"), default="torch",
