@@ -57,17 +57,17 @@ class ReplayBuffer:
             raise ValueError(f"{p} is not a zarr group: {err}") from err
         if DATA_GROUP not in root:
             raise ValueError(f"{p} has no '{DATA_GROUP}' group (expected data/point_cloud, data/state, ...)")
-        data_group = root[DATA_GROUP]
-        available = sorted(name for name, _ in data_group.arrays())
+        data_group = _meta(p, DATA_GROUP, lambda: root[DATA_GROUP])
+        available = _meta(p, DATA_GROUP, lambda: sorted(name for name, _ in data_group.arrays()))
         names = available if keys is None else list(keys)
         missing = [k for k in names if k not in available]
         if missing:
             raise ValueError(f"{p} has no array data/{missing[0]} (it has: {', '.join(available) or 'none'})")
-        try:
-            ends = root[EPISODE_ENDS]
-        except KeyError:
-            raise ValueError(f"{p} has no array {EPISODE_ENDS}") from None
-        arrays = {k: _read(p, f"{DATA_GROUP}/{k}", data_group[k]) for k in names}
+        if EPISODE_ENDS not in root:
+            raise ValueError(f"{p} has no array {EPISODE_ENDS}")
+        ends = _meta(p, EPISODE_ENDS, lambda: root[EPISODE_ENDS])
+        arrays = {k: _read(p, f"{DATA_GROUP}/{k}", _meta(p, f"{DATA_GROUP}/{k}", lambda k=k: data_group[k]))
+                  for k in names}
         episode_ends = _read(p, EPISODE_ENDS, ends)
         return cls(arrays, episode_ends, attrs=dict(root.attrs), path=str(p))
 
@@ -144,6 +144,15 @@ def validate(data: Mapping[str, np.ndarray], episode_ends: np.ndarray, path: str
                 raise ValueError(
                     f"{path}: array {DATA_GROUP}/{name} has NaN or inf at step {step} (episode {episode})"
                 )
+
+
+def _meta(path: Path, name: str, get: Any) -> Any:
+    """``get()``, with a broken zarr.json/.zarray under ``name`` reported as a message naming it."""
+    try:
+        return get()
+    except Exception as err:  # noqa: BLE001 - zarr raises JSON, key and value errors for broken metadata
+        text = " ".join(str(err).split())
+        raise ValueError(f"{path}: cannot read the metadata of {name}: {type(err).__name__}: {text}") from err
 
 
 def _read(path: Path, name: str, arr: Any) -> np.ndarray:

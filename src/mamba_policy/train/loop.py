@@ -173,8 +173,6 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     main = acc.is_main_process
     run_dir = Path(run_dir)
     layout = RunLayout(run_dir)
-    if main:
-        run_dir.mkdir(parents=True, exist_ok=True)
     say = (lambda *a: print(*a, flush=True)) if main else (lambda *a: None)
 
     data_path = ensure_demos(run, say) if main else None
@@ -185,12 +183,15 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     train_set, _ = make_datasets(data_path, WindowSpec(pc.horizon, pc.n_obs_steps, pc.n_action_steps),
                                  cfg.val_ratio, cfg.max_train_episodes, pc.use_pc_color)
     check_demos_match(train_set, run, data_path)
+    normalizer_data = train_set.normalizer_data()  # refuses outliers, before anything is written
+    if main:  # only now: a refused run leaves no directory behind
+        run_dir.mkdir(parents=True, exist_ok=True)
     if main and not resume:
         atomic_write_text(layout.run_spec, json.dumps(dataclasses.asdict(run), indent=2))
 
     torch.manual_seed(cfg.seed)
     policy = DiffusionPolicy(pc)
-    policy.normalizer.fit(train_set.normalizer_data())
+    policy.normalizer.fit(normalizer_data)
     policy.to(acc.device)
     ema_policy = DiffusionPolicy(pc, policy.normalizer) if cfg.use_ema else None
     if ema_policy is not None:
