@@ -9,7 +9,7 @@ from mamba_policy.bench import markdown_table, plot, run_bench
 @pytest.mark.slow
 def test_bench_reports_every_figure_with_its_floor(tmp_path):
     res = run_bench(["mamba_policy_small", "dp3_small"], task="metaworld/drawer-open", points=64, train_batch=4,
-                    rounds=1, train_rounds=1, progress=False)
+                    rounds=1, train_rounds=1, progress=False, steps=[2, 1])
     lim = res["limits"]
     assert lim["matmul_gflops_fp32"] > 0 and lim["read_bandwidth_gbs"] > 0
     paired = {"matmul_gflops_fp32": [g for e in res["policies"].values() for g in e["train_paired_gflops"]],
@@ -38,9 +38,14 @@ def test_bench_reports_every_figure_with_its_floor(tmp_path):
         if importlib.util.find_spec("nncf"):  # the int8 extra: timed beside fp32, never the fast path
             assert c["openvino_int8_p50"] > 0 and c["fast_backend"] in ("torch", "onnx", "openvino")
             assert 0 < e["int8_action_err_mean"] <= e["int8_action_err_max"] < 0.1
+    for e in res["policies"].values():  # every figure at 2 steps, batch-1 chunks also at 1 step
+        assert e["steps"] == 2 and e["weight_bytes"]["steps"] == 2 and list(e["chunk_ms_at_steps"]) == ["1"]
+        one = e["chunk_ms_at_steps"]["1"]
+        assert one["fast_p50"] == min(one[f"{m}_p50"] for m in ("torch", "onnx", "openvino") if f"{m}_p50" in one)
+        assert one["fast_over_default_steps"] == pytest.approx(one["fast_p50"] / e["chunk_ms"]["fast_p50"])
     assert res["reference"] == "dp3_small" and res["policies"]["dp3_small"]["vs_dp3"]["params"] == 1.0
     table = markdown_table(res)
-    assert "`mamba_policy_small`" in table and "`dp3_small`" in table
+    assert "`mamba_policy_small`" in table and "`dp3_small`" in table and "| 1 (default 2) |" in table
     assert ("int8 p50" in table) == bool(importlib.util.find_spec("nncf"))
     plot(res, str(tmp_path / "b.png"))
     assert (tmp_path / "b.png").stat().st_size > 10_000

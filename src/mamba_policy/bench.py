@@ -40,7 +40,9 @@ from .bench_measure import (
 
 def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int = 512, train_batch: int = 128,
               rounds: int = 5, train_rounds: int = 5, device: str | None = None, threads: int | None = None,
-              progress: bool = True) -> dict:
+              progress: bool = True, steps: list[int] | None = None) -> dict:
+    """``steps``: the first sets every policy's denoising steps for all figures (default the presets'); the
+    others add batch-1 chunk timings at those step counts (``chunk_ms_at_steps``) to the same rounds."""
     from .model_stats import chunk_weight_bytes, count_flops, count_params
 
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
@@ -58,6 +60,8 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
     for name in policies:
         say(f"building {name}")
         built[name] = _make(name, task, points, device)
+        if steps:
+            built[name].set_sampling(steps[0])
     weight_bytes = {n: 4 * sum(p.numel() for p in pol.model.parameters()) for n, pol in built.items()}
     limit_samples: dict[str, list[float]] = {"matmul_gflops_fp32": [], "read_bandwidth_gbs": []}
 
@@ -94,8 +98,11 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
                     continue
                 say(f"preparing {mode} inference: {name}, batch {b}")
                 timers[name, mode, b] = chunk_timer(pol, b, mode, device)
+            for k in (steps or [])[1:]:  # the same weights, sampled in k steps
+                say(f"preparing {mode} inference: {name}, batch 1, {k} steps")
+                timers[name, mode, 1, k] = chunk_timer(pol.with_sampling(k), 1, mode, device)
     samples = {k: [] for k in timers}
-    paired_bw = {k: [] for k in timers if k[2] == 1}  # GB/s read just before each timed batch-1 chunk
+    paired_bw = {k: [] for k in timers if k[2] == 1 and len(k) == 3}  # GB/s read just before each batch-1 chunk
     bw_buf = torch.ones(max(weight_bytes.values()) // 4, device=device)
     say("warming up inference")
     for k, run in timers.items():
@@ -127,6 +134,13 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         e["chunk_paired_read_gbs"] = paired_bw[name, best, 1]
         e["chunk_fast_samples_ms"] = samples[name, best, 1]
         e["chunk_fast_speedup"] = cm["eager_p50"] / cm["fast_p50"]
+        e["steps"] = built[name].num_inference_steps
+        at = e["chunk_ms_at_steps"] = {}
+        for k in (steps or [])[1:]:
+            row = at[str(k)] = {f"{m}_p50": statistics.median(samples[name, m, 1, k]) for m in modes}
+            row["fast_backend"] = min(fast, key=lambda m: row[f"{m}_p50"])
+            row["fast_p50"] = row[f"{row['fast_backend']}_p50"]
+            row["fast_over_default_steps"] = row["fast_p50"] / cm["fast_p50"]
         for mode in reduced:
             precision = mode.partition("_")[2]
             err = action_error(built[name], timers[name, mode, 1].runner)
@@ -229,6 +243,14 @@ def markdown_table(res: dict) -> str:
             row += (f" {c['openvino_int8_p50']:.1f} ({e['int8_action_err_max']:.3f}) |" if "int8_action_err_max" in e
                     else " – |")
         lines.append(row)
+    extra = [(n, k, r) for n, e in res["policies"].items() for k, r in e.get("chunk_ms_at_steps", {}).items()]
+    if extra:
+        lines += ["", "| policy | steps | chunk ms eager p50 | fast p50 (backend) | fast vs default steps |"
+                  + (" int8 p50 |" if int8 else ""), "|---|---|---|---|---|" + ("---|" if int8 else "")]
+        for n, k, r in extra:
+            lines.append(f"| `{n}` | {k} (default {res['policies'][n]['steps']}) | {r['eager_p50']:.1f} | "
+                         f"{r['fast_p50']:.1f} ({r['fast_backend']}) | {r['fast_over_default_steps']:.2f}× |"
+                         + (f" {r['openvino_int8_p50']:.1f} |" if "openvino_int8_p50" in r else (" – |" if int8 else "")))
     return "\n".join(lines)
 
 
@@ -268,7 +290,7 @@ def plot(res: dict, path: str) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     res = run_bench(args.policies, args.task, args.points, args.batch, args.rounds, args.train_rounds,
-                    args.device, args.threads)
+                    args.device, args.threads, steps=args.steps)
     text = markdown_table(res)
     print(text)
     if args.json:
@@ -296,6 +318,9 @@ def add_cli(sub) -> None:
     p.add_argument("--train-rounds", type=int, default=5, help="timed training steps per policy (default 5)")
     p.add_argument("--device", help="cpu or cuda (default: cuda if available)")
     p.add_argument("--threads", type=int, help="torch threads")
+    p.add_argument("--steps", type=int, nargs="+", metavar="K",
+                   help="denoising steps: the first for every figure (default: the presets', 10), the others add "
+                        "batch-1 chunk timings at those counts (e.g. --steps 10 1)")
     p.add_argument("--json", help="write all figures to this JSON file")
     p.add_argument("--markdown", help="write the table to this Markdown file")
     p.add_argument("--plot", help="write a PNG chart")
