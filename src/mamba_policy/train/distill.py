@@ -338,3 +338,21 @@ def add_cli(sub) -> None:
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped distillation from its last checkpoint")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="distillation settings")
     p.set_defaults(func=_run)
+    _intermixed(p)
+
+
+def _intermixed(p: argparse.ArgumentParser) -> None:
+    """Let key=value settings follow the options (``distill CKPT --steps 1 max_steps=2000``): argparse's
+    plain parse gives a second positional no chance once options came between them."""
+    plain, busy = p.parse_known_args, []
+
+    def parse_known_args(args=None, namespace=None):
+        if busy:  # parse_known_intermixed_args calls parse_known_args itself
+            return plain(args, namespace)
+        busy.append(True)
+        try:
+            return p.parse_known_intermixed_args(args, namespace)
+        finally:
+            busy.pop()
+
+    p.parse_known_args = parse_known_args
