@@ -117,3 +117,19 @@ def test_distill_refuses_what_it_cannot_do(teacher, tmp_path):
     distill(run, tmp_path / "first")
     with pytest.raises(ValueError, match="the teacher must sample with DDIM"):
         make_run(tmp_path / "first" / "checkpoints" / "last", steps=1, data=str(data))
+
+
+def test_the_command_takes_settings_after_the_options_and_resumes(teacher, tmp_path):
+    from mamba_policy.cli import main
+
+    ckpt, data, _ = teacher
+    out = tmp_path / "cli"
+    settings = ["batch_size=8", "epochs=2", "warmup_steps=1", "progress=false", "threads=1"]
+    assert main(["distill", str(ckpt), "--steps", "2", "--data", str(data), "--out", str(out), *settings,
+                 "max_steps=2"]) == 0
+    spec = json.loads(RunLayout(out).run_spec.read_text())
+    assert spec["distill"]["max_steps"] == 2 and spec["student"]["num_inference_steps"] == 2
+    assert json.loads(RunLayout(out).summary.read_text())["steps"] == 2
+    assert main(["distill", str(ckpt), "--data", str(data), "--out", str(out)]) == 2  # the folder holds a run
+    assert main(["distill", "--resume", str(out)]) == 0  # done already: nothing more to do
+    assert json.loads(RunLayout(out).summary.read_text())["steps"] == 2
