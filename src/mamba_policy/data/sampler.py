@@ -1,4 +1,4 @@
-"""Fixed-length windows over episodes, with DP3's padding semantics (reference-spec §5.2).
+"""Fixed-length windows over episodes, with DP3's padding semantics (docs/reference.md §5.2).
 
 A window of `horizon` steps starts at s in [-pad_before, L - horizon + pad_after] within an episode of
 length L, so an episode gives L - horizon + pad_before + pad_after + 1 windows. Positions outside the

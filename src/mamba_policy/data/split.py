@@ -1,4 +1,4 @@
-"""Train/val split by episode with a fixed seed, as DP3 (reference-spec §5.2)."""
+"""Train/val split by episode with a fixed seed, as DP3 (docs/reference.md §5.2)."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """Experts for the Adroit tasks: planners that use privileged simulator state.
 
-No Adroit demos or policies can be fetched here (feasibility-sim §4), so the experts plan with the
+No Adroit demos or policies can be fetched here (docs/adroit.md, "Experts"), so the experts plan with the
 simulator itself, over copies of the episode's MuJoCo state rolled out by ``mujoco.rollout`` (the same
 model, so the same door position, nail height or pen goal as the episode).
 
@@ -85,7 +85,7 @@ class ShootingConfig:
 
 # -- task costs: functions of an MjData whose kinematics are up to date ---------------------------------------
 class DoorCost:
-    """Reach the handle, turn the latch, swing the door open (the prototype of feasibility-sim §4)."""
+    """Reach the handle, turn the latch, swing the door open."""
 
     def __init__(self, suite: Any) -> None:
         self.palm, self.handle = suite.grasp_site_id, suite.handle_site_id
