@@ -36,6 +36,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .pointcloud import CameraSpec, CropBox, camera_kwargs_from_attrs, FpsMethod, PointCloudCamera, ensure_gl_backend
+from .render import RenderedEnv
 
 ensure_gl_backend()  # before gymnasium imports mujoco anywhere below
 
@@ -136,7 +137,7 @@ class AdroitSettings:
     crop: CropBox | None = None  # None: DEFAULT_CROP
 
 
-class AdroitEnv(gym.Env):
+class AdroitEnv(RenderedEnv, gym.Env):
     """One Adroit task observed as a point cloud.
 
     Observations (float32): ``point_cloud`` (P, 3) world xyz in metres, or (P, 6) with rgb 0..255;
@@ -264,29 +265,10 @@ class AdroitEnv(gym.Env):
             info["dropped"] = dropped
         return self._observe(), reward, terminated, truncated, info
 
-    def render(self) -> np.ndarray | None:
-        """RGB frame (H, W, 3) uint8 from the point-cloud camera, for videos."""
-        if self.render_mode is None:
-            return None
-        if self._frames is None:
-            from .render import FrameRenderer
+    _resources = ("_camera", "_frames", "suite")
 
-            h, w = self.render_size
-            self._frames = FrameRenderer(self.suite.model, CAMERA, h, w)
-        return self._frames.render(self.suite.data)
-
-    def close(self) -> None:
-        """Free the renderers (EGL contexts) and the suite env."""
-        if getattr(self, "_camera", None) is not None:
-            self._camera.close()
-            self._camera = None
-        if getattr(self, "_frames", None) is not None:
-            self._frames.close()
-            self._frames = None
-        if getattr(self, "suite", None) is not None:
-            self.suite.close()
-            self.suite = None
-        super().close()
+    def _frame_source(self):
+        return self.suite.model, self.suite.data, CAMERA, False
 
     # -- helpers -------------------------------------------------------------------------------------------
     @property

@@ -18,6 +18,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .pointcloud import CameraSpec, CropBox, camera_kwargs_from_attrs, FpsMethod, PointCloudCamera, ensure_gl_backend
+from .render import RenderedEnv
 
 ensure_gl_backend()  # before gymnasium/metaworld import mujoco anywhere below
 
@@ -76,7 +77,7 @@ class MetaWorldSettings:
     crop: CropBox | None = None  # None: the task's box from TASK_CROPS / DEFAULT_CROP
 
 
-class MetaWorldEnv(gym.Env):
+class MetaWorldEnv(RenderedEnv, gym.Env):
     """One MetaWorld task observed as a point cloud.
 
     Observations (all float32): ``point_cloud`` (P, 3) world xyz in metres, or (P, 6) with rgb 0..255;
@@ -199,29 +200,10 @@ class MetaWorldEnv(gym.Env):
         info.update(success=success, episode_success=self._episode_success, step=self._steps)
         return self._observe(), float(reward), terminated, truncated, info
 
-    def render(self) -> np.ndarray | None:
-        """RGB frame (H, W, 3) uint8 from corner2, turned upright, for videos."""
-        if self.render_mode is None:
-            return None
-        if self._frames is None:
-            from .render import FrameRenderer
+    _resources = ("_camera", "_frames", "_mw")
 
-            h, w = self.render_size
-            self._frames = FrameRenderer(self._mw.model, CAMERA, h, w, flip=True)
-        return self._frames.render(self._mw.data)
-
-    def close(self) -> None:
-        """Free both renderers (EGL contexts) and the MetaWorld env."""
-        if getattr(self, "_camera", None) is not None:
-            self._camera.close()
-            self._camera = None
-        if getattr(self, "_frames", None) is not None:
-            self._frames.close()
-            self._frames = None
-        if getattr(self, "_mw", None) is not None:
-            self._mw.close()
-            self._mw = None
-        super().close()
+    def _frame_source(self):
+        return self._mw.model, self._mw.data, CAMERA, True  # corner2 is mounted upside down
 
     # -- helpers -------------------------------------------------------------------------------------------
     @property

@@ -54,3 +54,36 @@ class FrameRenderer:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class RenderedEnv:
+    """What the suites' envs share for pictures: ``render()`` from one camera with a renderer made on first
+    use, and ``close()`` of whatever GL and simulator resources they hold. A suite sets ``_frame_source()``
+    (model, data, camera, flip) and lists its closable attributes in ``_resources``."""
+
+    render_mode: str | None
+    render_size: tuple[int, int]
+    _frames: FrameRenderer | None = None
+    _resources: tuple[str, ...] = ("_camera", "_frames")
+
+    def _frame_source(self) -> tuple["mujoco.MjModel", "mujoco.MjData", str | int, bool]:
+        raise NotImplementedError
+
+    def render(self) -> np.ndarray | None:
+        """RGB frame (H, W, 3) uint8 from the suite's video camera, or None without a render mode."""
+        if self.render_mode is None:
+            return None
+        model, data, camera, flip = self._frame_source()
+        if self._frames is None:
+            h, w = self.render_size
+            self._frames = FrameRenderer(model, camera, h, w, flip=flip)
+        return self._frames.render(data)
+
+    def close(self) -> None:
+        """Free the renderers (EGL contexts) and the simulator now rather than at interpreter exit."""
+        for name in self._resources:
+            resource = getattr(self, name, None)
+            if resource is not None:
+                resource.close()
+                setattr(self, name, None)
+        super().close()  # gymnasium.Env's
