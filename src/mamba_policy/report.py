@@ -281,6 +281,7 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
     stats = {key: group_stats(v) for key, v in groups.items()}
     labels = {m: next(c.label for c in cells if c.method == m) for m in methods}
     heads = _headers(tasks)
+    present = [(t, m, stats[(t, m)]) for t in tasks for m in methods if (t, m) in stats]  # in table order
 
     name = exp.get("name") or root.name
     budget = exp.get("budget")
@@ -339,21 +340,17 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
             lines += [f"Only {n_eps[0]} final episodes per seed (the honest number wants ≥ 100): the intervals "
                       "are wide.", ""]
         rows = []
-        for t in tasks:
-            for m in methods:
-                g = stats.get((t, m))
-                if not g:
-                    continue
-                if g.pooled is None:
-                    rows.append([t, labels[m], "not evaluated", "–", "–", _pct(g.sr_mean[metric]), "–"])
-                    continue
-                finals = [c.final for c in sorted(groups[(t, m)], key=lambda c: c.seed)]
-                per = "; ".join(f"s{c.seed}: {_pct(f['success_rate'])} {_ci(f['ci95'])}"
-                                for c, f in zip(sorted(groups[(t, m)], key=lambda c: c.seed), finals))
-                rows.append([t, labels[m], per, _pm(g.final_mean, g.final_std),
-                             f"{g.pooled['successes']}/{g.pooled['episodes']} {_ci(g.pooled['ci95'])}",
-                             _pct(g.sr_mean[metric]),
-                             "–" if g.gap[metric] is None else f"{100 * g.gap[metric]:+.1f}"])
+        for t, m, g in present:
+            if g.pooled is None:
+                rows.append([t, labels[m], "not evaluated", "–", "–", _pct(g.sr_mean[metric]), "–"])
+                continue
+            finals = [c.final for c in sorted(groups[(t, m)], key=lambda c: c.seed)]
+            per = "; ".join(f"s{c.seed}: {_pct(f['success_rate'])} {_ci(f['ci95'])}"
+                            for c, f in zip(sorted(groups[(t, m)], key=lambda c: c.seed), finals))
+            rows.append([t, labels[m], per, _pm(g.final_mean, g.final_std),
+                         f"{g.pooled['successes']}/{g.pooled['episodes']} {_ci(g.pooled['ci95'])}",
+                         _pct(g.sr_mean[metric]),
+                         "–" if g.gap[metric] is None else f"{100 * g.gap[metric]:+.1f}"])
         lines += [_md_table(["Task", "Method", "final success per seed [95% CI]", "mean ± std", "pooled [95% CI]",
                              metric, "gap"], rows), ""]
     else:
@@ -385,18 +382,14 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
     header += ["final_mean", "final_std", "final_pooled_successes", "final_pooled_episodes",
                "final_pooled_ci95_lo", "final_pooled_ci95_hi", *[f"gap_{k}" for k in KS]]
     rows = []
-    for t in tasks:
-        for m in methods:
-            g = stats.get((t, m))
-            if not g:
-                continue
-            r: list[Any] = [t, m, g.label, " ".join(map(str, g.seeds)), g.n]
-            for k in KS:
-                r += [g.sr_mean[k], g.sr_std[k]]
-            p = g.pooled or {}
-            r += [g.final_mean, g.final_std, p.get("successes"), p.get("episodes"),
-                  *(p.get("ci95") or [None, None]), *[g.gap[k] for k in KS]]
-            rows.append(r)
+    for t, m, g in present:
+        r: list[Any] = [t, m, g.label, " ".join(map(str, g.seeds)), g.n]
+        for k in KS:
+            r += [g.sr_mean[k], g.sr_std[k]]
+        p = g.pooled or {}
+        r += [g.final_mean, g.final_std, p.get("successes"), p.get("episodes"),
+              *(p.get("ci95") or [None, None]), *[g.gap[k] for k in KS]]
+        rows.append(r)
     atomic_write_text(out_dir / "table.csv", _csv_text(header, rows))
 
     header = ["task", "method", "label", "seed", "steps", "epochs", "train_seconds", "evaluations", *KS,
