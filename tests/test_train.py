@@ -159,3 +159,23 @@ def test_lerp_ema_follows_diffusers_ema():
     for a, b in zip(ours.shadow_params, ref.shadow_params):
         torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
     assert not torch.equal(ours.shadow_params[0], params[0])  # it averages, it does not copy
+
+
+def test_ema_copy_reaches_the_fast_paths_weight_cache():
+    """The EMA weights copied into an evaluation policy are the weights its next chunk runs on, even after
+    the policy already ran (its fast paths keep derived inference weights keyed on parameter versions)."""
+    from test_policy import make_batch, make_policy
+
+    from mamba_policy.train import make_ema
+
+    torch.manual_seed(0)
+    evaluated, trained = make_policy().eval(), make_policy().eval()
+    obs = {k: v[:1, :2] for k, v in make_batch().items() if k != "action"}
+    noise = torch.randn(1, trained.config.horizon, trained.config.action_dim)
+    with torch.inference_mode():
+        evaluated.predict_action_chunk(obs, noise=noise)  # fills the derived-weight cache with the old weights
+        want = trained.predict_action_chunk(obs, noise=noise)
+    make_ema(trained.parameters()).copy_to(evaluated.parameters())
+    with torch.inference_mode():
+        got = evaluated.predict_action_chunk(obs, noise=noise)
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-6)

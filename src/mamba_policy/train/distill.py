@@ -122,13 +122,6 @@ def consistency_loss(student, target, teacher, batch: dict, grid_steps: int = 10
 
 
 @torch.no_grad()
-def sync_target(ema, target) -> None:
-    """The EMA's weights into the target network, in place with version bumps: EMAModel.copy_to writes
-    through ``.data``, which the fast paths' inference weight cache (nn.fast.common) cannot see."""
-    for p, s in zip(target.parameters(), ema.shadow_params):
-        p.copy_(s)
-
-
 def teacher_data(teacher_ckpt: Path, task: str, num_points: int) -> Path:
     """The demonstrations the teacher was trained on: its run's run.json, else the task's default path."""
     spec = RunLayout(Path(teacher_ckpt).parent.parent).run_spec
@@ -220,7 +213,7 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
     progress = Progress()
     if resume:
         progress = load_training_state(layout.last, student, optimizer, scheduler, ema)
-        sync_target(ema, target)
+        ema.copy_to(target.parameters())
         say(f"resumed {run_dir} at epoch {progress.epoch}, step {progress.step}")
     logger = _Logger(layout, True)
 
@@ -257,7 +250,7 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
             scheduler.step()
             optimizer.zero_grad(set_to_none=True)
             ema.step(student.parameters())
-            sync_target(ema, target)
+            ema.copy_to(target.parameters())
             progress.step += 1
             bar.update(1)
             if progress.step % cfg.log_every == 0 or progress.step == total_steps:

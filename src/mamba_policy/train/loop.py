@@ -64,6 +64,14 @@ def make_ema(parameters, **kwargs):
                 if not p.requires_grad:
                     s.copy_(p)
 
+        @torch.no_grad()
+        def copy_to(self, parameters) -> None:
+            # in place, so each parameter's version moves: diffusers writes through .data, which the fast
+            # paths' inference weight cache (nn.fast.common.derived_weight) cannot see, and a policy
+            # evaluated after a copy would run partly on the weights of the copy before
+            for s, p in zip(self.shadow_params, parameters):
+                p.copy_(s)
+
     return LerpEMA(parameters, **kwargs)
 
 
