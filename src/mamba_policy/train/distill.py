@@ -37,7 +37,8 @@ from ..fileio import atomic_write_text
 from ..layout import RunLayout
 from ..sampling import consistency_scalings
 from .config import default_data_path
-from .loop import _Logger, make_ema, make_optimizer, sr_k
+from .loop import (StepMeter, _Logger, checkpoint_due, epoch_end, log_step, make_ema, make_optimizer,
+                   record_eval, sr_k)
 from .state import Progress, load_training_state, save_checkpoint
 
 
@@ -222,17 +223,11 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
 
         res, _ = rollout(DiffusionChunkPolicy(target), run.task, cfg.eval_episodes, envs=cfg.eval_envs,
                          seed=cfg.eval_seed, num_points=sc.num_points, progress=False)
-        progress.eval_history.append({"epoch": epoch, "step": progress.step, "success_rate": res.success_rate,
-                                      "episodes": len(res.per_episode), "eval_seconds": res.seconds})
-        logger.log(progress.step, epoch=epoch, eval_success=res.success_rate)
-        say(f"epoch {epoch} step {progress.step}: success {res.success_rate:.0%}")
-        better = res.success_rate > progress.best_success
-        progress.best_success = max(progress.best_success, res.success_rate)
-        return better
+        return record_eval(progress, logger, say, epoch, res)
 
     bar = tqdm(total=total_steps, initial=progress.step, desc=f"distill {sc.name} on {run.task}",
                disable=not cfg.progress, dynamic_ncols=True)
-    first_epoch, steps_at_start, seconds_at_start = progress.epoch, progress.step, progress.train_seconds
+    first_epoch, meter = progress.epoch, StepMeter(progress)
     done = progress.step >= total_steps
     epoch = progress.epoch
     while not done and epoch < cfg.epochs:
@@ -254,24 +249,17 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
             progress.step += 1
             bar.update(1)
             if progress.step % cfg.log_every == 0 or progress.step == total_steps:
-                elapsed = progress.train_seconds - seconds_at_start + time.perf_counter() - t_epoch
-                rate = (progress.step - steps_at_start) / max(1e-9, elapsed)
-                lr, value = scheduler.get_last_lr()[0], float(loss.detach())
-                bar.set_postfix(loss=f"{value:.5f}", lr=f"{lr:.2e}", steps_s=f"{rate:.2f}")
-                logger.log(progress.step, loss=value, lr=lr, grad_norm=float(grad_norm), epoch=epoch,
-                           steps_per_s=rate)
+                log_step(bar, logger, progress, epoch, meter.rate(progress, t_epoch), scheduler, loss, digits=5,
+                         grad_norm=float(grad_norm))
             if progress.step >= total_steps:
                 done = True
                 break
         progress.train_seconds += time.perf_counter() - t_epoch
         epoch += 1
         progress.epoch = epoch
-        stopping = stop_after_epochs is not None and epoch - first_epoch >= stop_after_epochs
-        final = done or epoch >= cfg.epochs or stopping
-        improved = False
-        if cfg.eval_every and (epoch % cfg.eval_every == 0 or (final and cfg.eval_at_end)):
-            improved = evaluate_now(epoch)
-        if (cfg.checkpoint_every and epoch % cfg.checkpoint_every == 0) or final or improved:
+        stopping, final, eval_due = epoch_end(cfg, epoch, first_epoch, stop_after_epochs, done)
+        improved = eval_due and evaluate_now(epoch)
+        if checkpoint_due(cfg, epoch, final, improved):
             save_checkpoint(layout.last, student, target, optimizer, scheduler, ema, progress, with_state=True)
             if improved or not cfg.eval_every:
                 save_checkpoint(layout.best, student, target, optimizer, scheduler, ema, progress, with_state=False)

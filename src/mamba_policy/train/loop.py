@@ -75,6 +75,53 @@ def make_ema(parameters, **kwargs):
     return LerpEMA(parameters, **kwargs)
 
 
+# ---------------------------------------------------------------------- what train and distill share per step
+
+
+class StepMeter:
+    """Steps per second since this process started (or resumed) the run: the bar's and the log's rate."""
+
+    def __init__(self, progress: Progress) -> None:
+        self.steps, self.seconds = progress.step, progress.train_seconds
+
+    def rate(self, progress: Progress, t_epoch: float) -> float:
+        elapsed = progress.train_seconds - self.seconds + time.perf_counter() - t_epoch
+        return (progress.step - self.steps) / max(1e-9, elapsed)
+
+
+def log_step(bar, logger, progress: Progress, epoch: int, rate: float, scheduler, loss, digits: int = 4,
+             **extra: float) -> None:
+    lr, value = scheduler.get_last_lr()[0], float(loss.detach())
+    bar.set_postfix(loss=f"{value:.{digits}f}", lr=f"{lr:.2e}", steps_s=f"{rate:.2f}")
+    logger.log(progress.step, loss=value, lr=lr, **extra, epoch=epoch, steps_per_s=rate)
+
+
+def epoch_end(cfg, epoch: int, first_epoch: int, stop_after_epochs: int | None, done: bool
+              ) -> tuple[bool, bool, bool]:
+    """After an epoch: whether to stop now (``stop_after_epochs``), whether this is the last epoch, and
+    whether an evaluation is due."""
+    stopping = stop_after_epochs is not None and epoch - first_epoch >= stop_after_epochs
+    final = done or epoch >= cfg.epochs or stopping
+    return stopping, final, bool(cfg.eval_every and (epoch % cfg.eval_every == 0 or (final and cfg.eval_at_end)))
+
+
+def checkpoint_due(cfg, epoch: int, final: bool, improved: bool) -> bool:
+    return bool((cfg.checkpoint_every and epoch % cfg.checkpoint_every == 0) or final or improved)
+
+
+def record_eval(progress: Progress, logger, say, epoch: int, res) -> bool:
+    """Add an evaluation to the history and the log; True when it is the best so far."""
+    progress.eval_history.append({"epoch": epoch, "step": progress.step, "success_rate": res.success_rate,
+                                  "episodes": len(res.per_episode), "eval_seconds": res.seconds})
+    sr = {f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)}
+    logger.log(progress.step, epoch=epoch, eval_success=res.success_rate, **sr)
+    say(f"epoch {epoch} step {progress.step}: success {res.success_rate:.0%} "
+        f"(SR_1 {sr['SR_1']:.0%}, SR_3 {sr['SR_3']:.0%}, SR_5 {sr['SR_5']:.0%})")
+    better = res.success_rate > progress.best_success
+    progress.best_success = max(progress.best_success, res.success_rate)
+    return better
+
+
 def ensure_demos(run: RunConfig, log=print) -> Path:
     path = Path(run.data) if run.data else default_data_path(run.task, run.policy.num_points)
     if path.exists():
@@ -260,22 +307,12 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
         sync_ema()
         res, _ = rollout(DiffusionChunkPolicy(ema_policy or policy), run.task, cfg.eval_episodes,
                          envs=cfg.eval_envs, seed=cfg.eval_seed, num_points=pc.num_points, progress=False)
-        entry = {"epoch": epoch, "step": progress.step, "success_rate": res.success_rate,
-                 "episodes": len(res.per_episode), "eval_seconds": res.seconds}
-        progress.eval_history.append(entry)
-        sr = {f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)}
-        logger.log(progress.step, epoch=epoch, eval_success=res.success_rate, **sr)
-        say(f"epoch {epoch} step {progress.step}: success {res.success_rate:.0%} "
-            f"(SR_1 {sr['SR_1']:.0%}, SR_3 {sr['SR_3']:.0%}, SR_5 {sr['SR_5']:.0%})")
-        better = res.success_rate > progress.best_success
-        progress.best_success = max(progress.best_success, res.success_rate)
-        return better
+        return record_eval(progress, logger, say, epoch, res)
 
     rank, world = acc.process_index, acc.num_processes
     bar = tqdm(total=total_steps, initial=progress.step, desc=f"train {run.preset} on {run.task}",
                disable=not (main and cfg.progress), dynamic_ncols=True)
-    first_epoch = progress.epoch
-    steps_at_start, seconds_at_start = progress.step, progress.train_seconds
+    first_epoch, meter = progress.epoch, StepMeter(progress)
     done = progress.step >= total_steps
     epoch = progress.epoch
     while not done and epoch < cfg.epochs:
@@ -305,24 +342,16 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
             progress.step += 1
             bar.update(1)
             if progress.step % cfg.log_every == 0 or progress.step == total_steps:
-                elapsed = progress.train_seconds - seconds_at_start + time.perf_counter() - t_epoch
-                rate = (progress.step - steps_at_start) / max(1e-9, elapsed)
-                lr = scheduler.get_last_lr()[0]
-                loss_value = float(loss.detach())
-                bar.set_postfix(loss=f"{loss_value:.4f}", lr=f"{lr:.2e}", steps_s=f"{rate:.2f}")
-                logger.log(progress.step, loss=loss_value, lr=lr, epoch=epoch, steps_per_s=rate)
+                log_step(bar, logger, progress, epoch, meter.rate(progress, t_epoch), scheduler, loss)
             if progress.step >= total_steps:
                 done = True
                 break
         progress.train_seconds += time.perf_counter() - t_epoch
         epoch += 1
         progress.epoch = epoch
-        stopping = stop_after_epochs is not None and epoch - first_epoch >= stop_after_epochs
-        final = done or epoch >= cfg.epochs or stopping
-        improved = False
-        if main and cfg.eval_every and (epoch % cfg.eval_every == 0 or (final and cfg.eval_at_end)):
-            improved = evaluate_now(epoch)
-        if main and ((cfg.checkpoint_every and epoch % cfg.checkpoint_every == 0) or final or improved):
+        stopping, final, eval_due = epoch_end(cfg, epoch, first_epoch, stop_after_epochs, done)
+        improved = main and eval_due and evaluate_now(epoch)
+        if main and checkpoint_due(cfg, epoch, final, improved):
             checkpoint(with_best=improved or not cfg.eval_every)
         acc.wait_for_everyone()
         if stopping:
