@@ -3,7 +3,7 @@
     # the server over loopback versus direct eval (same noise per episode, chunk by chunk)
     python benchmarks/robot_eval.py CKPT --mode server --episodes 50
     # SimRobot at a fixed 10 Hz in wall-clock time through the fault proxy, per injected round trip
-    python benchmarks/robot_eval.py CKPT --mode simrobot --hz 10 --latency-ms 0 100 300 --episodes 50
+    python benchmarks/robot_eval.py CKPT --mode simrobot --hz 10 --latency-ms 0 100 300 --episodes 50 [--inference openvino]
 
 `--mode server` runs `evaluate.rollout` twice, once with the sampler in-process and once with every chunk
 requested from a `PolicyServer` through `PolicyClient` (the episode's generator draws the noise and sends
@@ -75,7 +75,7 @@ def simrobot_mode(args, policy) -> dict:
 
     c = policy.config
     task = args.task or c.task
-    service = PolicyService(policy, checkpoint=args.checkpoint)
+    service = PolicyService(policy, checkpoint=args.checkpoint, backend=args.inference)
     server = PolicyServer(service)
     url = server.start_in_thread()
     robot = SimRobot(task, control_hz=args.hz, num_points=c.num_points, render_mode=None)
@@ -127,6 +127,7 @@ def main() -> None:
     p.add_argument("--hz", type=float, default=10.0)
     p.add_argument("--latency-ms", type=float, nargs="+", default=[0, 100, 300])
     p.add_argument("--jitter-ms", type=float, default=0.0)
+    p.add_argument("--inference", default="torch", help="the server's sampler in simrobot mode: torch, onnx, openvino")
     args = p.parse_args()
     from mamba_policy.policy import DiffusionPolicy
 
