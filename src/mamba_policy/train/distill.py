@@ -27,7 +27,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Optional
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from omegaconf import OmegaConf
@@ -37,7 +36,7 @@ from ..fileio import atomic_write_text
 from ..layout import RunLayout
 from ..sampling import consistency_scalings
 from .config import default_data_path
-from .loop import (StepMeter, _Logger, checkpoint_due, epoch_end, log_step, make_ema, make_optimizer,
+from .loop import (RunClock, _Logger, checkpoint_due, log_step, make_ema, make_optimizer,
                    record_eval, sr_k)
 from .state import Progress, load_training_state, save_checkpoint
 
@@ -227,13 +226,12 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
 
     bar = tqdm(total=total_steps, initial=progress.step, desc=f"distill {sc.name} on {run.task}",
                disable=not cfg.progress, dynamic_ncols=True)
-    first_epoch, meter = progress.epoch, StepMeter(progress)
+    clock = RunClock(progress)
     done = progress.step >= total_steps
-    epoch = progress.epoch
-    while not done and epoch < cfg.epochs:
-        t_epoch = time.perf_counter()
+    while not done and progress.epoch < cfg.epochs:
+        epoch = progress.epoch
+        order = clock.start_epoch(cfg.seed, epoch, n_windows)
         student.train()
-        order = np.random.default_rng([cfg.seed, epoch]).permutation(n_windows)
         for start in range(0, n_windows, cfg.batch_size):
             batch = train_set.get_batch(order[start:start + cfg.batch_size])
             if device.type != "cpu":
@@ -249,15 +247,13 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
             progress.step += 1
             bar.update(1)
             if progress.step % cfg.log_every == 0 or progress.step == total_steps:
-                log_step(bar, logger, progress, epoch, meter.rate(progress, t_epoch), scheduler, loss, digits=5,
+                log_step(bar, logger, progress, epoch, clock.rate(progress), scheduler, loss, digits=5,
                          grad_norm=float(grad_norm))
             if progress.step >= total_steps:
                 done = True
                 break
-        progress.train_seconds += time.perf_counter() - t_epoch
-        epoch += 1
-        progress.epoch = epoch
-        stopping, final, eval_due = epoch_end(cfg, epoch, first_epoch, stop_after_epochs, done)
+        stopping, final, eval_due = clock.end_epoch(cfg, progress, stop_after_epochs, done)
+        epoch = progress.epoch
         improved = eval_due and evaluate_now(epoch)
         if checkpoint_due(cfg, epoch, final, improved):
             save_checkpoint(layout.last, student, target, optimizer, scheduler, ema, progress, with_state=True)

@@ -78,15 +78,34 @@ def make_ema(parameters, **kwargs):
 # ---------------------------------------------------------------------- what train and distill share per step
 
 
-class StepMeter:
-    """Steps per second since this process started (or resumed) the run: the bar's and the log's rate."""
+class RunClock:
+    """Where this process started (or resumed) the run and when the current epoch began: the steps per
+    second that the bar and the log show, and the epoch bookkeeping train and distill share."""
 
     def __init__(self, progress: Progress) -> None:
-        self.steps, self.seconds = progress.step, progress.train_seconds
+        self.first_epoch, self.steps, self.seconds = progress.epoch, progress.step, progress.train_seconds
+        self.t_epoch = time.perf_counter()
 
-    def rate(self, progress: Progress, t_epoch: float) -> float:
-        elapsed = progress.train_seconds - self.seconds + time.perf_counter() - t_epoch
+    def start_epoch(self, seed: int, epoch: int, n_windows: int) -> np.ndarray:
+        """The epoch's window order: a function of (seed, epoch) alone, so a resumed run draws the batches
+        the uninterrupted run would have."""
+        self.t_epoch = time.perf_counter()
+        return np.random.default_rng([seed, epoch]).permutation(n_windows)
+
+    def rate(self, progress: Progress) -> float:
+        elapsed = progress.train_seconds - self.seconds + time.perf_counter() - self.t_epoch
         return (progress.step - self.steps) / max(1e-9, elapsed)
+
+    def end_epoch(self, cfg, progress: Progress, stop_after_epochs: int | None, done: bool
+                  ) -> tuple[bool, bool, bool]:
+        """Count the epoch in ``progress``; then whether to stop now (``stop_after_epochs``), whether this
+        was the last epoch, and whether an evaluation is due."""
+        progress.train_seconds += time.perf_counter() - self.t_epoch
+        progress.epoch += 1
+        epoch = progress.epoch
+        stopping = stop_after_epochs is not None and epoch - self.first_epoch >= stop_after_epochs
+        final = done or epoch >= cfg.epochs or stopping
+        return stopping, final, bool(cfg.eval_every and (epoch % cfg.eval_every == 0 or (final and cfg.eval_at_end)))
 
 
 def log_step(bar, logger, progress: Progress, epoch: int, rate: float, scheduler, loss, digits: int = 4,
@@ -94,15 +113,6 @@ def log_step(bar, logger, progress: Progress, epoch: int, rate: float, scheduler
     lr, value = scheduler.get_last_lr()[0], float(loss.detach())
     bar.set_postfix(loss=f"{value:.{digits}f}", lr=f"{lr:.2e}", steps_s=f"{rate:.2f}")
     logger.log(progress.step, loss=value, lr=lr, **extra, epoch=epoch, steps_per_s=rate)
-
-
-def epoch_end(cfg, epoch: int, first_epoch: int, stop_after_epochs: int | None, done: bool
-              ) -> tuple[bool, bool, bool]:
-    """After an epoch: whether to stop now (``stop_after_epochs``), whether this is the last epoch, and
-    whether an evaluation is due."""
-    stopping = stop_after_epochs is not None and epoch - first_epoch >= stop_after_epochs
-    final = done or epoch >= cfg.epochs or stopping
-    return stopping, final, bool(cfg.eval_every and (epoch % cfg.eval_every == 0 or (final and cfg.eval_at_end)))
 
 
 def checkpoint_due(cfg, epoch: int, final: bool, improved: bool) -> bool:
@@ -312,13 +322,12 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     rank, world = acc.process_index, acc.num_processes
     bar = tqdm(total=total_steps, initial=progress.step, desc=f"train {run.preset} on {run.task}",
                disable=not (main and cfg.progress), dynamic_ncols=True)
-    first_epoch, meter = progress.epoch, StepMeter(progress)
+    clock = RunClock(progress)
     done = progress.step >= total_steps
-    epoch = progress.epoch
-    while not done and epoch < cfg.epochs:
-        t_epoch = time.perf_counter()
+    while not done and progress.epoch < cfg.epochs:
+        epoch = progress.epoch
+        order = clock.start_epoch(cfg.seed, epoch, n_windows)
         policy.train()
-        order = np.random.default_rng([cfg.seed, epoch]).permutation(n_windows)
         batches = [order[i:i + cfg.batch_size] for i in range(0, n_windows, cfg.batch_size)]
         for start in range(0, len(batches), cfg.grad_accum):
             group = batches[start:start + cfg.grad_accum]
@@ -342,14 +351,12 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
             progress.step += 1
             bar.update(1)
             if progress.step % cfg.log_every == 0 or progress.step == total_steps:
-                log_step(bar, logger, progress, epoch, meter.rate(progress, t_epoch), scheduler, loss)
+                log_step(bar, logger, progress, epoch, clock.rate(progress), scheduler, loss)
             if progress.step >= total_steps:
                 done = True
                 break
-        progress.train_seconds += time.perf_counter() - t_epoch
-        epoch += 1
-        progress.epoch = epoch
-        stopping, final, eval_due = epoch_end(cfg, epoch, first_epoch, stop_after_epochs, done)
+        stopping, final, eval_due = clock.end_epoch(cfg, progress, stop_after_epochs, done)
+        epoch = progress.epoch
         improved = main and eval_due and evaluate_now(epoch)
         if main and checkpoint_due(cfg, epoch, final, improved):
             checkpoint(with_best=improved or not cfg.eval_every)
