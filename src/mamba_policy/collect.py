@@ -65,6 +65,7 @@ class CollectSettings:
     use_rgb: bool = False
     fps: str = "bucket"
     observe_point_cloud: bool = True  # False: zeros instead of clouds, to measure the expert alone
+    camera_noise: Any = None  # a real.sources.DepthNoise: demos seen through a noisy depth sensor (MetaWorld)
 
     @property
     def suite(self) -> str:
@@ -252,12 +253,15 @@ def collect_demos(
     fps: str = "bucket",
     max_attempts: int | None = None,
     progress: bool = True,
+    camera_noise: Any = None,
 ) -> CollectSummary:
     """Collect `episodes` successful expert demos of `task` into a zarr file at `out` (atomic write).
 
-    Raises ValueError for bad arguments or an existing `out` (without `overwrite`), CollectError when the
-    expert fails too often.
+    `camera_noise` (a DepthNoise or its dict) renders every frame like a real depth sensor; the eval of a
+    policy trained on the file uses the same noise (it is in the file's attributes). Raises ValueError for
+    bad arguments or an existing `out` (without `overwrite`), CollectError when the expert fails too often.
     """
+    from .real.sources import DepthNoise
     from .data.replay_buffer import check_replaceable
 
     t0 = time.perf_counter()
@@ -267,6 +271,9 @@ def collect_demos(
         raise ValueError(f"--points must be positive, got {points}")
     if success_steps <= 0:
         raise ValueError(f"success_steps must be positive, got {success_steps}")
+    camera_noise = DepthNoise.from_value(camera_noise)
+    if camera_noise is not None and suite.name != "metaworld":
+        raise ValueError(f"--camera-noise is implemented for MetaWorld cameras only, not {suite.name}")
     if fps not in ("bucket", "exact"):
         raise ValueError(f"--fps must be 'bucket' or 'exact', got {fps!r}")
     if episodes <= 0:
@@ -281,15 +288,15 @@ def collect_demos(
     with exclusive(target):
         recover_leftovers(target)
         check_replaceable(target, overwrite)
-        return _collect_into(target, suite, name, episodes, points, seed, workers, overwrite, success_steps,
-                             full_episodes, use_rgb, fps, max_attempts, progress, t0)
+        settings = CollectSettings(f"{suite.name}/{name}", points, success_steps, full_episodes, use_rgb, fps,
+                                   camera_noise=camera_noise)
+        return _collect_into(target, suite, settings, episodes, seed, workers, overwrite, max_attempts, progress, t0)
 
 
-def _collect_into(target, suite, name, episodes, points, seed, workers, overwrite, success_steps,  # noqa: ANN001
-                  full_episodes, use_rgb, fps, max_attempts, progress, t0) -> CollectSummary:
+def _collect_into(target, suite, settings, episodes, seed, workers, overwrite,  # noqa: ANN001
+                  max_attempts, progress, t0) -> CollectSummary:
     from .data.replay_buffer import write_zarr
 
-    settings = CollectSettings(f"{suite.name}/{name}", points, success_steps, full_episodes, use_rgb, fps)
     kept, attempts = collect_episodes(settings, episodes, seed, workers, max_attempts, progress)
     data = {
         "point_cloud": np.concatenate([e.point_cloud for e in kept]),
@@ -347,8 +354,33 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
                    help="farthest point sampling: fpsample's bucket FPS (default, fast) or exact FPS")
     p.add_argument("--max-attempts", type=int, default=None,
                    help=f"give up after this many episodes (default {ATTEMPTS_PER_DEMO} x episodes + 10)")
+    p.add_argument("--camera-noise", nargs="?", const="default", metavar="KEY=V,...",
+                   help="see the scene through a noisy depth sensor (MetaWorld): 'default' (about a RealSense "
+                        "D455), or overrides such as sigma_1m=0.003,dropout=0.01 (fields of DepthNoise; "
+                        "docs/real-data.md); the file records it and eval reuses it")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=_run_cli)
+
+
+def parse_camera_noise(text: str | None) -> Any:
+    """``None``, ``"default"`` or ``"key=value,..."`` -> a DepthNoise (ValueError naming a bad field)."""
+    from .real.sources import DepthNoise
+
+    if text is None:
+        return None
+    if text.strip() in ("", "default"):
+        return DepthNoise()
+    fields: dict[str, float] = {}
+    for item in text.split(","):
+        key, sep, value = item.partition("=")
+        if not sep or key.strip() not in DepthNoise.__dataclass_fields__:
+            raise ValueError(f"--camera-noise: {item!r} is not KEY=VALUE with KEY one of "
+                             f"{sorted(DepthNoise.__dataclass_fields__)}")
+        try:
+            fields[key.strip()] = float(value)
+        except ValueError:
+            raise ValueError(f"--camera-noise: {key.strip()} must be a number, got {value!r}") from None
+    return DepthNoise(**fields)
 
 
 def _run_cli(args: argparse.Namespace) -> int:
@@ -357,6 +389,7 @@ def _run_cli(args: argparse.Namespace) -> int:
             args.task, args.episodes, args.out, points=args.points, seed=args.seed, workers=args.workers,
             overwrite=args.overwrite, full_episodes=args.full_episodes, use_rgb=args.rgb, fps=args.fps,
             max_attempts=args.max_attempts, progress=not args.quiet,
+            camera_noise=parse_camera_noise(args.camera_noise),
         )
     except CollectError as err:
         print(f"mamba-policy collect: error: {err}", file=sys.stderr)

@@ -168,3 +168,54 @@ def test_the_sensor_path_crops_exactly_like_unprojecting_every_pixel():
         # and the float32 path agrees with the float64 one to float32 rounding
         ref = depth_to_cloud(depth * INTR.depth_scale, cam, warn=False)
         assert abs(ref.num_cropped - cloud.num_cropped) <= 2
+
+
+def test_image_support_counts_the_8_neighbours_that_are_in_the_set():
+    from mamba_policy.real.cloud import image_support
+
+    W, H = 7, 5
+    block = [r * W + c for r in range(1, 4) for c in range(1, 4)]  # a 3 x 3 block: centre 8, corners 3
+    lone = [0 * W + 6]  # a corner pixel with no neighbour in the set
+    counts = dict(zip(block + lone, image_support(np.array(block + lone), W, H).tolist()))
+    assert counts[2 * W + 2] == 8 and counts[1 * W + 1] == 3 and counts[1 * W + 2] == 5 and counts[6] == 0
+    assert image_support(np.array([], dtype=np.int64), W, H).shape == (0,)
+
+
+def test_the_speckle_filter_drops_isolated_pixels_and_keeps_surfaces():
+    depth = np.full((48, 64), 2000, np.uint16)  # the floor, 2 m down: outside the crop (z >= -0.1)
+    depth[10:30, 10:40] = 700  # a box top at z = 0.3: inside
+    speckle = [(40, 5), (44, 50), (3, 60)]
+    for r, c in speckle:
+        depth[r, c] = 900  # single pixels noise lifted into the crop
+    plain = depth_to_cloud(depth, _cam(num_points=64, too_few="pad"), warn=False)
+    filtered = depth_to_cloud(depth, _cam(num_points=64, too_few="pad", min_neighbours=3), warn=False)
+    assert plain.num_cropped == 20 * 30 + 3 and filtered.num_cropped == 20 * 30
+    assert np.allclose(filtered.points[:, 2], 0.3, atol=1e-3)
+    assert (np.abs(plain.points[:, 2] - 0.1) < 1e-3).sum() == 3  # FPS took every speckle point
+    assert "min_neighbours" not in _cam().to_dict() and _cam(min_neighbours=3).hash() != _cam().hash()
+    with pytest.raises(RealDataError, match="min_neighbours"):
+        _cam(min_neighbours=9)
+
+
+def test_the_noisy_metaworld_camera_with_its_filter_sees_what_the_clean_one_sees():
+    from scipy.spatial import cKDTree
+
+    from mamba_policy.sim.metaworld import MetaWorldEnv
+
+    clean = MetaWorldEnv("metaworld/drawer-open", 512)
+    noisy = {k: MetaWorldEnv("metaworld/drawer-open", 512, camera_noise=DepthNoise(), min_neighbours=k)
+             for k in (0, None)}  # None: the default for a noisy camera (3)
+    try:
+        far = {}
+        for k, env in noisy.items():
+            far[k] = 0
+            for seed in range(3):
+                ref = cKDTree(clean.reset(seed=seed)[0]["point_cloud"])
+                d, _ = ref.query(env.reset(seed=seed)[0]["point_cloud"])
+                far[k] += int((d > 0.03).sum())  # points 3 cm from any clean point: table speckle
+        assert noisy[None].min_neighbours == 3
+        assert far[0] > 100 and far[None] <= 15, far
+    finally:
+        clean.close()
+        for env in noisy.values():
+            env.close()

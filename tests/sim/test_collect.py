@@ -151,3 +151,21 @@ def test_each_paper_task_collects_two_successful_demos(tmp_path, task):
     assert summary.episodes == 2
     buf = _check_demo_file(out, f"metaworld/{task}", 2, 64)
     assert all(5 <= L <= 200 for L in buf.episode_lengths)
+
+
+def test_collect_through_the_noisy_camera_records_it_and_eval_rebuilds_the_same_camera(tmp_path, capsys):
+    from mamba_policy.sim.suites import get_suite
+
+    out = tmp_path / "noisy.zarr"
+    assert cli_main(["collect", "metaworld/reach", "--episodes", "1", "--points", "64", "--out", str(out),
+                     "--camera-noise", "sigma_1m=0.003,dropout=0.01", "--quiet"]) == 0
+    attrs = ReplayBuffer.load(out).attrs
+    assert attrs["camera_noise"]["sigma_1m"] == 0.003 and attrs["camera_noise"]["dropout"] == 0.01
+    assert attrs["min_neighbours"] == 3
+    kwargs = get_suite("metaworld/reach").env_kwargs_from_attrs(attrs)
+    assert kwargs["camera_noise"] == attrs["camera_noise"] and kwargs["min_neighbours"] == 3
+    assert cli_main(["collect", "metaworld/reach", "--episodes", "1", "--out", str(tmp_path / "x.zarr"),
+                     "--camera-noise", "sigma=1", "--quiet"]) == 2
+    assert "sigma_1m" in capsys.readouterr().err  # the error lists the fields
+    with pytest.raises(ValueError, match="MetaWorld cameras only"):
+        collect_demos("adroit/door", 1, tmp_path / "door.zarr", camera_noise={"sigma_1m": 0.002})

@@ -87,11 +87,16 @@ class ClientBase:
             raise RuntimeError("connect() first")
         return P.ObsSpec.from_dict(self.hello["obs_spec"])
 
-    def infer(self, obs: Mapping[str, np.ndarray], step: int, noise: np.ndarray | None = None) -> int:
-        """Send observations (key → (k, ...) arrays, newest last; the newest is control tick ``step``)."""
+    def infer(self, obs: Mapping[str, np.ndarray], step: int, noise: np.ndarray | None = None,
+              prefix: tuple[int, np.ndarray] | None = None) -> int:
+        """Send observations (key → (k, ...) arrays, newest last; the newest is control tick ``step``).
+        ``prefix`` (first tick, (k, Da) actions): actions the robot executes regardless of this reply,
+        for a server that inpaints them (its hello says ``inpainting``)."""
         body: dict[str, Any] = {"obs": {k: P.encode_array(v, "float32") for k, v in obs.items()}, "step": int(step)}
         if noise is not None:
             body["noise"] = P.encode_array(noise, "float32")
+        if prefix is not None:
+            body["prefix"] = {"start_step": int(prefix[0]), "actions": P.encode_array(prefix[1], "float32")}
         return self._send("infer", **body)
 
     def reset(self, seed: int | None = None) -> int:
@@ -148,8 +153,8 @@ class ClientBase:
             self._stash = kept + self._stash
 
     def infer_blocking(self, obs: Mapping[str, np.ndarray], step: int, noise: np.ndarray | None = None,
-                       timeout: float = 10.0) -> dict:
-        reply = self.wait_for(self.infer(obs, step, noise), timeout)
+                       timeout: float = 10.0, prefix: tuple[int, np.ndarray] | None = None) -> dict:
+        reply = self.wait_for(self.infer(obs, step, noise, prefix), timeout)
         if reply["type"] == "error":
             raise ServerError(reply)
         return reply

@@ -76,23 +76,46 @@ class FastSampler:
 
     @torch.no_grad()
     def predict_trajectory(self, obs: Mapping[str, Any], noise: Tensor | None = None,
-                           generator: torch.Generator | None = None) -> Tensor:
+                           generator: torch.Generator | None = None, known: Tensor | None = None,
+                           mask: Tensor | None = None) -> Tensor:
+        """Actions (B, T, Da) for checked observations; with ``known`` (B, T, Da) actions and a ``mask``
+        (B, T) of the steps they fix, those steps are inpainted (:meth:`sample`)."""
         pol = self.policy
         obs = pol.check_obs(obs)
         x = pol.initial_noise(obs["point_cloud"].shape[0], noise, generator)
-        return self.sample(obs["point_cloud"], obs["agent_pos"], x)
+        return self.sample(obs["point_cloud"], obs["agent_pos"], x, known, mask)
 
-    def sample(self, point_cloud: Tensor, agent_pos: Tensor, noise: Tensor) -> Tensor:
+    def sample(self, point_cloud: Tensor, agent_pos: Tensor, noise: Tensor, known: Tensor | None = None,
+               mask: Tensor | None = None) -> Tensor:
         """Checked observations (B, To, P, C), (B, To, Ds) and noise (B, T, Da) → unnormalised trajectory.
-        Subclasses may run :meth:`denoise_step` elsewhere (in onnxruntime or OpenVINO)."""
+        Subclasses may run :meth:`denoise_step` elsewhere (in onnxruntime or OpenVINO).
+
+        Hard inpainting, forward only: where ``mask`` (B, T) is set, the sample is replaced before every
+        denoiser call by ``known`` (unnormalised actions, B × T × Da) noised to that step's level with the
+        starting noise, and by ``known`` itself at the end. The other steps of the chunk are denoised
+        around them, so a robot's new chunk continues the actions it has already committed to. With one
+        step the denoiser sees only noise, and only the fixed steps change."""
         pol = self.policy
         self._schedule()
         feats = pol.encode_obs({"point_cloud": point_cloud, "agent_pos": agent_pos})  # (B, F)
         films = self.film_table(feats)
         x, renoise = noise, pol.sampling_noise(noise)
+        if mask is not None:
+            m = mask.to(torch.bool)[..., None]
+            x0 = pol.normalizer.normalize("action", known.to(noise.dtype))
+            levels = self.noise_levels()
         for i in range(len(self.timesteps)):
+            if mask is not None:
+                x = torch.where(m, levels[i] ** 0.5 * x0 + (1 - levels[i]) ** 0.5 * noise, x)
             x = pol.sampling_step(self.denoise_step(x, films[i]), i, x, self.table, renoise)
+        if mask is not None:
+            x = torch.where(m, x0, x)
         return pol.normalizer.unnormalize("action", x)
+
+    def noise_levels(self) -> list[float]:
+        """ᾱ of the sample that enters each denoiser call."""
+        acp = self.policy.noise_scheduler.alphas_cumprod
+        return [float(acp[t]) for t in self.timesteps]
 
     def film_table(self, feats: Tensor) -> Tensor:
         """Every block's FiLM (scale ‖ bias) for every inference step: (S, B, Σ 2·C), one matmul per block."""

@@ -58,6 +58,7 @@ class RunnerConfig:
     rtt_window: int = 20             # round trips kept for the estimate
     rtt_quantile: float = 0.95
     crossfade_ticks: int = 2         # overlapping ticks blended from the old chunk into the new one
+    inpaint: bool = True             # send the committed actions for the server to inpaint (if it can)
     request_timeout: float = 1.0     # a request unanswered this long is given up (its reply will be stale)
     reconnect_interval: float = 0.5
     auto_rearm: bool = False         # re-arm after a stop once the server is back (simulators, tests)
@@ -88,6 +89,7 @@ class Runner:
 
     def _reset_state(self) -> None:
         self.queue: dict[int, np.ndarray] = {}
+        self.executed: dict[int, np.ndarray] = {}  # tick → the action that reached the robot
         self.history: deque[tuple[int, dict]] = deque(maxlen=self.n_obs_steps)
         self._outstanding: tuple[int, float, int] | None = None  # request id, sent at, tick
         self._chunk_start: int | None = None
@@ -166,6 +168,10 @@ class Runner:
             outcome = self.safety.idle()
         else:
             outcome = self.safety.command(action)
+            if outcome == "sent":
+                self.executed[tick] = self.safety.last_sent
+        for t in [t for t in self.executed if t <= tick - self.n_obs_steps]:
+            del self.executed[t]
         self.stats[outcome] += 1
         return outcome
 
@@ -258,11 +264,32 @@ class Runner:
         newest = self.history[-1][0]
         obs = {k: np.stack([h[1][k] for h in self.history]) for k in self.history[-1][1]}
         try:
-            rid = self.client.infer(obs, newest)
+            rid = self.client.infer(obs, newest, prefix=self._committed(newest, tick))
         except ConnectionError as err:
             return self._lost(err)
         self._outstanding = (rid, self.clock(), tick)
         self.stats["requests"] += 1
+
+    def _committed(self, newest: int, tick: int) -> tuple[int, np.ndarray] | None:
+        """The actions this chunk cannot change, for a server that inpaints: those executed since the
+        oldest observation sent, then the queued ones for the ticks the reply is expected to take."""
+        if not (self.config.inpaint and self.client.hello.get("inpainting")):
+            return None
+        ticks = range(newest - self.n_obs_steps + 1, tick + self.delay_ticks() + self.config.margin_ticks)
+        run: list[np.ndarray] = []
+        first = None
+        for t in ticks:
+            a = self.executed.get(t) if t < tick else self.queue.get(t)
+            if a is None:
+                if run:
+                    break  # a gap: only a contiguous run
+                continue
+            first = t if first is None else first
+            run.append(np.asarray(a, np.float32))
+        if not run:
+            return None
+        self.stats["inpainted_requests"] += 1
+        return first, np.stack(run)
 
     # ------------------------------------------------------------------ the loop
 

@@ -79,6 +79,11 @@ class SafetyLayer:
         self._lock = threading.RLock()
 
     @property
+    def last_sent(self) -> np.ndarray | None:
+        """The last action that reached the robot (after clipping and rate limit), or None."""
+        return None if self._last_sent is None else self._last_sent.copy()
+
+    @property
     def control_period(self) -> float:
         return float(self._robot.control_period)
 

@@ -105,6 +105,7 @@ class _Job:
     obs: dict
     step: int
     noise: np.ndarray | None
+    prefix: tuple[int, np.ndarray] | None  # (first tick, committed actions) to inpaint
     t_recv: float
     decode_ms: float
 
@@ -134,9 +135,12 @@ class PolicyService:
             "control_hz": control_hz, "preprocessing": preprocessing_info(c, crop),
             "inference": backend, "precision": precision, "sampler": c.sampler, "steps": c.num_inference_steps,
             "spacing": c.timestep_spacing,
+            # infer may carry the actions the robot has committed to; they are inpainted into the chunk
+            "inpainting": True,
         }
         self.sessions: dict[str, Session] = {}
-        self.counts = {"requests": 0, "results": 0, "ignored_old_requests": 0, **{f"error_{code}": 0 for code in P.ERROR_CODES}}
+        self.counts = {"requests": 0, "results": 0, "ignored_old_requests": 0, "inpainted": 0,
+                       **{f"error_{code}": 0 for code in P.ERROR_CODES}}
         self._pending: OrderedDict[str, _Job] = OrderedDict()
         self._cv = threading.Condition()
         self._closed = False
@@ -207,8 +211,25 @@ class PolicyService:
             if noise.dtype != np.float32 or noise.shape != shape:
                 raise P.ProtocolError("bad_shape", f"noise must be float32 of shape {shape}, got "
                                                    f"{noise.dtype.name} {noise.shape}")
-        return _Job(conn, session, msg["request_id"], obs, step, noise, t_recv,
-                    (time.perf_counter() - t_recv) * 1e3)
+        return _Job(conn, session, msg["request_id"], obs, step, noise, self._check_prefix(msg.get("prefix")),
+                    t_recv, (time.perf_counter() - t_recv) * 1e3)
+
+    def _check_prefix(self, prefix: Any) -> tuple[int, np.ndarray] | None:
+        """``{"start_step": tick, "actions": (k, Da) float32}`` → (tick, actions), checked; None if absent."""
+        if prefix is None:
+            return None
+        c = self.config
+        if not isinstance(prefix, dict) or set(prefix) != {"start_step", "actions"}:
+            raise P.ProtocolError("bad_request", "prefix must be a map with exactly start_step and actions")
+        start = prefix["start_step"]
+        if not isinstance(start, int) or isinstance(start, bool):
+            raise P.ProtocolError("bad_request", "prefix start_step must be an integer tick")
+        actions = P.decode_array(prefix["actions"], "prefix actions", self.max_bytes)
+        if actions.dtype != np.float32 or actions.ndim != 2 or actions.shape[1] != c.action_dim \
+                or not 1 <= actions.shape[0] <= c.horizon:
+            raise P.ProtocolError("bad_shape", f"prefix actions must be float32 (k, {c.action_dim}) with 1 <= k <= "
+                                               f"{c.horizon}, got {actions.dtype.name} {actions.shape}")
+        return start, actions  # decode_array refused NaN and inf
 
     def health(self) -> dict:
         with self._cv:
@@ -262,7 +283,8 @@ class PolicyService:
         noise = (torch.from_numpy(job.noise.copy()) if job.noise is not None
                  else torch.randn((c.horizon, c.action_dim), generator=job.session.generator))
         batch = {k: torch.from_numpy(v.astype(np.float32))[None] for k, v in obs.items()}
-        traj = self.sampler.predict_trajectory(batch, noise=noise[None])
+        known, mask = self._inpainting(job)
+        traj = self.sampler.predict_trajectory(batch, noise=noise[None], known=known, mask=mask)
         t_done = time.perf_counter()
         actions = traj[0, c.n_obs_steps - 1:].cpu().numpy().astype(np.float32)
         job.session.requests += 1
@@ -271,6 +293,24 @@ class PolicyService:
                    "infer_ms": (t_done - t_start) * 1e3, "server_ms": (time.perf_counter() - job.t_recv) * 1e3}
         return P.message("result", job.session.id, job.request_id, actions=P.encode_array(actions),
                          start_step=job.step, timings=timings)
+
+    def _inpainting(self, job: _Job) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+        """The job's prefix on the trajectory's steps: step j of the trajectory is tick job.step − To + 1 + j."""
+        if job.prefix is None:
+            return None, None
+        c = self.config
+        start, actions = job.prefix
+        first = start - (job.step - c.n_obs_steps + 1)
+        idx = np.arange(len(actions)) + first
+        inside = (idx >= 0) & (idx < c.horizon)
+        if not inside.any():
+            return None, None
+        known = torch.zeros((1, c.horizon, c.action_dim))
+        mask = torch.zeros((1, c.horizon), dtype=torch.bool)
+        known[0, idx[inside]] = torch.from_numpy(actions[inside])
+        mask[0, idx[inside]] = True
+        self.counts["inpainted"] += 1
+        return known, mask
 
     def close(self) -> None:
         with self._cv:

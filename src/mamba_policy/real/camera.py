@@ -93,6 +93,9 @@ class CameraConfig:
     far: float = 10.0
     crop: CropBox | None = None
     voxel: float | None = None  # metres; iDP3 uses 0.005
+    # keep a cropped pixel only with at least this many of its 8 image neighbours cropped too (0: off);
+    # 3 removes the speckle a noisy sensor scatters across the crop box's faces (docs/real-data.md)
+    min_neighbours: int = 0
     num_points: int = 512
     fps: FpsMethod = "bucket"
     too_few: TooFew = "pad"
@@ -115,6 +118,8 @@ class CameraConfig:
             raise RealDataError(f"fps must be 'bucket' or 'exact', got {self.fps!r}")
         if self.too_few not in ("error", "pad"):
             raise RealDataError(f"too_few must be 'error' or 'pad', got {self.too_few!r}")
+        if not (isinstance(self.min_neighbours, int) and 0 <= self.min_neighbours <= 8):
+            raise RealDataError(f"min_neighbours must be an integer in 0..8, got {self.min_neighbours!r}")
         if self.voxel is not None and not self.voxel > 0:
             raise RealDataError(f"voxel must be positive or None, got {self.voxel}")
 
@@ -131,6 +136,8 @@ class CameraConfig:
         d["intrinsics"] = asdict(self.intrinsics)
         d["T_base_cam"] = [list(r) for r in self.T_base_cam]
         d["crop"] = self.crop.to_list() if self.crop is not None else None
+        if not self.min_neighbours:  # off: the config (and its hash) reads as it did before the filter existed
+            del d["min_neighbours"]
         return d
 
     @classmethod

@@ -1,6 +1,7 @@
 """The one depth -> point cloud function, shared by the sim cameras, recording, import, training and the
 robot runner: depth image -> camera-frame points (pinhole, OpenCV axes: x right, y down, z forward) ->
-base frame -> near/far and crop box -> optional voxel grid -> farthest point sampling to a fixed count.
+base frame -> near/far and crop box -> optional speckle filter -> optional voxel grid -> farthest point
+sampling to a fixed count.
 
 Extrinsics are ``T_base_cam`` (4x4, column vectors): ``p_base = R @ p_cam + t``. DP3's scripts multiply
 row vectors (``points @ T``), which is the transpose of this; :meth:`CameraConfig.from_row_vector_transform`
@@ -234,6 +235,29 @@ def voxel_downsample(points: np.ndarray, voxel: float, crop: CropBox | None = No
 _GRID: list[np.ndarray] = []
 
 
+def image_support(pixels: np.ndarray, width: int, height: int) -> np.ndarray:
+    """For each flat pixel index in `pixels`, how many of its 8 image neighbours are in `pixels` too.
+
+    Sensor noise pushes scattered single pixels of a large surface (the table under a crop box's floor)
+    across the crop's faces. Farthest point sampling seeks out exactly such isolated points, so a few
+    hundred of them take a large share of the cloud. A real surface inside the crop has neighbours there.
+    """
+    pixels = np.asarray(pixels, dtype=np.int64)
+    if len(pixels) == 0:
+        return np.zeros(0, dtype=np.uint8)
+    rows, cols = np.divmod(pixels, width)
+    r0, r1 = int(rows.min()), int(rows.max()) + 1  # only the band of rows the pixels occupy
+    mask = np.zeros((r1 - r0 + 2, width + 2), dtype=np.uint8)
+    mask[rows - r0 + 1, cols + 1] = 1
+    h = r1 - r0
+    count = np.zeros((h, width), dtype=np.uint8)
+    for dr in range(3):
+        for dc in range(3):
+            if dr != 1 or dc != 1:
+                count += mask[dr:dr + h, dc:dc + width]
+    return count[rows - r0, cols]
+
+
 def _grid(cells: int) -> np.ndarray:
     """A reused scratch grid: only cells written in this call are ever read, so it is never cleared."""
     if not _GRID or _GRID[0].size < cells:
@@ -247,7 +271,7 @@ class Cloud:
 
     points: np.ndarray  # (P, 3) xyz, or (P, 6) xyz + rgb 0..255, float32
     num_valid: int  # pixels with near < depth < far
-    num_cropped: int  # of those, inside the crop box
+    num_cropped: int  # of those, inside the crop box (and kept by the speckle filter)
     num_sampled_from: int  # after the voxel grid (= num_cropped without one)
     pixels: np.ndarray  # flat pixel index of every cropped point (num_cropped,)
 
@@ -263,7 +287,8 @@ def depth_to_cloud(
     """A depth image (uint16 with the intrinsics' depth scale, or float metres) -> a (P, 3|6) cloud.
 
     `T_base_cam` overrides the camera's extrinsics (a camera that moves, such as a simulator's). Zero and
-    NaN depths are holes. With ``camera.too_few == "error"`` a frame with fewer points than
+    NaN depths are holes. ``camera.min_neighbours`` > 0 drops cropped pixels with fewer than that many
+    of their 8 image neighbours also cropped (speckle from depth noise; see :func:`image_support`). With ``camera.too_few == "error"`` a frame with fewer points than
     ``camera.num_points`` after the crop raises :class:`TooFewPointsError` (:class:`EmptyCropError` when
     none); with ``"pad"`` it is zero-padded with a :class:`PointCloudPaddingWarning`.
     """
@@ -288,6 +313,9 @@ def depth_to_cloud(
     if camera.crop is not None:
         keep = camera.crop.contains(pts)
         pts, pix = pts[keep], pix[keep]
+    if camera.min_neighbours:
+        keep = image_support(pix, intr.width, intr.height) >= camera.min_neighbours
+        pts, pix = pts[keep], pix[keep]
     num_cropped = len(pix)
     if rgb is not None:
         rgb = np.asarray(rgb)
@@ -306,5 +334,5 @@ def depth_to_cloud(
 
 __all__ = [
     "Cloud", "CropBox", "FpsMethod", "PointCloudPaddingWarning", "depth_in_metres", "depth_to_cloud",
-    "farthest_point_sample", "pixel_rays_cv", "unproject", "voxel_downsample",
+    "farthest_point_sample", "image_support", "pixel_rays_cv", "unproject", "voxel_downsample",
 ]

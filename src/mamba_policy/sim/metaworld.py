@@ -109,6 +109,7 @@ class MetaWorldEnv(RenderedEnv, gym.Env):
         render_size: tuple[int, int] = (256, 256),
         observe_point_cloud: bool = True,
         camera_noise: Any = None,
+        min_neighbours: int | None = None,
     ) -> None:
         super().__init__()
         import mujoco
@@ -141,9 +142,12 @@ class MetaWorldEnv(RenderedEnv, gym.Env):
 
         # With a noise model the camera behaves like a real depth sensor (docs/real-data.md).
         self.camera_noise = DepthNoise.from_value(camera_noise)
+        # A noisy sensor scatters table pixels above the crop's floor; the speckle filter drops them.
+        self.min_neighbours = default_min_neighbours(self.camera_noise) if min_neighbours is None else min_neighbours
         self._camera = PointCloudCamera(
             model,
-            CameraSpec(CAMERA, image_size, image_size, self.crop, num_points, use_rgb, fps, self.camera_noise),
+            CameraSpec(CAMERA, image_size, image_size, self.crop, num_points, use_rgb, fps, self.camera_noise,
+                       self.min_neighbours),
         )
         self._frames = None  # video renderer, made on first render()
 
@@ -336,11 +340,18 @@ def demo_attrs(settings: Any, kept: list) -> dict[str, Any]:  # noqa: ARG001 - e
     }
 
 
+def default_min_neighbours(noise: Any) -> int:
+    """The speckle filter's default: 3 of 8 neighbours with a noise model (docs/real-data.md), off without."""
+    return 0 if noise is None else 3
+
+
 def _noise_attrs(settings: Any) -> dict[str, Any]:
     from ..real.sources import DepthNoise
 
     noise = DepthNoise.from_value(getattr(settings, "camera_noise", None))
-    return {"camera_noise": noise.to_dict()} if noise is not None else {}
+    if noise is None:
+        return {}
+    return {"camera_noise": noise.to_dict(), "min_neighbours": default_min_neighbours(noise)}
 
 
 def env_kwargs_from_attrs(attrs: dict[str, Any]) -> dict[str, Any]:

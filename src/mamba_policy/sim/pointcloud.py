@@ -32,6 +32,7 @@ def camera_kwargs_from_attrs(attrs: dict, suite: str, label: str) -> dict:
         "fps": attrs.get("fps", "bucket"),
         "crop": CropBox.from_list(attrs["crop_box"]),
         **({"camera_noise": attrs["camera_noise"]} if attrs.get("camera_noise") else {}),
+        **({"min_neighbours": int(attrs["min_neighbours"])} if "min_neighbours" in attrs else {}),
     }
 
 
@@ -88,6 +89,7 @@ class CameraSpec:
     rgb: bool = False
     fps: FpsMethod = "bucket"
     noise: Any = None  # a real.sources.DepthNoise: render like a real depth sensor (uint16, noisy, holes)
+    min_neighbours: int = 0  # the speckle filter of CameraConfig (0: off)
 
 
 @dataclass
@@ -153,7 +155,7 @@ class PointCloudCamera:
         return CameraConfig(
             Intrinsics.from_fovy(self._fovy, self.spec.width, self.spec.height, scale),
             near=0.0, far=0.999 * self.far, crop=self.spec.crop, voxel=None, num_points=self.spec.num_points,
-            fps=self.spec.fps, too_few="pad", name=self.spec.camera, **pose,
+            fps=self.spec.fps, too_few="pad", name=self.spec.camera, min_neighbours=self.spec.min_neighbours, **pose,
         )
 
     def pose(self, data: "mujoco.MjData") -> np.ndarray:
