@@ -11,12 +11,14 @@ TINY = ["policy.down_dims=[16,32,64]", "policy.diffusion_step_embed_dim=32", "po
         "policy.state_mlp=[16,16]", "policy.num_points=32"]
 
 
-def test_checkpoint_records_the_camera(tmp_path):
-    from mamba_policy.policy import DiffusionPolicy
+CAMERA = CameraConfig(Intrinsics(32, 24, 25.0, 25.0, 15.5, 11.5), pose_matrix(np.diag([1.0, -1, -1]), [0, 0, 1]),
+                      crop=CropBox((-1, -1, -0.1), (1, 1, 0.8)), num_points=32)
+
+
+def _train_on_recorded(tmp_path, cam):
+    """A tiny policy trained one epoch on two recorded episodes; its checkpoint."""
     from mamba_policy.train import load_run_config, train
 
-    cam = CameraConfig(Intrinsics(32, 24, 25.0, 25.0, 15.5, 11.5), pose_matrix(np.diag([1.0, -1, -1]), [0, 0, 1]),
-                       crop=CropBox((-1, -1, -0.1), (1, 1, 0.8)), num_points=32)
     rng = np.random.default_rng(0)
     rec = Recorder(tmp_path / "demos.zarr", cam)
     for _ in range(2):
@@ -27,8 +29,48 @@ def test_checkpoint_records_the_camera(tmp_path):
     run = load_run_config("metaworld/reach", "mamba_policy_small", "cpu",
                           [*TINY, "train.epochs=1", "train.batch_size=8", "train.eval_every=0",
                            "train.checkpoint_every=1", "train.progress=false"], data=str(tmp_path / "demos.zarr"))
-    summary = train(run, tmp_path / "run")
+    return train(run, tmp_path / "run")["checkpoint"]
+
+
+def test_checkpoint_records_the_camera(tmp_path):
+    from mamba_policy.policy import DiffusionPolicy
+
+    ckpt = _train_on_recorded(tmp_path, CAMERA)
     meta = json.loads((tmp_path / "run" / "checkpoints" / "last" / "config.json").read_text())
-    assert meta["camera_config_hash"] == cam.hash()
-    assert CameraConfig.from_attrs(meta) == cam
-    DiffusionPolicy.from_pretrained(summary["checkpoint"])  # still a valid checkpoint
+    assert meta["camera_config_hash"] == CAMERA.hash()
+    assert CameraConfig.from_attrs(meta) == CAMERA
+    DiffusionPolicy.from_pretrained(ckpt)  # still a valid checkpoint
+
+
+def test_the_runner_refuses_a_robot_whose_camera_is_not_the_checkpoints(tmp_path):
+    import pytest
+
+    from mamba_policy.deploy.runner import CameraMismatchError, Runner
+    from mamba_policy.deploy.server import InProcessClient, PolicyService
+    from mamba_policy.policy import DiffusionPolicy
+
+    cam = CAMERA
+    ckpt = _train_on_recorded(tmp_path, cam)
+    service = PolicyService(DiffusionPolicy.from_pretrained(ckpt), checkpoint=ckpt)
+
+    class Arm:
+        control_period = 0.1
+
+        def __init__(self, camera):
+            self.camera_config, self.sent = camera, []
+
+        def send_action(self, a):
+            self.sent.append(a)
+
+    try:
+        client = InProcessClient(service)
+        assert client.connect()["preprocessing"]["camera_config_hash"] == cam.hash()
+        assert Runner(client, Arm(cam)).camera_hash == cam.hash()
+        moved = Arm(cam.replace(T_base_cam=pose_matrix(np.diag([1.0, -1, -1]), [0, 0, 1.05])))
+        with pytest.raises(CameraMismatchError, match=cam.hash()):
+            Runner(client, moved)
+        assert moved.sent == []
+        with pytest.raises(CameraMismatchError):
+            Runner(client, Arm(cam.replace(min_neighbours=3).hash()))  # a hash string works too
+    finally:
+        service.close()

@@ -5,7 +5,10 @@ runner asks for the next chunk while ``d̂ + margin`` ticks of the current one a
 the recent round trips' 95th percentile in ticks (warm-up calls left out, so a slow first call is not
 taken for the delay). When the reply arrives the ticks that passed meanwhile are dropped, a reply to any
 request but the newest is discarded, and the first ticks where old and new chunk overlap are crossfaded.
-An empty queue means the safety layer decides (repeat briefly, hold, stop). Needs no torch.
+A server that inpaints gets the actions the robot is committed to with each request (those executed
+since the oldest observation sent, and those queued for the expected round trip), so the next chunk
+continues them. An empty queue means the safety layer decides (repeat briefly, hold, stop). The runner
+refuses to start when the robot's camera is not the one the policy was trained with. Needs no torch.
 """
 
 from __future__ import annotations
@@ -49,6 +52,31 @@ class Robot(Protocol):
 
     def stop(self) -> None: ...  # stop safely; a re-arm is needed before the next command
 
+    # optional: ``camera_config`` (a real.CameraConfig, or its hash as a str), compared with the checkpoint's
+
+
+class CameraMismatchError(RuntimeError):
+    """The robot's camera config (intrinsics, pose, crop, points, filters) is not the checkpoint's."""
+
+
+def check_camera(hello: dict, robot: Any) -> str | None:
+    """Raise :class:`CameraMismatchError` when the robot's camera hash differs from the one the served
+    checkpoint was trained with; returns the hash checked, or None when either side has none."""
+    want = (hello.get("preprocessing") or {}).get("camera_config_hash")
+    cam = getattr(robot, "camera_config", None)
+    have = cam if isinstance(cam, str) or cam is None else cam.hash()
+    if want is None or have is None:
+        if want is not None:
+            log.warning("the policy was trained on camera config %s but the robot declares no camera_config: "
+                        "its clouds cannot be checked", want)
+        return None
+    if have != want:
+        raise CameraMismatchError(
+            f"the robot's camera config hash is {have} but the policy was trained with camera config {want}: "
+            "another calibration, crop, point count or filter would feed it clouds it has never seen; make the robot's clouds with "
+            "the camera config saved with the training data (the checkpoint's config.json has it)")
+    return have
+
 
 @dataclass
 class RunnerConfig:
@@ -73,6 +101,7 @@ class Runner:
         if client.hello is None:
             client.connect()
         hello = client.hello
+        self.camera_hash = check_camera(hello, robot)  # before anything can reach the robot
         self.n_obs_steps, self.n_action_steps = hello["n_obs_steps"], hello["n_action_steps"]
         self.chunk_length = hello["chunk_length"]
         if safety is None:

@@ -43,8 +43,18 @@ def checkpoint_sha256(directory: str | Path) -> str:
     return h.hexdigest()
 
 
-def preprocessing_info(config, crop: Any = None) -> dict:
-    """What turns a depth image into the policy's input (crop box, point count, colour), and its hash."""
+def checkpoint_camera(checkpoint: str | Path | None) -> dict:
+    """The ``camera_config`` and its hash a checkpoint trained on recorded data keeps ({} otherwise)."""
+    try:
+        meta = json.loads((Path(checkpoint) / "config.json").read_text()) if checkpoint else {}
+    except (OSError, ValueError):
+        return {}
+    return {k: meta[k] for k in ("camera_config", "camera_config_hash") if k in meta}
+
+
+def preprocessing_info(config, crop: Any = None, camera: dict | None = None) -> dict:
+    """What turns a depth image into the policy's input (crop box, point count, colour, and the camera
+    config with its hash for a checkpoint trained on recorded data), and a hash of it all."""
     if crop is None and config.task and config.task.startswith("metaworld/"):
         try:
             from ..sim.metaworld import crop_for
@@ -53,7 +63,7 @@ def preprocessing_info(config, crop: Any = None) -> dict:
             crop = {"low": list(box.low), "high": list(box.high)}
         except Exception:  # no simulator installed on this machine: the crop is unknown here
             crop = None
-    info = {"num_points": config.num_points, "crop": crop, "use_pc_color": config.use_pc_color}
+    info = {"num_points": config.num_points, "crop": crop, "use_pc_color": config.use_pc_color, **(camera or {})}
     info["sha256"] = hashlib.sha256(json.dumps(info, sort_keys=True).encode()).hexdigest()[:16]
     return info
 
@@ -132,7 +142,7 @@ class PolicyService:
             "chunk_length": c.horizon - c.n_obs_steps + 1,
             "action_dim": c.action_dim,
             "action_bounds": {"low": stats["min"].tolist(), "high": stats["max"].tolist()},
-            "control_hz": control_hz, "preprocessing": preprocessing_info(c, crop),
+            "control_hz": control_hz, "preprocessing": preprocessing_info(c, crop, checkpoint_camera(checkpoint)),
             "inference": backend, "precision": precision, "sampler": c.sampler, "steps": c.num_inference_steps,
             "spacing": c.timestep_spacing,
             # infer may carry the actions the robot has committed to; they are inpainted into the chunk
