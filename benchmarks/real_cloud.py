@@ -4,7 +4,7 @@ The frame is a synthetic tabletop seen by a D455-like camera 0.9 m from the tabl
 plane, a box and a cylinder (ray-cast exactly), with the sensor noise model and 1 mm quantisation. The
 crop keeps the table top and what stands on it; a 5 mm voxel grid (as iDP3) runs before bucket FPS.
 
-    python benchmarks/real_cloud.py [--repeats 200] [--voxel 0.005] [--points 1024]
+    python benchmarks/real_cloud.py [--repeats 200] [--voxel 0.005] [--points 1024] [--min-neighbours 3]
 """
 
 from __future__ import annotations
@@ -50,13 +50,15 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=200)
     p.add_argument("--voxel", type=float, default=0.005)
     p.add_argument("--points", type=int, default=1024)
+    p.add_argument("--min-neighbours", type=int, default=0, help="the speckle filter (0: off)")
     args = p.parse_args()
     intr = Intrinsics(848, 480, 426.0, 426.0, 423.5, 239.5, 0.001)  # D455 depth at 848x480
     tilt = np.deg2rad(50.0)  # optical axis 50 degrees below horizontal, looking along +y
     R = np.array([[1, 0, 0], [0, -np.sin(tilt), np.cos(tilt)], [0, -np.cos(tilt), -np.sin(tilt)]])
     T = pose_matrix(R, [0.0, 0.5 - 0.9 * np.cos(tilt), 0.9 * np.sin(tilt)])
     cam = CameraConfig(intr, T_base_cam=T, near=0.2, far=3.0, crop=CropBox((-0.6, 0.1, 0.005), (0.6, 0.9, 0.5)),
-                       voxel=args.voxel or None, num_points=args.points, too_few="error")
+                       voxel=args.voxel or None, num_points=args.points, too_few="error",
+                       min_neighbours=args.min_neighbours)
     depth = DepthNoise().apply(scene(intr, T), np.random.default_rng(0))
     times, cpu = [], []
     for i in range(args.repeats + 5):

@@ -87,6 +87,7 @@ def simrobot_mode(args, policy) -> dict:
             client = PolicyClient(proxy.start())
             runner = Runner(client, robot, config=RunnerConfig(seed=args.seed, inpaint=not args.no_inpaint))
             successes, empty, dropped, rtts, t0 = [], 0, 0, [], time.monotonic()
+            missed, overrun, lengths = 0, 0, []
             covers = True
             for e in range(args.episodes):
                 robot.reset(seed=eval_seed(args.seed, e))
@@ -99,11 +100,16 @@ def simrobot_mode(args, policy) -> dict:
                 empty += out["runner"].get("empty_queue_ticks", 0)
                 dropped += out["runner"].get("dropped_steps", 0)
                 rtts.append(out["rtt_ms_p50"])
+                missed += robot.missed_steps
+                overrun += out["runner"].get("overrun_ticks", 0)
+                lengths.append(robot.steps)
                 runner.stats.clear()
             client.close()
             proxy.stop()
             rows.append({"latency_ms": ms, "inpaint": not args.no_inpaint, "success": float(np.mean(successes)),
-                         "empty_queue_ticks": empty,
+                         "empty_queue_ticks": empty, "missed_steps": missed, "overrun_ticks": overrun,
+                         "episode_steps_mean": float(np.mean(lengths)),
+                         "failed_episode_steps": [n for n, ok in zip(lengths, successes) if not ok],
                          "dropped_steps": dropped, "rtt_ms_p50": float(np.median(rtts)), "covers_delay": covers,
                          "seconds": round(time.monotonic() - t0, 1)})
             print(json.dumps(rows[-1]), flush=True)
