@@ -8,7 +8,7 @@
 `--mode server` runs `evaluate.rollout` twice, once with the sampler in-process and once with every chunk
 requested from a `PolicyServer` through `PolicyClient` (the episode's generator draws the noise and sends
 it along), and prints both success rates. `--mode simrobot` drives a `SimRobot` with the `Runner` (latency
-compensation, inpainting of the committed actions unless --no-inpaint, crossfade, safety layer) and
+compensation, chunks joined by temporal ensembling or crossfade, optional inpainting, safety layer) and
 prints a table of success, ticks with an empty queue, dropped
 in-flight steps and round trips per latency. Episodes seeded as in eval (`eval_seed`).
 """
@@ -85,7 +85,7 @@ def simrobot_mode(args, policy) -> dict:
         for ms in args.latency_ms:
             proxy = FaultProxy(url, Faults(rtt_s=ms / 1e3, jitter_s=args.jitter_ms / 1e3))
             client = PolicyClient(proxy.start())
-            runner = Runner(client, robot, config=RunnerConfig(seed=args.seed, inpaint=not args.no_inpaint))
+            runner = Runner(client, robot, config=RunnerConfig(seed=args.seed, join=args.join, inpaint=args.inpaint))
             successes, empty, dropped, rtts, t0 = [], 0, 0, [], time.monotonic()
             missed, overrun, lengths = 0, 0, []
             covers = True
@@ -106,7 +106,7 @@ def simrobot_mode(args, policy) -> dict:
                 runner.stats.clear()
             client.close()
             proxy.stop()
-            rows.append({"latency_ms": ms, "inpaint": not args.no_inpaint, "success": float(np.mean(successes)),
+            rows.append({"latency_ms": ms, "join": args.join, "inpaint": args.inpaint, "success": float(np.mean(successes)),
                          "empty_queue_ticks": empty, "missed_steps": missed, "overrun_ticks": overrun,
                          "episode_steps_mean": float(np.mean(lengths)),
                          "failed_episode_steps": [n for n, ok in zip(lengths, successes) if not ok],
@@ -135,8 +135,10 @@ def main() -> None:
     p.add_argument("--hz", type=float, default=10.0)
     p.add_argument("--latency-ms", type=float, nargs="+", default=[0, 100, 300])
     p.add_argument("--jitter-ms", type=float, default=0.0)
-    p.add_argument("--no-inpaint", action="store_true",
-                   help="simrobot mode: join chunks by crossfade only (the runner does not send its committed actions)")
+    p.add_argument("--join", choices=("ensemble", "crossfade"), default="ensemble",
+                   help="simrobot mode: how the runner joins chunks (default ensemble)")
+    p.add_argument("--inpaint", action="store_true",
+                   help="simrobot mode: the runner sends its committed actions for the server to inpaint")
     p.add_argument("--inference", default="torch", help="the server's sampler in simrobot mode: torch, onnx, openvino")
     args = p.parse_args()
     from mamba_policy.policy import DiffusionPolicy

@@ -77,7 +77,7 @@ def test_a_bad_prefix_gets_a_named_error(service, prefix, code):
 
 def test_the_runner_sends_what_it_executed_and_what_it_has_queued(service):
     robot = FakeRobot(period=0.05)
-    runner = Runner(InProcessClient(service), robot, config=RunnerConfig(seed=0))
+    runner = Runner(InProcessClient(service), robot, config=RunnerConfig(seed=0, inpaint=True))
     sent = []
     infer = runner.client.infer
     runner.client.infer = lambda obs, step, noise=None, prefix=None: (sent.append((step, prefix)),
@@ -89,7 +89,7 @@ def test_the_runner_sends_what_it_executed_and_what_it_has_queued(service):
         assert first == step - 1 and len(actions) >= 2  # one executed step (To = 2), then queued ones
     for _, (first, actions) in [s for s in sent if s[1] is not None]:  # the executed step reached the robot
         assert any(np.allclose(actions[0], a, atol=1e-6) for a in robot.sent)
-    off = RunnerConfig(seed=0, inpaint=False)
+    off = RunnerConfig(seed=0)  # off by default
     quiet = Runner(InProcessClient(service), FakeRobot(period=0.05), config=off)
     quiet.run(max_ticks=10)
     assert quiet.stats.get("inpainted_requests", 0) == 0

@@ -177,3 +177,24 @@ def test_sigkill_of_the_server_then_hold_stop_reconnect_and_reset(tmp_path):
     assert robot.holds >= 1 and robot.stops >= 1  # held once the queue ran dry, stopped at the watchdog
     assert runner.safety.counts["stop"] == 1 and runner.safety.counts["armed"] >= 2 and runner.safety.armed
     assert len(robot.sent) > killed_at["sent"] + 20  # commands again after the server came back
+
+
+def test_ensembling_averages_the_newest_chunks_predictions_for_each_tick(server):
+    robot = FakeRobot(period=0.05)
+    runner = Runner(PolicyClient(server), robot, config=RunnerConfig(ensemble_chunks=2, ensemble_decay=1.0))
+    try:
+        a, b, c = (np.full((15, 4), v, np.float32) for v in (1.0, 2.0, 4.0))
+        runner._merge(a, 0, 0)
+        np.testing.assert_allclose(runner.queue[0], 1.0)
+        runner._merge(b, 3, 3)  # ticks 3..14 were also planned by the first chunk
+        w = np.exp([-1.0, 0.0]) / np.exp([-1.0, 0.0]).sum()
+        np.testing.assert_allclose(runner.queue[5], w @ [1.0, 2.0], rtol=1e-6)
+        np.testing.assert_allclose(runner.queue[16], 2.0)  # only the second chunk reaches tick 16
+        assert min(runner.queue) == 3
+        runner._merge(c, 5, 5)  # the oldest of three drops out
+        np.testing.assert_allclose(runner.queue[6], w @ [2.0, 4.0], rtol=1e-6)
+        assert max(runner.queue) == 19 and min(runner.queue) == 5
+        with pytest.raises(ValueError, match="join"):
+            RunnerConfig(join="average")
+    finally:
+        runner.client.close()

@@ -4,10 +4,9 @@ Every action of a chunk belongs to one tick (the first to the tick of the newest
 runner asks for the next chunk while ``d̂ + margin`` ticks of the current one are still to run, ``d̂`` being
 the recent round trips' 95th percentile in ticks (warm-up calls left out, so a slow first call is not
 taken for the delay). When the reply arrives the ticks that passed meanwhile are dropped, a reply to any
-request but the newest is discarded, and the first ticks where old and new chunk overlap are crossfaded.
-A server that inpaints gets the actions the robot is committed to with each request (those executed
-since the oldest observation sent, and those queued for the expected round trip), so the next chunk
-continues them. An empty queue means the safety layer decides (repeat briefly, hold, stop). The runner
+request but the newest is discarded, and each tick's action becomes a weighted mean of what the newest
+chunks predicted for it (temporal ensembling; or a crossfade of the first overlapping ticks). Optionally
+a server that inpaints gets the actions the robot is committed to with each request. An empty queue means the safety layer decides (repeat briefly, hold, stop). The runner
 refuses to start when the robot's camera is not the one the policy was trained with. Needs no torch.
 """
 
@@ -85,8 +84,17 @@ class RunnerConfig:
     probe_requests: int = 3          # measured round trips at start, before the robot moves
     rtt_window: int = 20             # round trips kept for the estimate
     rtt_quantile: float = 0.95
-    crossfade_ticks: int = 2         # overlapping ticks blended from the old chunk into the new one
-    inpaint: bool = True             # send the committed actions for the server to inpaint (if it can)
+    join: str = "ensemble"           # how a new chunk meets the queue: "ensemble" or "crossfade"
+    ensemble_chunks: int = 3         # ensemble: the newest chunks that predicted a tick, averaged
+    ensemble_decay: float = 0.5      # ensemble: weight exp(-decay * age in chunks), the newest weighs most
+    crossfade_ticks: int = 2         # crossfade: overlapping ticks blended from the old chunk into the new one
+    inpaint: bool = False            # send the committed actions for the server to inpaint (if it can)
+
+    def __post_init__(self) -> None:
+        if self.join not in ("ensemble", "crossfade"):
+            raise ValueError(f"join must be 'ensemble' or 'crossfade', got {self.join!r}")
+        if self.ensemble_chunks < 1 or self.ensemble_decay < 0:
+            raise ValueError("ensemble_chunks must be >= 1 and ensemble_decay >= 0")
     request_timeout: float = 1.0     # a request unanswered this long is given up (its reply will be stale)
     reconnect_interval: float = 0.5
     auto_rearm: bool = False         # re-arm after a stop once the server is back (simulators, tests)
@@ -118,6 +126,7 @@ class Runner:
 
     def _reset_state(self) -> None:
         self.queue: dict[int, np.ndarray] = {}
+        self.predictions: dict[int, list[np.ndarray]] = {}  # tick → what the recent chunks said for it
         self.executed: dict[int, np.ndarray] = {}  # tick → the action that reached the robot
         self.history: deque[tuple[int, dict]] = deque(maxlen=self.n_obs_steps)
         self._outstanding: tuple[int, float, int] | None = None  # request id, sent at, tick
@@ -268,15 +277,35 @@ class Runner:
         new = {start + i: a for i, a in enumerate(actions) if start + i >= tick}
         if not new:
             return
-        overlap = sorted(t for t in new if t in self.queue)[: self.config.crossfade_ticks]
-        n = len(overlap)
-        for i, t in enumerate(overlap):
-            w = (i + 1) / (n + 1)
-            new[t] = (1 - w) * self.queue[t] + w * new[t]
-        self.queue = new
+        if self.config.join == "ensemble":
+            self.queue = self._ensemble(new, tick)
+        else:
+            overlap = sorted(t for t in new if t in self.queue)[: self.config.crossfade_ticks]
+            n = len(overlap)
+            for i, t in enumerate(overlap):
+                w = (i + 1) / (n + 1)
+                new[t] = (1 - w) * self.queue[t] + w * new[t]
+            self.queue = new
         self._chunk_start = start
         self._started = True
         self.stats["chunks"] += 1
+
+    def _ensemble(self, new: dict[int, np.ndarray], tick: int) -> dict[int, np.ndarray]:
+        """Temporal ensembling: each tick's action is a weighted mean of what the newest chunks predicted
+        for it. Under delay a chunk is computed from an observation several ticks old; averaging it with
+        its predecessors' plans for the same ticks keeps one stale plan from steering alone."""
+        c = self.config
+        kept = {t: p for t, p in self.predictions.items() if t >= tick}
+        for t, a in new.items():
+            kept.setdefault(t, []).append(np.asarray(a, np.float64))
+        out = {}
+        for t, preds in kept.items():
+            preds[:] = preds[-c.ensemble_chunks:]
+            if t in new:  # a tick past the new chunk's end is no longer planned
+                w = np.exp(-c.ensemble_decay * np.arange(len(preds))[::-1])
+                out[t] = (np.tensordot(w / w.sum(), np.stack(preds), axes=1)).astype(np.float32)
+        self.predictions = {t: p for t, p in kept.items() if t in new}
+        return out
 
     def _maybe_request(self, tick: int, usable: bool) -> None:
         if self._outstanding is not None or not self.history:
