@@ -54,6 +54,12 @@ class Robot(Protocol):
     # optional: ``camera_config`` (a real.CameraConfig, or its hash as a str), compared with the checkpoint's
 
 
+def age_weights(n: int, decay: float) -> np.ndarray:
+    """Ensemble weights of n predictions for one tick, oldest first: exp(-decay * age in chunks), summing to 1."""
+    w = np.exp(-decay * np.arange(n)[::-1])
+    return w / w.sum()
+
+
 class CameraMismatchError(RuntimeError):
     """The robot's camera config (intrinsics, pose, crop, points, filters) is not the checkpoint's."""
 
@@ -302,8 +308,7 @@ class Runner:
         for t, preds in kept.items():
             preds[:] = preds[-c.ensemble_chunks:]
             if t in new:  # a tick past the new chunk's end is no longer planned
-                w = np.exp(-c.ensemble_decay * np.arange(len(preds))[::-1])
-                out[t] = (np.tensordot(w / w.sum(), np.stack(preds), axes=1)).astype(np.float32)
+                out[t] = (age_weights(len(preds), c.ensemble_decay) @ np.stack(preds)).astype(np.float32)
         self.predictions = {t: p for t, p in kept.items() if t in new}
         return out
 
