@@ -1,6 +1,7 @@
 """The quickstart's report shows one evaluated episode: a frame strip beside the plots, and its video."""
 
 import json
+from pathlib import Path
 
 import imageio.v2 as imageio
 import numpy as np
@@ -51,6 +52,10 @@ def test_quickstart_report_shows_an_episode(tmp_path):
             "train.max_steps=4", "train.batch_size=8", "train.warmup_steps=1", "train.eval_every=0",
             "train.threads=1", "train.progress=false"]
     report = run_quickstart(tmp_path, episodes=1, envs=1, overrides=tiny, progress=False)
+    # the quickstart's trailing spacing stays, the override's 2 steps win over its 1; the checkpoint keeps both
+    assert (report["sampling_steps"], report["timestep_spacing"]) == (2, "trailing")
+    saved = json.loads((Path(report["checkpoint"]) / "config.json").read_text())["policy"]
+    assert (saved["num_inference_steps"], saved["timestep_spacing"]) == (2, "trailing")
     md = (tmp_path / "report.md").read_text()
     assert "![frames of one evaluated episode](episode.png)" in md
     assert "training_loss.png" in md and "success_rate.png" in md

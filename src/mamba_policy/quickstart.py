@@ -22,6 +22,10 @@ from .layout import RunLayout
 DEFAULT_TASK = "metaworld/drawer-open"
 DEFAULT_POLICY = "mamba_policy_small"
 DEFAULT_TRAIN_PRESET = "quickstart"
+# Denoiser calls per chunk and their spacing: one trailing-spaced DDIM step (t = 99) matched ten steps on
+# every task of the few-step table (docs/few-step.md) at a fifth of the chunk time. The paper's presets
+# keep ten; this is the quickstart's choice only, and --steps/--spacing override it.
+DEFAULT_STEPS, DEFAULT_SPACING = 1, "trailing"
 
 
 def _plots(run_dir: Path, history: list[dict], final: dict, out: Path) -> list[str]:
@@ -149,9 +153,11 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
     t0 = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    # the quickstart's sampling, then the user's overrides, then --steps/--spacing
+    default = [f"policy.num_inference_steps={DEFAULT_STEPS}", f"policy.timestep_spacing={DEFAULT_SPACING}"]
     sampling = [*([f"policy.num_inference_steps={steps}"] if steps is not None else []),
                 *([f"policy.timestep_spacing={spacing}"] if spacing is not None else [])]
-    run = load_run_config(task, policy, train_preset, [f"train.seed={seed}", *overrides, *sampling],
+    run = load_run_config(task, policy, train_preset, [f"train.seed={seed}", *default, *overrides, *sampling],
                           data=str(out / f"demos_{task.replace('/', '_')}_seed{seed}.zarr"))
     run_dir = out / "run"
     if RunLayout(run_dir).run_spec.exists():
@@ -249,7 +255,9 @@ def add_cli(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of demos, training and evaluation (default 0)")
     p.add_argument("--episodes", type=int, default=50, help="evaluation episodes (default 50)")
     p.add_argument("--envs", type=int, default=2, help="environment processes for evaluation (default 2)")
-    p.add_argument("--steps", type=int, metavar="K", help="denoising steps per action chunk (default: the preset's)")
-    p.add_argument("--spacing", choices=("leading", "trailing"), help="DDIM timestep spacing (default: the preset's)")
+    p.add_argument("--steps", type=int, metavar="K",
+                   help=f"denoising steps per action chunk (default {DEFAULT_STEPS}; the paper's presets use 10)")
+    p.add_argument("--spacing", choices=("leading", "trailing"),
+                   help=f"DDIM timestep spacing (default {DEFAULT_SPACING})")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="policy.* / train.* overrides")
     p.set_defaults(func=_run)
