@@ -22,9 +22,9 @@ from .layout import RunLayout
 DEFAULT_TASK = "metaworld/drawer-open"
 DEFAULT_POLICY = "mamba_policy_small"
 DEFAULT_TRAIN_PRESET = "quickstart"
-# Denoiser calls per chunk and their spacing: one trailing-spaced DDIM step (t = 99) matched ten steps on
-# every task of the few-step table (docs/few-step.md) at a fifth of the chunk time. The paper's presets
-# keep ten; this is the quickstart's choice only, and --steps/--spacing override it.
+# Denoiser calls per chunk and their spacing: one trailing-spaced DDIM step (t = 99) matched ten steps
+# within noise on the tasks of the few-step table (docs/few-step.md) at a sixth of the chunk time. The
+# paper's presets keep ten; this is the quickstart's choice only, and --steps/--spacing override it.
 DEFAULT_STEPS, DEFAULT_SPACING = 1, "trailing"
 
 
