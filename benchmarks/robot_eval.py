@@ -106,7 +106,8 @@ def simrobot_mode(args, policy) -> dict:
                 runner.stats.clear()
             client.close()
             proxy.stop()
-            rows.append({"latency_ms": ms, "join": args.join, "inpaint": args.inpaint, "success": float(np.mean(successes)),
+            rows.append({"latency_ms": ms, "join": args.join, "inpaint": args.inpaint,
+                         "success": float(np.mean(successes)),
                          "empty_queue_ticks": empty, "missed_steps": missed, "overrun_ticks": overrun,
                          "episode_steps_mean": float(np.mean(lengths)),
                          "failed_episode_steps": [n for n, ok in zip(lengths, successes) if not ok],

@@ -6,8 +6,9 @@ the recent round trips' 95th percentile in ticks (warm-up calls left out, so a s
 taken for the delay). When the reply arrives the ticks that passed meanwhile are dropped, a reply to any
 request but the newest is discarded, and each tick's action becomes a weighted mean of what the newest
 chunks predicted for it (temporal ensembling; or a crossfade of the first overlapping ticks). Optionally
-a server that inpaints gets the actions the robot is committed to with each request. An empty queue means the safety layer decides (repeat briefly, hold, stop). The runner
-refuses to start when the robot's camera is not the one the policy was trained with. Needs no torch.
+a server that inpaints gets the actions the robot is committed to with each request. An empty queue
+means the safety layer decides (repeat briefly, hold, stop). The runner refuses to start when the robot's
+camera is not the one the policy was trained with. Needs no torch.
 """
 
 from __future__ import annotations
@@ -78,8 +79,8 @@ def check_camera(hello: dict, robot: Any) -> str | None:
     if have != want:
         raise CameraMismatchError(
             f"the robot's camera config hash is {have} but the policy was trained with camera config {want}: "
-            "another calibration, crop, point count or filter would feed it clouds it has never seen; make the robot's clouds with "
-            "the camera config saved with the training data (the checkpoint's config.json has it)")
+            "another calibration, crop, point count or filter would feed it clouds it has never seen; make the "
+            "robot's clouds with the camera config saved with the training data (the checkpoint's config.json has it)")
     return have
 
 
@@ -95,16 +96,16 @@ class RunnerConfig:
     ensemble_decay: float = 0.5      # ensemble: weight exp(-decay * age in chunks), the newest weighs most
     crossfade_ticks: int = 2         # crossfade: overlapping ticks blended from the old chunk into the new one
     inpaint: bool = False            # send the committed actions for the server to inpaint (if it can)
+    request_timeout: float = 1.0     # a request unanswered this long is given up (its reply will be stale)
+    reconnect_interval: float = 0.5
+    auto_rearm: bool = False         # re-arm after a stop once the server is back (simulators, tests)
+    seed: int | None = None          # noise seed sent with every reset
 
     def __post_init__(self) -> None:
         if self.join not in ("ensemble", "crossfade"):
             raise ValueError(f"join must be 'ensemble' or 'crossfade', got {self.join!r}")
         if self.ensemble_chunks < 1 or self.ensemble_decay < 0:
             raise ValueError("ensemble_chunks must be >= 1 and ensemble_decay >= 0")
-    request_timeout: float = 1.0     # a request unanswered this long is given up (its reply will be stale)
-    reconnect_interval: float = 0.5
-    auto_rearm: bool = False         # re-arm after a stop once the server is back (simulators, tests)
-    seed: int | None = None          # noise seed sent with every reset
 
 
 class Runner:

@@ -288,9 +288,10 @@ def depth_to_cloud(
 
     `T_base_cam` overrides the camera's extrinsics (a camera that moves, such as a simulator's). Zero and
     NaN depths are holes. ``camera.min_neighbours`` > 0 drops cropped pixels with fewer than that many
-    of their 8 image neighbours also cropped (speckle from depth noise; see :func:`image_support`). With ``camera.too_few == "error"`` a frame with fewer points than
-    ``camera.num_points`` after the crop raises :class:`TooFewPointsError` (:class:`EmptyCropError` when
-    none); with ``"pad"`` it is zero-padded with a :class:`PointCloudPaddingWarning`.
+    of their 8 image neighbours also cropped (speckle from depth noise; see :func:`image_support`).
+    With ``camera.too_few == "error"`` a frame with fewer points than ``camera.num_points`` after the
+    crop raises :class:`TooFewPointsError` (:class:`EmptyCropError` when none); with ``"pad"`` it is
+    zero-padded with a :class:`PointCloudPaddingWarning`.
     """
     intr = camera.intrinsics
     d = depth_in_metres(depth, intr)
