@@ -176,9 +176,9 @@ def test_image_support_counts_the_8_neighbours_that_are_in_the_set():
     W, H = 7, 5
     block = [r * W + c for r in range(1, 4) for c in range(1, 4)]  # a 3 x 3 block: centre 8, corners 3
     lone = [0 * W + 6]  # a corner pixel with no neighbour in the set
-    counts = dict(zip(block + lone, image_support(np.array(block + lone), W, H).tolist()))
+    counts = dict(zip(block + lone, image_support(np.array(block + lone), W).tolist()))
     assert counts[2 * W + 2] == 8 and counts[1 * W + 1] == 3 and counts[1 * W + 2] == 5 and counts[6] == 0
-    assert image_support(np.array([], dtype=np.int64), W, H).shape == (0,)
+    assert image_support(np.array([], dtype=np.int64), W).shape == (0,)
 
 
 def test_the_speckle_filter_drops_isolated_pixels_and_keeps_surfaces():

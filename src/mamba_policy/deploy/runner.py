@@ -213,10 +213,11 @@ class Runner:
             outcome = self.safety.idle()
         else:
             outcome = self.safety.command(action)
+        if self.config.inpaint:  # only a prefix for inpainting reads what was executed
             if outcome == "sent":
                 self.executed[tick] = self.safety.last_sent
-        for t in [t for t in self.executed if t <= tick - self.n_obs_steps]:
-            del self.executed[t]
+            for t in [t for t in self.executed if t <= tick - self.n_obs_steps]:
+                del self.executed[t]
         self.stats[outcome] += 1
         return outcome
 

@@ -235,7 +235,7 @@ def voxel_downsample(points: np.ndarray, voxel: float, crop: CropBox | None = No
 _GRID: list[np.ndarray] = []
 
 
-def image_support(pixels: np.ndarray, width: int, height: int) -> np.ndarray:
+def image_support(pixels: np.ndarray, width: int) -> np.ndarray:
     """For each flat pixel index in `pixels`, how many of its 8 image neighbours are in `pixels` too.
 
     Sensor noise pushes scattered single pixels of a large surface (the table under a crop box's floor)
@@ -315,7 +315,7 @@ def depth_to_cloud(
         keep = camera.crop.contains(pts)
         pts, pix = pts[keep], pix[keep]
     if camera.min_neighbours:
-        keep = image_support(pix, intr.width, intr.height) >= camera.min_neighbours
+        keep = image_support(pix, intr.width) >= camera.min_neighbours
         pts, pix = pts[keep], pix[keep]
     num_cropped = len(pix)
     if rgb is not None:
