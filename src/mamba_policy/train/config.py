@@ -10,6 +10,7 @@ from typing import Optional
 from omegaconf import OmegaConf
 
 from ..config import PolicyConfig, load_policy_config, load_preset
+from .budget import BUDGET_CLOCKS
 
 
 @dataclass
@@ -19,6 +20,8 @@ class TrainConfig:
     seed: int = 0
     epochs: int = 3000
     max_steps: Optional[int] = None  # stop after this many optimizer steps (the schedule spans them)
+    max_minutes: Optional[float] = None  # stop after this much training time; the schedule spans it (train/budget.py)
+    budget_clock: str = "wall"  # what max_minutes and eval_every_minutes count: wall or cpu (process CPU time)
     batch_size: int = 128
     grad_accum: int = 1
     lr: float = 1.0e-4
@@ -33,6 +36,7 @@ class TrainConfig:
     ema_max: float = 0.9999
     ema_inv_gamma: float = 1.0
     eval_every: int = 200  # epochs; 0 = no evaluation during training
+    eval_every_minutes: Optional[float] = None  # also evaluate after each this-many minutes of training time
     eval_episodes: int = 20
     eval_envs: int = 1
     eval_seed: int = 0
@@ -79,6 +83,12 @@ def check_train_config(cfg: TrainConfig) -> None:
                  "collect_workers"):
         number(name, 1)
     number("max_steps", 1, allow_none=True)
+    for name in ("max_minutes", "eval_every_minutes"):
+        value = getattr(cfg, name)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0):
+            raise ValueError(f"train.{name} must be a number of minutes > 0 (or null), got {value!r}")
+    if cfg.budget_clock not in BUDGET_CLOCKS:
+        raise ValueError(f"train.budget_clock must be one of {', '.join(BUDGET_CLOCKS)}, got {cfg.budget_clock!r}")
     number("max_train_episodes", 1, allow_none=True)
     number("threads", 1, allow_none=True)
     for name in ("eval_every", "checkpoint_every", "warmup_steps", "seed"):

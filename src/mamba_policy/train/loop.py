@@ -23,6 +23,7 @@ import torch
 from ..fileio import atomic_write_text, check_writable, recover_leftovers
 from ..layout import RunLayout
 from .config import RunConfig, check_run_config, default_data_path
+from .budget import Budget, TrainClock, minutes_crossed
 from .state import Progress, load_training_state, save_checkpoint
 
 
@@ -79,33 +80,50 @@ def make_ema(parameters, **kwargs):
 
 
 class RunClock:
-    """Where this process started (or resumed) the run and when the current epoch began: the steps per
-    second that the bar and the log show, and the epoch bookkeeping train and distill share."""
+    """Where this process started (or resumed) the run and how much training time the run has spent (both
+    clocks of :class:`~.budget.TrainClock`): the steps per second that the bar and the log show, the time
+    budget, and the epoch bookkeeping train and distill share."""
 
-    def __init__(self, progress: Progress) -> None:
+    def __init__(self, progress: Progress, cfg=None) -> None:
         self.first_epoch, self.steps, self.seconds = progress.epoch, progress.step, progress.train_seconds
-        self.t_epoch = time.perf_counter()
+        self.time = TrainClock(progress.train_seconds, progress.train_cpu_seconds)
+        self.budget = Budget(getattr(cfg, "max_minutes", None), getattr(cfg, "budget_clock", "wall"), self.time)
+        self._epoch_start = 0.0
 
     def start_epoch(self, seed: int, epoch: int, n_windows: int) -> np.ndarray:
         """The epoch's window order: a function of (seed, epoch) alone, so a resumed run draws the batches
         the uninterrupted run would have."""
-        self.t_epoch = time.perf_counter()
+        self.time.mark()
+        self._epoch_start = self.time.spent(self.budget.clock)
         return np.random.default_rng([seed, epoch]).permutation(n_windows)
 
     def rate(self, progress: Progress) -> float:
-        elapsed = progress.train_seconds - self.seconds + time.perf_counter() - self.t_epoch
-        return (progress.step - self.steps) / max(1e-9, elapsed)
+        return (progress.step - self.steps) / max(1e-9, self.time.spent("wall") - self.seconds)
 
     def end_epoch(self, cfg, progress: Progress, stop_after_epochs: int | None, done: bool
                   ) -> tuple[bool, bool, bool]:
         """Count the epoch in ``progress``; then whether to stop now (``stop_after_epochs``), whether this
-        was the last epoch, and whether an evaluation is due."""
-        progress.train_seconds += time.perf_counter() - self.t_epoch
+        was the last epoch, and whether an evaluation is due (every ``eval_every`` epochs, after an epoch
+        that crossed a multiple of ``eval_every_minutes`` of budget time, and after the last)."""
+        progress.train_seconds, progress.train_cpu_seconds = self.time.bank()
         progress.epoch += 1
         epoch = progress.epoch
         stopping = stop_after_epochs is not None and epoch - self.first_epoch >= stop_after_epochs
-        final = done or epoch >= cfg.epochs or stopping
-        return stopping, final, bool(cfg.eval_every and (epoch % cfg.eval_every == 0 or (final and cfg.eval_at_end)))
+        final = done or epoch >= cfg.epochs or stopping or self.budget.exhausted()
+        minutes = getattr(cfg, "eval_every_minutes", None)
+        timed = minutes_crossed(minutes, self._epoch_start, self.time.spent(self.budget.clock))
+        scheduled = bool(cfg.eval_every and epoch % cfg.eval_every == 0)
+        at_end = bool(final and cfg.eval_at_end and (cfg.eval_every or minutes))
+        return stopping, final, scheduled or timed or at_end
+
+
+def _agree(acc, flag: bool) -> bool:
+    """The main process's ``flag`` on every process (a no-op on one)."""
+    if acc.num_processes == 1:
+        return flag
+    from accelerate.utils import broadcast
+
+    return bool(broadcast(torch.tensor([float(flag)], device=acc.device), from_process=0).item())
 
 
 def log_step(bar, logger, progress: Progress, epoch: int, rate: float, scheduler, loss, digits: int = 4,
@@ -320,10 +338,12 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
         return record_eval(progress, logger, say, epoch, res)
 
     rank, world = acc.process_index, acc.num_processes
-    bar = tqdm(total=total_steps, initial=progress.step, desc=f"train {run.preset} on {run.task}",
-               disable=not (main and cfg.progress), dynamic_ncols=True)
-    clock = RunClock(progress)
-    done = progress.step >= total_steps
+    clock = RunClock(progress, cfg)
+    budget = clock.budget
+    budget.fit_schedule(scheduler, total_steps)  # under a time budget the schedule spans the minutes
+    bar = tqdm(total=None if budget.active else total_steps, initial=progress.step,
+               desc=f"train {run.preset} on {run.task}", disable=not (main and cfg.progress), dynamic_ncols=True)
+    done = progress.step >= total_steps or budget.exhausted()
     while not done and progress.epoch < cfg.epochs:
         epoch = progress.epoch
         order = clock.start_epoch(cfg.seed, epoch, n_windows)
@@ -350,10 +370,13 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
                 ema.step(policy.parameters())
             progress.step += 1
             bar.update(1)
-            if progress.step % cfg.log_every == 0 or progress.step == total_steps:
-                log_step(bar, logger, progress, epoch, clock.rate(progress), scheduler, loss)
-            if progress.step >= total_steps:
+            # every rank stops on the main process's clock, so the replicas stay in step
+            out_of_time = budget.active and _agree(acc, budget.exhausted())
+            if progress.step >= total_steps or out_of_time:
                 done = True
+            if progress.step % cfg.log_every == 0 or done:
+                log_step(bar, logger, progress, epoch, clock.rate(progress), scheduler, loss)
+            if done:
                 break
         stopping, final, eval_due = clock.end_epoch(cfg, progress, stop_after_epochs, done)
         epoch = progress.epoch
@@ -371,7 +394,9 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     summary = {"run_dir": str(run_dir), "steps": progress.step, "epochs": progress.epoch,
                "eval_history": progress.eval_history,
                **{f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)},
-               "train_seconds": progress.train_seconds, "wall_seconds": time.perf_counter() - t_start,
+               "train_seconds": progress.train_seconds, "train_cpu_seconds": progress.train_cpu_seconds,
+               **({"max_minutes": cfg.max_minutes, "budget_clock": cfg.budget_clock} if budget.active else {}),
+               "wall_seconds": time.perf_counter() - t_start,
                "world_size": world, "param_checksum_per_rank": per_rank,
                "checkpoint": str(last_dir)}
     if main:

@@ -51,7 +51,8 @@ class Progress:
     step: int = 0  # optimizer steps done
     eval_history: list[dict] = field(default_factory=list)
     best_success: float = -1.0
-    train_seconds: float = 0.0
+    train_seconds: float = 0.0  # wall time spent training (evaluations and checkpoints excluded)
+    train_cpu_seconds: float = 0.0  # the same on the process's CPU clock (train/budget.py)
 
 
 def save_checkpoint(target: Path, policy, ema_policy, optimizer, scheduler, ema, progress: Progress,
