@@ -95,3 +95,25 @@ def test_a_folder_without_cells_is_a_clear_error(tmp_path):
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match=r"holds no sweep cells \(no \*/cell.json\)"):
         load_sweep(tmp_path / "empty")
+
+
+def test_time_budget_cells_get_a_section_of_what_each_method_reached(tmp_path):
+    root = tmp_path / "sweep"
+    root.mkdir()
+    exp = {"name": "hand", "metric": "SR_5", "tasks": ["metaworld/assembly"],
+           "methods": [{"name": "dp3"}, {"name": "mp"}], "train_preset": "paper", "budgets": {}}
+    (root / "sweep.json").write_text(json.dumps({"experiment": exp}))
+    for seed, (dp3_steps, mp_steps) in enumerate([(250, 900), (260, 1000), (240, 950)]):
+        for method, steps in (("dp3", dp3_steps), ("mp", mp_steps)):
+            _fake_cell(root, "metaworld/assembly", method, seed, [0.2, 0.4], (30, 100))
+            done = root / f"metaworld_assembly__{method}__seed{seed}" / CELL_DONE
+            rec = json.loads(done.read_text())
+            rec["summary"].update(steps=steps, train_cpu_seconds=900.0, train_seconds=960.0 + seed,
+                                  max_minutes=15, budget_clock="cpu")
+            done.write_text(json.dumps(rec))
+    md = Path(make_report(root)["markdown"]).read_text()
+    assert "## What each method reached in its training budget" in md
+    # median steps and range; ms per step = median over seeds of 900 s / steps
+    assert "| metaworld/assembly | DP3 | 15 min (cpu) | 250 (240–260) |" in md
+    assert f"| {1000 * np.median([900 / 250, 900 / 260, 900 / 240]):.0f} | 15.0 | 16.0 |" in md
+    assert "| metaworld/assembly | MP | 15 min (cpu) | 950 (900–1000) |" in md

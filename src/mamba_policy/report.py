@@ -17,7 +17,6 @@ import argparse
 import csv
 import io
 import json
-import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,6 +26,7 @@ import numpy as np
 
 from .fileio import atomic_write_text
 from .layout import RunLayout, SweepLayout
+from .report_plots import draw_bars, draw_curves
 
 KS = ("SR_5", "SR_3", "SR_1")  # the paper's column order (Tables III and IV)
 
@@ -43,6 +43,8 @@ class CellResult:
     epochs: int
     train_seconds: float
     final: Optional[dict] = None  # success_rate, successes, episodes, ci95
+    train_cpu_seconds: float = 0.0
+    budget: Optional[dict] = None  # max_minutes and budget_clock of a run trained under a time budget
 
 
 @dataclass
@@ -89,7 +91,9 @@ def load_sweep(sweep_dir: str | os.PathLike) -> tuple[dict, list[CellResult], li
         done.append(CellResult(c["task"], c["method"], c.get("label") or c["method"], int(c["seed"]),
                                {k: float(s[k]) if s.get("eval_history") else None for k in KS},
                                s.get("eval_history", []), int(s["steps"]),
-                               int(s["epochs"]), float(s.get("train_seconds", 0.0)), rec.get("final_eval")))
+                               int(s["epochs"]), float(s.get("train_seconds", 0.0)), rec.get("final_eval"),
+                               float(s.get("train_cpu_seconds", 0.0)),
+                               {k: s[k] for k in ("max_minutes", "budget_clock")} if s.get("max_minutes") else None))
     if not done and not unfinished:
         raise FileNotFoundError(f"{root} holds no sweep cells (no */{RunLayout.CELL_SPEC}); "
                                 "run `mamba-policy sweep` first")
@@ -119,6 +123,33 @@ def group_stats(cells: list[CellResult]) -> GroupStats:
         g.pooled = {"successes": k, "episodes": n, "ci95": list(_wilson(k, n))}
     g.gap = {k: (g.sr_mean[k] - g.final_mean if None not in (g.final_mean, g.sr_mean[k]) else None) for k in KS}
     return g
+
+
+def budget_section(groups: dict, present: list, labels: dict) -> list[str]:
+    """What each method got out of a time budget: its steps, epochs and time per step, and the wall time."""
+    rows = []
+    for t, m, _ in present:
+        cells = groups[(t, m)]
+        b = [c.budget for c in cells if c.budget]
+        if not b:
+            rows.append([t, labels[m], "no budget", *["–"] * 5])
+            continue
+        clock = b[0].get("budget_clock", "wall")
+        spent = [c.train_cpu_seconds if clock == "cpu" else c.train_seconds for c in cells]
+        steps = [c.steps for c in cells]
+        rows.append([t, labels[m], f"{b[0]['max_minutes']:g} min ({clock})",
+                     f"{int(np.median(steps))} ({min(steps)}–{max(steps)})",
+                     f"{int(np.median([c.epochs for c in cells]))}",
+                     f"{1000 * float(np.median([s / max(1, n) for s, n in zip(spent, steps)])):.0f}",
+                     f"{float(np.median(spent)) / 60:.1f}",
+                     f"{float(np.median([c.train_seconds for c in cells])) / 60:.1f}"])
+    header = ["Task", "Method", "budget", "steps, median (range)", "epochs", "ms / step", "training min",
+              "wall min"]
+    return ["## What each method reached in its training budget", "",
+            "Medians over seeds. Training time counts batches, forward, backward, optimizer and EMA, not the "
+            "evaluations or checkpoint writes; on the cpu clock it is the training process's CPU time, which "
+            "other work on the machine does not inflate (the wall minutes do include waiting for a core).", "",
+            _md_table(header, rows), ""]
 
 
 def _pct(x: Optional[float]) -> str:
@@ -153,113 +184,6 @@ def _csv_text(header: list[str], rows: list[list[Any]]) -> str:
     for r in rows:
         w.writerow(["" if v is None else (round(v, 6) if isinstance(v, float) else v) for v in r])
     return buf.getvalue()
-
-
-# ------------------------------------------------------------------------------------------------ plots
-
-
-def _curves(groups: dict[tuple[str, str], list[CellResult]], stats: dict, tasks, methods, labels, path: Path
-            ) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    cols = min(3, len(tasks))
-    rows = math.ceil(len(tasks) / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(max(6.5, 5.2 * cols), 3.8 * rows), squeeze=False)
-    for ax, task in zip(axes.flat, tasks):
-        drawn = False
-        for i, m in enumerate(methods):
-            cells = groups.get((task, m))
-            if not cells:
-                continue
-            color = f"C{i % 10}"
-            epochs = sorted({h["epoch"] for c in cells for h in c.history})
-            if epochs:
-                per = [[h["success_rate"] for c in cells for h in c.history if h["epoch"] == e] for e in epochs]
-                mean = np.array([np.mean(v) for v in per]) * 100
-                std = np.array([np.std(v) for v in per]) * 100
-                ax.plot(epochs, mean, "o-", ms=3, lw=1.6, color=color, label=f"{labels[m]} (n={len(cells)})")
-                ax.fill_between(epochs, np.clip(mean - std, 0, 100), np.clip(mean + std, 0, 100), color=color,
-                                alpha=0.18, lw=0)
-                drawn = True
-            g = stats[(task, m)]
-            if g.pooled:
-                x = max([c.epochs for c in cells])
-                lo, hi = g.pooled["ci95"]
-                y = 100 * g.final_mean
-                ax.errorbar([x], [y], yerr=[[max(0.0, y - 100 * lo)], [max(0.0, 100 * hi - y)]], fmt="D", mfc="white", color=color,
-                            capsize=3, label=f"{labels[m]}: final EMA" if not epochs else None)
-                drawn = True
-        ax.set_title(task)
-        ax.set_xlabel("epoch")
-        ax.set_ylabel("success rate (%)")
-        ax.set_ylim(-5, 105)
-        ax.grid(alpha=0.3)
-        if drawn:
-            ax.legend(fontsize=7, loc="lower right")
-        else:
-            ax.text(0.5, 0.5, "no evaluations", ha="center", va="center", transform=ax.transAxes)
-    for ax in list(axes.flat)[len(tasks):]:
-        ax.axis("off")
-    fig.suptitle("Success during training: mean over seeds, band ± population std\n"
-                 "◇ final EMA checkpoint, mean over seeds with the pooled 95% interval", fontsize=9)
-    fig.tight_layout()
-    _save(fig, path)
-    plt.close(fig)
-
-
-def _bars(groups, stats: dict, tasks, methods, labels, metric: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    cols = min(3, len(tasks))
-    rows = math.ceil(len(tasks) / cols)
-    width = max(4.0, 1.1 * len(methods) + 1.5)
-    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, 3.8 * rows), squeeze=False)
-    for ax, task in zip(axes.flat, tasks):
-        present = [m for m in methods if (task, m) in stats]
-        x = np.arange(len(present))
-        for j, m in enumerate(present):
-            g, cells = stats[(task, m)], groups[(task, m)]
-            if g.sr_mean[metric] is not None:
-                ax.bar(j - 0.2, 100 * g.sr_mean[metric], 0.38, yerr=100 * g.sr_std[metric], capsize=3, color="C0",
-                       label=f"{metric} ± std" if j == 0 else None)
-                ax.scatter(np.full(len(cells), j - 0.2), [100 * c.sr[metric] for c in cells], s=10, color="k",
-                           zorder=3)
-            if g.pooled:
-                lo, hi = g.pooled["ci95"]
-                y = 100 * g.final_mean
-                ax.bar(j + 0.2, y, 0.38, yerr=[[max(0.0, y - 100 * lo)], [max(0.0, 100 * hi - y)]], capsize=3,
-                       color="C1",
-                       label="final EMA, 95% CI" if j == 0 else None)
-                ax.scatter(np.full(len(g.final_rates), j + 0.2), np.array(g.final_rates) * 100, s=10, color="k",
-                           zorder=3)
-        ax.set_xticks(x, [labels[m] for m in present], rotation=20 if len(present) > 3 else 0, ha="right"
-                      if len(present) > 3 else "center", fontsize=8)
-        ax.set_xlim(-0.7, len(present) - 0.3)
-        ax.set_ylim(0, 122)
-        ax.set_yticks(range(0, 101, 20))
-        ax.set_ylabel("success rate (%)")
-        ax.set_title(task)
-        ax.grid(axis="y", alpha=0.3)
-        if ax.get_legend_handles_labels()[0]:
-            ax.legend(fontsize=7, loc="upper center", ncol=2, frameon=False)
-    for ax in list(axes.flat)[len(tasks):]:
-        ax.axis("off")
-    fig.suptitle("Per task: the paper's metric against the final checkpoint (dots: seeds)", fontsize=9)
-    fig.tight_layout()
-    _save(fig, path)
-    plt.close(fig)
-
-
-def _save(fig, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, dpi=110, format="png")
-    os.replace(tmp, path)
 
 
 # ------------------------------------------------------------------------------------------------ report
@@ -357,9 +281,12 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
         lines += ["No cell ran a final evaluation (final_eval_episodes was 0): only the paper's metric is "
                   "available.", ""]
 
+    if any(c.budget for c in cells):
+        lines += budget_section(groups, present, labels)
+
     curves, bars = out_dir / "training_curves.png", out_dir / "bars.png"
-    _curves(groups, stats, tasks, methods, labels, curves)
-    _bars(groups, stats, tasks, methods, labels, metric, bars)
+    draw_curves(groups, stats, tasks, methods, labels, curves)
+    draw_bars(groups, stats, tasks, methods, labels, metric, bars)
     lines += ["## Plots", "", f"![success during training]({curves.name})", "", f"![per task]({bars.name})", ""]
 
     lines += ["## Cells", ""]

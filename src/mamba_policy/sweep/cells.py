@@ -290,7 +290,7 @@ def run_cell(cell_dir: str | os.PathLike, log: Callable[..., None] = print) -> d
                 shutil.rmtree(layout.checkpoints, ignore_errors=True)
             data = Path(spec.data)
             if not data.exists():  # the cells of a task share its demos: collected once, with one seed
-                with _wait_lock(data.parent / f".{data.name}.lock"):
+                with _wait_lock(data.parent / f".{data.name}.sweep-lock"):  # not collect's own lock name
                     ensure_demos(dataclasses.replace(run, train=dataclasses.replace(run.train, seed=DEMO_SEED)),
                                  log)
             log(f"{cell_dir.name}: {'resuming' if resume else 'starting'} {spec.method} on {spec.task}, "

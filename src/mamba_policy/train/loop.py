@@ -140,7 +140,9 @@ def checkpoint_due(cfg, epoch: int, final: bool, improved: bool) -> bool:
 def record_eval(progress: Progress, logger, say, epoch: int, res) -> bool:
     """Add an evaluation to the history and the log; True when it is the best so far."""
     progress.eval_history.append({"epoch": epoch, "step": progress.step, "success_rate": res.success_rate,
-                                  "episodes": len(res.per_episode), "eval_seconds": res.seconds})
+                                  "episodes": len(res.per_episode), "eval_seconds": res.seconds,
+                                  "train_seconds": progress.train_seconds,
+                                  "train_cpu_seconds": progress.train_cpu_seconds})
     sr = {f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)}
     logger.log(progress.step, epoch=epoch, eval_success=res.success_rate, **sr)
     say(f"epoch {epoch} step {progress.step}: success {res.success_rate:.0%} "

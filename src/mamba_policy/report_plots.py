@@ -1,0 +1,142 @@
+"""The report's plots: success during training (against epochs, or against training minutes when the cells
+ran under a time budget) and the per-task bars of the paper's metric against the final checkpoint."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+
+def budget_minutes(cell, h: dict) -> float:
+    """Training minutes (on the run's budget clock) at which evaluation ``h`` ran; runs that did not record it
+    are placed by their share of the steps."""
+    key = "train_cpu_seconds" if (cell.budget or {}).get("budget_clock") == "cpu" else "train_seconds"
+    if key in h:
+        return h[key] / 60
+    total = cell.train_cpu_seconds if key == "train_cpu_seconds" else cell.train_seconds
+    return h["step"] / max(1, cell.steps) * total / 60
+
+
+def _series(cells, timed: bool) -> tuple[list[float], list[list[float]]]:
+    """x positions and the seeds' success rates there: by epoch, or (time budgets, where seeds evaluate at
+    slightly different epochs) by the order of the evaluations, at their mean training minute."""
+    if not timed:
+        epochs = sorted({h["epoch"] for c in cells for h in c.history})
+        return epochs, [[h["success_rate"] for c in cells for h in c.history if h["epoch"] == e] for e in epochs]
+    n = max((len(c.history) for c in cells), default=0)
+    xs, per = [], []
+    for i in range(n):
+        at = [(budget_minutes(c, c.history[i]), c.history[i]["success_rate"]) for c in cells if len(c.history) > i]
+        xs.append(float(np.mean([x for x, _ in at])))
+        per.append([r for _, r in at])
+    return xs, per
+
+
+def draw_curves(groups: dict, stats: dict, tasks, methods, labels, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(3, len(tasks))
+    rows = math.ceil(len(tasks) / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(max(6.5, 5.2 * cols), 3.8 * rows), squeeze=False)
+    every = [c for cells in groups.values() for c in cells]
+    timed = bool(every) and all(c.budget for c in every)
+    for ax, task in zip(axes.flat, tasks):
+        drawn = False
+        for i, m in enumerate(methods):
+            cells = groups.get((task, m))
+            if not cells:
+                continue
+            color = f"C{i % 10}"
+            epochs, per = _series(cells, timed)
+            if epochs:
+                mean = np.array([np.mean(v) for v in per]) * 100
+                std = np.array([np.std(v) for v in per]) * 100
+                ax.plot(epochs, mean, "o-", ms=3, lw=1.6, color=color, label=f"{labels[m]} (n={len(cells)})")
+                ax.fill_between(epochs, np.clip(mean - std, 0, 100), np.clip(mean + std, 0, 100), color=color,
+                                alpha=0.18, lw=0)
+                drawn = True
+            g = stats[(task, m)]
+            if g.pooled:
+                x = (max(budget_minutes(c, {"step": c.steps}) for c in cells) if timed
+                     else max(c.epochs for c in cells))
+                lo, hi = g.pooled["ci95"]
+                y = 100 * g.final_mean
+                ax.errorbar([x], [y], yerr=[[max(0.0, y - 100 * lo)], [max(0.0, 100 * hi - y)]], fmt="D", mfc="white", color=color,
+                            capsize=3, label=f"{labels[m]}: final EMA" if not epochs else None)
+                drawn = True
+        ax.set_title(task)
+        ax.set_xlabel(f"training minutes ({every[0].budget.get('budget_clock', 'wall')} clock)" if timed
+                      else "epoch")
+        ax.set_ylabel("success rate (%)")
+        ax.set_ylim(-5, 105)
+        ax.grid(alpha=0.3)
+        if drawn:
+            ax.legend(fontsize=7, loc="lower right")
+        else:
+            ax.text(0.5, 0.5, "no evaluations", ha="center", va="center", transform=ax.transAxes)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    fig.suptitle("Success during training: mean over seeds, band ± population std\n"
+                 "◇ final EMA checkpoint, mean over seeds with the pooled 95% interval", fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def draw_bars(groups, stats: dict, tasks, methods, labels, metric: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    cols = min(3, len(tasks))
+    rows = math.ceil(len(tasks) / cols)
+    width = max(4.0, 1.1 * len(methods) + 1.5)
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, 3.8 * rows), squeeze=False)
+    for ax, task in zip(axes.flat, tasks):
+        present = [m for m in methods if (task, m) in stats]
+        x = np.arange(len(present))
+        for j, m in enumerate(present):
+            g, cells = stats[(task, m)], groups[(task, m)]
+            if g.sr_mean[metric] is not None:
+                ax.bar(j - 0.2, 100 * g.sr_mean[metric], 0.38, yerr=100 * g.sr_std[metric], capsize=3, color="C0",
+                       label=f"{metric} ± std" if j == 0 else None)
+                ax.scatter(np.full(len(cells), j - 0.2), [100 * c.sr[metric] for c in cells], s=10, color="k",
+                           zorder=3)
+            if g.pooled:
+                lo, hi = g.pooled["ci95"]
+                y = 100 * g.final_mean
+                ax.bar(j + 0.2, y, 0.38, yerr=[[max(0.0, y - 100 * lo)], [max(0.0, 100 * hi - y)]], capsize=3,
+                       color="C1",
+                       label="final EMA, 95% CI" if j == 0 else None)
+                ax.scatter(np.full(len(g.final_rates), j + 0.2), np.array(g.final_rates) * 100, s=10, color="k",
+                           zorder=3)
+        ax.set_xticks(x, [labels[m] for m in present], rotation=20 if len(present) > 3 else 0, ha="right"
+                      if len(present) > 3 else "center", fontsize=8)
+        ax.set_xlim(-0.7, len(present) - 0.3)
+        ax.set_ylim(0, 122)
+        ax.set_yticks(range(0, 101, 20))
+        ax.set_ylabel("success rate (%)")
+        ax.set_title(task)
+        ax.grid(axis="y", alpha=0.3)
+        if ax.get_legend_handles_labels()[0]:
+            ax.legend(fontsize=7, loc="upper center", ncol=2, frameon=False)
+    for ax in list(axes.flat)[len(tasks):]:
+        ax.axis("off")
+    fig.suptitle("Per task: the paper's metric against the final checkpoint (dots: seeds)", fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+
+
+def _save(fig, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    fig.savefig(tmp, dpi=110, format="png")
+    os.replace(tmp, path)
