@@ -266,3 +266,21 @@ def test_the_cell_entry_point_refuses_what_is_not_a_cell(tmp_path):
     res = subprocess.run([sys.executable, "-m", "mamba_policy.sweep", str(tmp_path)], env=_env(),
                          capture_output=True, text=True)
     assert res.returncode != 0 and f"has no {RunLayout.CELL_SPEC}" in res.stderr
+
+
+@pytest.mark.slow
+def test_a_cell_collects_missing_demos_then_trains(tmp_path):
+    """The first cell of a task collects its demos under the sweep's lock, which must not be collect's own."""
+    from mamba_policy.sweep.cells import run_cell, write_cell_spec
+
+    exp = tiny_experiment(tmp_path, seeds=(0,), epochs=1)
+    missing = tmp_path / "collected" / "reach.zarr"
+    text = exp.read_text().replace(str(tmp_path / "demos.zarr"), str(missing))
+    exp.write_text(text.replace('"train.threads=1"', '"train.threads=1", "train.demos=1"'))
+    (cell,) = make_plan(str(exp), out=str(tmp_path / "sweep")).cells
+    write_cell_spec(cell)
+    done = run_cell(cell.run_dir, log=lambda *a: None)
+    assert missing.is_dir() and done["summary"]["steps"] > 0
+    import zarr
+
+    assert zarr.open_group(str(missing), mode="r").attrs["task_id"] == "metaworld/reach"
