@@ -284,3 +284,15 @@ def test_a_cell_collects_missing_demos_then_trains(tmp_path):
     import zarr
 
     assert zarr.open_group(str(missing), mode="r").attrs["task_id"] == "metaworld/reach"
+
+
+def test_a_budget_may_swap_the_tasks_and_keep_some_methods(tmp_path):
+    exp = load_experiment("horizon", "cpu")
+    assert exp.tasks == ["metaworld/stick-push"]
+    assert [m.name for m in exp.methods] == ["mamba_policy_T4", "mamba_policy_T8", "mamba_policy_T16",
+                                             "dp3_T4", "dp3_T8", "dp3_T16"]
+    assert load_experiment("horizon").tasks == ["adroit/pen"] and len(load_experiment("horizon").methods) == 8
+    path = tmp_path / "bad.yaml"
+    path.write_text("base: horizon\nbudgets:\n  cpu:\n    methods: [mamba_policy_T4, dp3_T64]\n")
+    with pytest.raises(ValueError, match="dp3_T64"):
+        load_experiment(str(path), "cpu")

@@ -42,6 +42,8 @@ class Budget:
     seeds: Optional[list[int]] = None
     final_eval_episodes: Optional[int] = None
     final_eval_envs: Optional[int] = None
+    tasks: Optional[list[str]] = None  # the budget's tasks instead of the experiment's (e.g. one a CPU can learn)
+    methods: Optional[list[str]] = None  # names of the experiment's methods to keep
 
 
 @dataclass
@@ -103,7 +105,13 @@ def load_experiment(source: str | os.PathLike, budget: str | None = None, sets: 
             raise ValueError(f"experiment {exp.name or source} has no budget {chosen!r}; budgets: {names}")
         b = exp.budgets[chosen]
         reduced = {key: getattr(b, key) for key in ("train_preset", "seeds", "final_eval_episodes",
-                                                    "final_eval_envs") if getattr(b, key) is not None}
+                                                    "final_eval_envs", "tasks") if getattr(b, key) is not None}
+        if b.methods is not None:
+            unknown = sorted(set(b.methods) - {m.name for m in exp.methods})
+            if unknown:
+                raise ValueError(f"budget {chosen} of {exp.name or source} keeps methods the experiment does not "
+                                 f"have: {', '.join(unknown)}")
+            reduced["methods"] = [m for m in exp.methods if m.name in b.methods]
         exp = dataclasses.replace(exp, **reduced, overrides=list(exp.overrides) + list(b.overrides), budget=chosen)
     exp = apply_overrides(exp, list(sets), "experiment", str(source))
     if not exp.name:

@@ -23,12 +23,17 @@ train_preset: paper
 final_eval_episodes: 100
 final_eval_envs: 4
 budgets:
+  # The CPU recipe does not learn Adroit (0 % on door in docs/few-step.md); on MetaWorld stick-push it reaches about
+  # 60 % at T = 4 (docs/results.md, the equal-width table), room to move either way. T = 32 is left out for time.
   cpu:
-    description: "2-core CPU: every UNet at down_dims [64,128,256], train preset cpu (300 epochs of batch 64), 100 final episodes"
+    description: "2-core CPU: MetaWorld stick-push instead of Adroit Pen, T = 4, 8, 16, every UNet at down_dims [64,128,256], train preset cpu cut to 400 optimizer steps, 10 evaluation episodes every 9 epochs, 100 final episodes (the equal-width main table's recipe)"
+    tasks: [metaworld/stick-push]
+    methods: [mamba_policy_T4, mamba_policy_T8, mamba_policy_T16, dp3_T4, dp3_T8, dp3_T16]
     train_preset: cpu
-    overrides: ["policy.down_dims=[64,128,256]"]
+    overrides: ["policy.down_dims=[64,128,256]", "train.max_steps=400", "train.eval_every=9", "train.eval_episodes=10",
+                "train.threads=1"]
     final_eval_episodes: 100
-    final_eval_envs: 2
+    final_eval_envs: 8
   smoke:
     description: "plumbing check: one seed, tiny nets, 2 epochs with a 2-episode evaluation after each, 4 final episodes"
     train_preset: cpu
