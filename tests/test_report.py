@@ -117,3 +117,27 @@ def test_time_budget_cells_get_a_section_of_what_each_method_reached(tmp_path):
     assert "| metaworld/assembly | DP3 | 15 min (cpu) | 250 (240–260) |" in md
     assert f"| {1000 * np.median([900 / 250, 900 / 260, 900 / 240]):.0f} | 15.0 | 16.0 |" in md
     assert "| metaworld/assembly | MP | 15 min (cpu) | 950 (900–1000) |" in md
+
+
+def test_an_archive_of_the_small_files_rebuilds_the_same_report(tmp_path):
+    from mamba_policy.report import archive_cells
+
+    root = tmp_path / "sweep"
+    root.mkdir()
+    exp = {"name": "hand", "metric": "SR_5", "tasks": ["metaworld/assembly"],
+           "methods": [{"name": "mp"}, {"name": "dp3"}], "train_preset": "paper", "budgets": {}}
+    (root / "sweep.json").write_text(json.dumps({"experiment": exp}))
+    for seed in (0, 1):
+        _fake_cell(root, "metaworld/assembly", "mp", seed, [0.5, 0.7], (60 + seed, 100))
+        _fake_cell(root, "metaworld/assembly", "dp3", seed, [0.3], (40, 100))
+    ckpt = root / "metaworld_assembly__mp__seed0" / "checkpoints" / "last"
+    ckpt.mkdir(parents=True)
+    (ckpt / "model.safetensors").write_bytes(b"0" * 1000)
+    (root / "metaworld_assembly__dp3__seed2").mkdir()
+    (root / "metaworld_assembly__dp3__seed2" / "cell.json").write_text("{}")  # unfinished: not archived
+    kept = archive_cells(root, tmp_path / "archive")
+    assert not any("checkpoints" in str(p) for p in kept)
+    assert not (tmp_path / "archive" / "metaworld_assembly__dp3__seed2").exists()
+    first = Path(make_report(root, tmp_path / "r1")["table_csv"]).read_text()
+    again = Path(make_report(tmp_path / "archive", tmp_path / "r2")["table_csv"]).read_text()
+    assert first == again and "mp" in first.splitlines()[1]  # the experiment's method order survives

@@ -333,7 +333,33 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
             "stats": stats, "unfinished": unfinished}
 
 
+def archive_cells(sweep_dir: str | os.PathLike, dest: str | os.PathLike) -> list[Path]:
+    """Copy what the tables need of each finished cell (specs, log, summary, final evaluation; no
+    checkpoints) and ``sweep.json`` into ``dest``: a folder small enough to commit, from which ``report``
+    rebuilds the same tables."""
+    import shutil
+
+    root, dest = Path(sweep_dir), Path(dest)
+    copied = []
+    for cell in SweepLayout(root).cells():
+        if not cell.cell_done.is_file():
+            continue
+        for src in (cell.cell_spec, cell.cell_done, cell.run_spec, cell.summary, cell.log, cell.final_eval_info):
+            if src.is_file():
+                target = dest / src.relative_to(root)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(src, target)
+                copied.append(target)
+    if SweepLayout(root).spec.is_file():
+        dest.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(SweepLayout(root).spec, SweepLayout(dest).spec)
+    return copied
+
+
 def _run(args: argparse.Namespace) -> int:
+    if args.archive:
+        kept = archive_cells(args.sweep_dir, args.archive)
+        print(f"copied {len(kept)} small files of the finished cells into {args.archive}")
     res = make_report(args.sweep_dir, args.out)
     for key in ("markdown", "table_csv", "cells_csv"):
         print(f"wrote {res[key]}")
@@ -353,4 +379,7 @@ def add_cli(sub) -> None:
     )
     p.add_argument("sweep_dir", help="the folder `mamba-policy sweep` wrote")
     p.add_argument("--out", help="output folder (default SWEEP_DIR/report)")
+    p.add_argument("--archive", metavar="DIR",
+                   help="also copy the finished cells' small files (no checkpoints) and sweep.json into DIR, "
+                   "a folder to commit from which `report DIR` rebuilds the same tables")
     p.set_defaults(func=_run)
