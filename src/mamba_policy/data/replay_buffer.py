@@ -21,6 +21,7 @@ from ..fileio import recover_leftovers, replace_dir
 DATA_GROUP = "data"
 EPISODE_ENDS = "meta/episode_ends"
 CHUNK_STEPS = 100  # as DP3
+RECORDED_FORMAT = "mamba-policy demonstrations v1"  # real/recorder.py's datasets, which grow by appends
 FLOAT_ARRAYS = ("point_cloud", "state", "action", "full_state")  # measured quantities, never ints or text
 
 
@@ -66,9 +67,14 @@ class ReplayBuffer:
         if EPISODE_ENDS not in root:
             raise ValueError(f"{p} has no array {EPISODE_ENDS}")
         ends = _meta(p, EPISODE_ENDS, lambda: root[EPISODE_ENDS])
-        arrays = {k: _read(p, f"{DATA_GROUP}/{k}", _meta(p, f"{DATA_GROUP}/{k}", lambda k=k: data_group[k]))
-                  for k in names}
         episode_ends = _read(p, EPISODE_ENDS, ends)
+        # episode_ends is the commit marker of an append (real/recorder.py): steps after its last entry
+        # belong to an episode whose write was interrupted, and are not part of the dataset
+        appendable = root.attrs.get("format") == RECORDED_FORMAT  # other files: a short episode_ends is an error
+        committed = (int(episode_ends[-1]) if appendable and episode_ends.ndim == 1 and episode_ends.size
+                     else None)
+        arrays = {k: _read(p, f"{DATA_GROUP}/{k}", _meta(p, f"{DATA_GROUP}/{k}", lambda k=k: data_group[k]),
+                           committed) for k in names}
         return cls(arrays, episode_ends, attrs=dict(root.attrs), path=str(p))
 
     # -- views ---------------------------------------------------------------------------------------------
@@ -155,16 +161,23 @@ def _meta(path: Path, name: str, get: Any) -> Any:
         raise ValueError(f"{path}: cannot read the metadata of {name}: {type(err).__name__}: {text}") from err
 
 
-def _read(path: Path, name: str, arr: Any) -> np.ndarray:
-    """Read a whole zarr array, turning codec and chunk errors into a message naming file and array."""
-    check_chunks(path, name, arr)
+def _read(path: Path, name: str, arr: Any, steps: int | None = None) -> np.ndarray:
+    """Read a zarr array (its first ``steps`` steps when it holds more: an interrupted append's tail is
+    skipped with a warning), turning codec and chunk errors into a message naming file and array."""
+    tail = steps is not None and arr.ndim > 0 and arr.shape[0] > steps
+    if tail:
+        import warnings
+
+        warnings.warn(f"{path}: ignoring {arr.shape[0] - steps} steps of {name} after the last episode end "
+                      f"(an episode whose recording was interrupted)", stacklevel=3)
+    check_chunks(path, name, arr, steps if tail else None)
     try:
-        return np.asarray(arr[...])
+        return np.asarray(arr[:steps] if tail else arr[...])
     except Exception as err:  # noqa: BLE001 - any decode failure means a corrupt file
         raise ValueError(f"{path}: cannot read array {name}: {type(err).__name__}: {err}") from err
 
 
-def check_chunks(path: Path, name: str, arr: Any) -> None:
+def check_chunks(path: Path, name: str, arr: Any, steps: int | None = None) -> None:
     """Every chunk file present and, where Blosc is the outer codec, exactly as long as its header says.
 
     zarr reads a missing chunk as the fill value (silent zeros), and Blosc trusts a chunk's header: a
@@ -173,7 +186,10 @@ def check_chunks(path: Path, name: str, arr: Any) -> None:
     """
     meta = arr.metadata
     chunks = tuple(int(c) for c in arr.chunks)
-    grid = tuple(-(-int(n) // c) if c else 0 for n, c in zip(arr.shape, chunks))
+    shape = tuple(int(n) for n in arr.shape)
+    if steps is not None and shape:
+        shape = (min(shape[0], steps), *shape[1:])  # only the chunks holding the first ``steps`` steps
+    grid = tuple(-(-n // c) if c else 0 for n, c in zip(shape, chunks))
     blosc = _outer_blosc(meta)
     expected = int(np.prod(chunks)) * np.dtype(arr.dtype).itemsize if blosc else 0
     root = Path(path) / name

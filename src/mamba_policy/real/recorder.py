@@ -15,11 +15,10 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 
+from ..data.replay_buffer import RECORDED_FORMAT as FORMAT
 from .camera import CameraConfig
 from .cloud import depth_to_cloud
 from .errors import EmptyCropError, RealDataError, WrongEncodingError
-
-FORMAT = "mamba-policy demonstrations v1"
 
 
 def episode_clouds(camera: CameraConfig, depth: np.ndarray, extrinsics: np.ndarray | None = None,
@@ -37,6 +36,69 @@ def episode_clouds(camera: CameraConfig, depth: np.ndarray, extrinsics: np.ndarr
     return np.stack(out)
 
 
+def episode_columns(ep: Mapping[str, np.ndarray], camera: CameraConfig, i: int, use_rgb: bool
+                    ) -> dict[str, np.ndarray]:
+    """One episode's arrays as the dataset stores them, checked; its clouds made unless it brings them."""
+    depth = np.asarray(ep["depth"])
+    if depth.dtype != np.uint16 or depth.ndim != 3:
+        raise WrongEncodingError(f"episode {i}: depth must be (L, H, W) uint16, got {depth.dtype} {depth.shape}")
+    camera.intrinsics.check_frame(depth.shape[1:], f"episode {i}'s depth frames")
+    n = len(depth)
+    state, action = np.asarray(ep["state"], np.float32), np.asarray(ep["action"], np.float32)
+    if len(state) != n or len(action) != n:
+        raise RealDataError(f"episode {i}: {n} depth frames but {len(state)} states and {len(action)} actions")
+    ext = np.asarray(ep["extrinsics"], np.float64) if "extrinsics" in ep else np.broadcast_to(camera.extrinsics, (n, 4, 4))
+    rgb = np.asarray(ep["rgb"], np.uint8) if use_rgb else None
+    clouds = ep.get("point_cloud")  # the Recorder computes each episode's clouds once
+    cols = {"point_cloud": clouds if clouds is not None else episode_clouds(camera, depth, ext, rgb, f"episode {i}"),
+            "state": state, "action": action,
+            "timestamp": np.asarray(ep.get("timestamp", np.arange(n, dtype=np.float64)), np.float64),
+            "depth": depth, "extrinsics": np.array(ext)}
+    if use_rgb:
+        cols["rgb"] = rgb
+    return cols
+
+
+def append_episode(path: str | os.PathLike, episode: Mapping[str, np.ndarray], camera: CameraConfig) -> int:
+    """Add one episode to a recorded dataset in place; returns its index.
+
+    The data arrays grow first and ``meta/episode_ends`` last: that write is the commit. Steps a crash
+    leaves past the last episode end are ignored by readers (``ReplayBuffer.load``) and overwritten by the
+    next append. zarr writes every chunk file whole (a temporary file renamed), so the committed steps
+    sharing a chunk with the new ones are never half-written.
+    """
+    import zarr
+
+    root = zarr.open_group(str(path), mode="r+")
+    stored = root.attrs.get("camera_config_hash")
+    if stored != camera.hash():
+        raise RealDataError(f"{path} was recorded with camera {stored}, not {camera.hash()}: record into "
+                            f"another dataset (a dataset's clouds come from one camera)")
+    data, ends_arr = root["data"], root["meta/episode_ends"]
+    ends = np.asarray(ends_arr[...])
+    n = int(ends[-1])
+    names = sorted(name for name, _ in data.arrays())
+    if ("rgb" in names) != ("rgb" in episode):
+        raise RealDataError(f"{path} {'stores' if 'rgb' in names else 'has no'} rgb and the new episode "
+                            f"{'has none' if 'rgb' in names else 'has it'}: every episode needs rgb, or none")
+    cols = episode_columns(episode, camera, len(ends), use_rgb="rgb" in names)
+    if sorted(cols) != names:
+        raise RealDataError(f"{path} stores {', '.join(names)}; the new episode has {', '.join(sorted(cols))}")
+    for name in names:  # every check before the first write
+        if cols[name].shape[1:] != data[name].shape[1:]:
+            raise RealDataError(f"{path}: data/{name} holds steps of shape {data[name].shape[1:]}, the new "
+                                f"episode's are {cols[name].shape[1:]}")
+    length = len(cols["depth"])
+    for name in names:
+        arr, new = data[name], np.ascontiguousarray(cols[name]).astype(data[name].dtype, copy=False)
+        arr.resize((n + length, *arr.shape[1:]))
+        arr[n:] = new
+    ends_arr.resize((len(ends) + 1,))
+    ends_arr[len(ends)] = n + length  # the commit
+    root.attrs["episode_lengths"] = [int(x) for x in np.diff(np.concatenate([[0], ends, [n + length]]))]
+    return len(ends)
+
+
 def write_dataset(out: str | os.PathLike, episodes: Sequence[Mapping[str, np.ndarray]], camera: CameraConfig,
                   attrs: Mapping[str, Any] | None = None, *, overwrite: bool = False,
                   keep_depth: bool = True) -> Path:
@@ -50,29 +112,10 @@ def write_dataset(out: str | os.PathLike, episodes: Sequence[Mapping[str, np.nda
     if target.exists() and not overwrite:
         raise ValueError(f"{target} already exists; pass --overwrite to replace it")
     use_rgb = all("rgb" in e for e in episodes)
-    columns: dict[str, list[np.ndarray]] = {k: [] for k in ("point_cloud", "state", "action", "timestamp",
-                                                             "depth", "extrinsics", *(["rgb"] if use_rgb else []))}
+    columns: dict[str, list[np.ndarray]] = {}
     for i, ep in enumerate(episodes):
-        depth = np.asarray(ep["depth"])
-        if depth.dtype != np.uint16 or depth.ndim != 3:
-            raise WrongEncodingError(f"episode {i}: depth must be (L, H, W) uint16, got {depth.dtype} {depth.shape}")
-        camera.intrinsics.check_frame(depth.shape[1:], f"episode {i}'s depth frames")
-        n = len(depth)
-        state, action = np.asarray(ep["state"], np.float32), np.asarray(ep["action"], np.float32)
-        if len(state) != n or len(action) != n:
-            raise RealDataError(f"episode {i}: {n} depth frames but {len(state)} states and {len(action)} actions")
-        ext = np.asarray(ep["extrinsics"], np.float64) if "extrinsics" in ep else np.broadcast_to(camera.extrinsics, (n, 4, 4))
-        rgb = np.asarray(ep["rgb"], np.uint8) if use_rgb else None
-        clouds = ep.get("point_cloud")  # the Recorder computes each episode's clouds once
-        columns["point_cloud"].append(clouds if clouds is not None else episode_clouds(camera, depth, ext, rgb,
-                                                                                        f"episode {i}"))
-        columns["state"].append(state)
-        columns["action"].append(action)
-        columns["timestamp"].append(np.asarray(ep.get("timestamp", np.arange(n, dtype=np.float64)), np.float64))
-        columns["depth"].append(depth)
-        columns["extrinsics"].append(np.array(ext))
-        if use_rgb:
-            columns["rgb"].append(rgb)
+        for k, v in episode_columns(ep, camera, i, use_rgb).items():
+            columns.setdefault(k, []).append(v)
     data = {k: np.concatenate(v) for k, v in columns.items()}
     if not keep_depth:
         data.pop("depth")
@@ -90,18 +133,33 @@ class Recorder:
     """Records demonstrations step by step: ``add(depth, state, action, timestamp[, rgb])`` per control
     step, ``end_episode()`` after each demo (``discard_episode()`` drops a failed one).
 
-    Each ``end_episode()`` rewrites the whole dataset atomically, so a crash loses at most the episode in
-    progress. Frames are kept in memory until then (about 0.8 MB per 848x480 frame).
+    The first ``end_episode()`` writes the dataset atomically; each later one appends its episode in place
+    (:func:`append_episode`), so a crash loses at most the episode in progress, and neither memory nor the
+    time of a write grows with the number of episodes: only the episode in progress is held (about 0.8 MB
+    per 848x480 frame). ``resume=True`` adds episodes to an existing recording made with the same camera.
     """
 
     def __init__(self, out: str | os.PathLike, camera: CameraConfig, attrs: Mapping[str, Any] | None = None,
-                 *, overwrite: bool = False) -> None:
+                 *, overwrite: bool = False, resume: bool = False) -> None:
         self.out = Path(out)
-        if self.out.exists() and not overwrite:
-            raise ValueError(f"{self.out} already exists; pass overwrite=True to replace it")
+        if overwrite and resume:
+            raise ValueError("overwrite=True replaces a recording and resume=True adds to it: choose one")
         self.camera = camera
         self.attrs = dict(attrs or {})
-        self.episodes: list[dict[str, np.ndarray]] = []
+        self.n_episodes = 0
+        self._written = False
+        if self.out.exists():
+            if resume:
+                from ..data.replay_buffer import ReplayBuffer
+
+                buf = ReplayBuffer.load(self.out, keys=["state"])
+                if buf.attrs.get("camera_config_hash") != camera.hash():
+                    raise RealDataError(f"{self.out} was recorded with camera {buf.attrs.get('camera_config_hash')}, "
+                                        f"not {camera.hash()}: resume with the same camera config")
+                self.n_episodes, self._written = buf.n_episodes, True
+            elif not overwrite:
+                raise ValueError(f"{self.out} already exists; pass overwrite=True to replace it or resume=True "
+                                 f"to add episodes to it")
         self._steps: list[dict[str, Any]] = []
 
     def add(self, depth: np.ndarray, state: np.ndarray, action: np.ndarray, timestamp: float,
@@ -127,15 +185,19 @@ class Recorder:
         self._steps = []
 
     def end_episode(self) -> Path | None:
-        """Close the episode and write the dataset so far; an empty episode is ignored."""
+        """Close the episode and add it to the dataset on disk; an empty episode is ignored."""
         if not self._steps:
             return None
         keys = self._steps[0].keys()
         episode = {k: np.stack([np.asarray(s[k]) for s in self._steps]) for k in keys}
         episode["point_cloud"] = episode_clouds(self.camera, episode["depth"], episode["extrinsics"],
-                                                episode.get("rgb"), f"episode {len(self.episodes)}")
-        write_dataset(self.out, [*self.episodes, episode], self.camera, self.attrs, overwrite=True)
-        self.episodes.append(episode)
+                                                episode.get("rgb"), f"episode {self.n_episodes}")
+        if self._written:
+            append_episode(self.out, episode, self.camera)
+        else:
+            write_dataset(self.out, [episode], self.camera, self.attrs, overwrite=True)
+            self._written = True
+        self.n_episodes += 1
         self._steps = []
         return self.out
 
@@ -175,4 +237,5 @@ def rebuild_clouds(path: str | os.PathLike, out: str | os.PathLike | None = None
     return write_dataset(target, episodes, camera, keep, overwrite=overwrite)
 
 
-__all__ = ["FORMAT", "Recorder", "episode_clouds", "rebuild_clouds", "write_dataset"]
+__all__ = ["FORMAT", "Recorder", "append_episode", "episode_clouds", "episode_columns", "rebuild_clouds",
+           "write_dataset"]
