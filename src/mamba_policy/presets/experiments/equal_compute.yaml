@@ -15,6 +15,16 @@ methods:
   - {name: dp3, label: "DP3 (255 M)"}
   - {name: mamba_policy, label: "Mamba Policy (47.9 M)"}
   - {name: mamba_policy_released, label: "Mamba Policy as released (31.4 M)"}
+  # Equal steps: DP3 reached 282 optimizer steps in its 15 minutes (assembly, seed 0); these train the others for
+  # 280 steps with the step schedule of the same shape (warm-up 7 steps, the ~2.5 % share DP3's fitted schedule
+  # gave it; cosine to zero at step 280) and an evaluation every 8 epochs (DP3's were every 8 epochs on assembly).
+  - {name: mamba_policy_280steps, preset: mamba_policy, label: "Mamba Policy (47.9 M), 280 steps",
+     overrides: ["train.max_minutes=null", "train.eval_every_minutes=null", "train.max_steps=280",
+                 "train.warmup_steps=7", "train.eval_every=8"]}
+  - {name: mamba_policy_released_280steps, preset: mamba_policy_released,
+     label: "Mamba Policy as released (31.4 M), 280 steps",
+     overrides: ["train.max_minutes=null", "train.eval_every_minutes=null", "train.max_steps=280",
+                 "train.warmup_steps=7", "train.eval_every=8"]}
 seeds: [0, 1, 2]
 train_preset: paper
 overrides: ["train.max_minutes=15", "train.budget_clock=cpu", "train.threads=1", "train.eval_every=0",
