@@ -6,6 +6,8 @@ policy and T, the final EMA checkpoint's success (mean over seeds, with the Wils
 seeds' episodes pooled) and the paper's SR_1; and the peak memory of one training step at the cells'
 batch size, measured here on the cells' exact policy configuration (on a GPU: torch's allocated memory
 during backward, the paper's kind of number; on a CPU: the growth of the resident set over one step).
+``--paper-widths`` also measures the memory of each policy at its preset's own widths and the paper's batch
+of 128 (no training there: the sweep's cells may be CPU-sized), drawn dashed.
 
     MUJOCO_GL=egl python benchmarks/horizon_figure.py sweeps/horizon-cpu --out docs/results/horizon-cpu
 """
@@ -15,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import re
-import statistics
 from pathlib import Path
 
 import numpy as np
@@ -60,13 +61,15 @@ def success_by_horizon(cells: list[dict]) -> dict[str, dict[int, dict]]:
     return table
 
 
-def training_memory(spec: dict, device: str, repeats: int = 3) -> dict:
-    """Peak memory and time of one training step of the cell's policy at its batch size."""
+def training_memory(spec: dict, device: str, drop=(), batch: int | None = None) -> dict:
+    """Peak memory of one training step of the cell's policy at its batch size (``drop``: override
+    prefixes to leave out, e.g. the widths, to measure the preset's own)."""
     from mamba_policy.bench_measure import TrainStep
     from mamba_policy.policy import DiffusionPolicy
     from mamba_policy.train import load_run_config
 
-    run = load_run_config(spec["task"], spec["preset"], spec["train_preset"], spec["overrides"])
+    overrides = [o for o in spec["overrides"] if not o.startswith(tuple(drop))]
+    run = load_run_config(spec["task"], spec["preset"], spec["train_preset"], overrides)
     torch.manual_seed(0)
     policy = DiffusionPolicy(run.policy)
     g = torch.Generator().manual_seed(0)
@@ -74,13 +77,13 @@ def training_memory(spec: dict, device: str, repeats: int = 3) -> dict:
     policy.normalizer.fit({"point_cloud": torch.rand(1000, 3, generator=g),
                            "agent_pos": torch.rand(1000, c.state_dim, generator=g),
                            "action": torch.rand(1000, c.action_dim, generator=g) * 2 - 1})
-    step = TrainStep(policy.to(device), run.train.batch_size, device)
+    batch = batch or run.train.batch_size
+    step = TrainStep(policy.to(device), batch, device)
     step()  # warm-up: first-call allocations are not the steady state
-    times = [step()["total"] for _ in range(repeats)]
-    return {**step.peak_memory_mb(), "step_ms": 1000 * statistics.median(times), "batch": run.train.batch_size}
+    return {**step.peak_memory_mb(), "batch": batch, "down_dims": list(c.down_dims)}
 
 
-def draw(table: dict, memory: dict, path: Path, device: str) -> None:
+def draw(table: dict, memory: dict, wide: dict, path: Path, device: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -90,16 +93,23 @@ def draw(table: dict, memory: dict, path: Path, device: str) -> None:
     for i, (preset, by_t) in enumerate(sorted(table.items())):
         color, ts = f"C{i}", sorted(by_t)
         name = re.sub(r",? ?T=\d+$", "", by_t[ts[0]]["label"])
+        xs = [t * 2 ** (0.04 * (2 * i - 1)) for t in ts]  # side by side, so the intervals do not hide each other
         pooled = [by_t[t]["pooled"] for t in ts]
         if all(pooled):
             y = np.array([100 * p[0] / p[1] for p in pooled])
             lo, hi = np.array([100 * p[2] for p in pooled]), np.array([100 * p[3] for p in pooled])
-            ax_s.errorbar(ts, y, yerr=[y - lo, hi - y], fmt="o-", color=color, capsize=3,
+            ax_s.errorbar(xs, y, yerr=[y - lo, hi - y], fmt="o-", color=color, capsize=3,
                           label=f"{name}: final EMA, 95% CI (n={len(by_t[ts[0]]['seeds'])} seeds)")
         sr1 = [by_t[t]["sr1_mean"] for t in ts]
         if all(v is not None for v in sr1):
-            ax_s.plot(ts, 100 * np.array(sr1), "s--", color=color, alpha=0.6, ms=4, label=f"{name}: SR_1")
-        ax_m.plot(ts, [memory[preset][t]["train_peak_mem_mb"] for t in ts], "o-", color=color, label=name)
+            ax_s.plot(xs, 100 * np.array(sr1), "s:", color=color, alpha=0.6, ms=4, label=f"{name}: SR_1")
+        m0 = memory[preset][ts[0]]
+        ax_m.plot(ts, [memory[preset][t]["train_peak_mem_mb"] for t in ts], "o-", color=color,
+                  label=f"{name} {m0['down_dims']}, batch {m0['batch']} (trained)")
+        if preset in wide:
+            w0 = wide[preset][ts[0]]
+            ax_m.plot(ts, [wide[preset][t]["train_peak_mem_mb"] for t in ts], "o--", color=color,
+                      label=f"{name} {w0['down_dims']}, batch {w0['batch']}")
     for ax in (ax_s, ax_m):
         ax.set_xscale("log", base=2)
         ax.set_xticks(sorted({t for by_t in table.values() for t in by_t}))
@@ -110,7 +120,10 @@ def draw(table: dict, memory: dict, path: Path, device: str) -> None:
     ax_s.set_ylim(-5, 105)
     ax_s.legend(fontsize=7)
     ax_m.set_ylabel("training-step peak memory (MB)")
-    ax_m.set_title(f"one training step, {device}", fontsize=9)
+    ax_m.set_title(f"memory of one training step, {device}", fontsize=9)
+    ax_m.set_yscale("log")
+    ax_m.set_yticks([50, 100, 200, 500, 1000, 2000, 5000])
+    ax_m.get_yaxis().set_major_formatter(matplotlib.ticker.ScalarFormatter())
     ax_m.legend(fontsize=7)
     task = next(iter(next(iter(table.values())).values()))["spec"]["task"]
     ax_s.set_title(task, fontsize=9)
@@ -124,6 +137,8 @@ def main() -> None:
     ap.add_argument("sweep", type=Path, help="a `horizon` sweep folder")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--threads", type=int, default=1, help="torch threads for the memory measurement")
+    ap.add_argument("--paper-widths", action="store_true",
+                    help="also measure each policy's memory at its preset's widths and batch 128")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -132,25 +147,30 @@ def main() -> None:
         raise SystemExit(f"{args.sweep}: no finished cell with a policy.horizon override yet")
     table = success_by_horizon(cells)
     memory = {p: {t: training_memory(row["spec"], device) for t, row in by_t.items()} for p, by_t in table.items()}
+    wide = ({p: {t: training_memory(row["spec"], device, drop=("policy.down_dims",), batch=128)
+                 for t, row in by_t.items()} for p, by_t in table.items()} if args.paper_widths else {})
     args.out.mkdir(parents=True, exist_ok=True)
-    draw(table, memory, args.out / "horizon.png", device)
+    draw(table, memory, wide, args.out / "horizon.png", device)
     lines = ["| policy | T | seeds | final success, mean ± std | pooled [95% CI] | SR_1, mean ± std | "
-             "train-step peak MB | train step ms |", "|---|---|---|---|---|---|---|---|"]
+             "train-step peak MB" + (" | at the preset's widths, batch 128 |" if wide else " |"),
+             "|---|---|---|---|---|---|---|" + ("---|" if wide else "")]
     for preset, by_t in sorted(table.items()):
         for t, r in sorted(by_t.items()):
             p, m = r["pooled"], memory[preset][t]
             pm = (lambda a, b: "–" if a is None else f"{100 * a:.1f} ± {100 * b:.1f}")
+            extra = f" {wide[preset][t]['train_peak_mem_mb']:.0f} |" if wide else ""
             lines.append(f"| `{preset}` | {t} | {', '.join(map(str, r['seeds']))} | {pm(r['final_mean'], r['final_std'])} "
                          f"| {p[0]}/{p[1]} [{100 * p[2]:.1f}, {100 * p[3]:.1f}] | {pm(r['sr1_mean'], r['sr1_std'])} "
-                         f"| {m['train_peak_mem_mb']:.0f} | {m['step_ms']:.0f} |" if p else
-                         f"| `{preset}` | {t} | – | – | – | – | {m['train_peak_mem_mb']:.0f} | {m['step_ms']:.0f} |")
+                         f"| {m['train_peak_mem_mb']:.0f} |{extra}" if p else
+                         f"| `{preset}` | {t} | – | – | – | – | {m['train_peak_mem_mb']:.0f} |{extra}")
     batch = next(iter(next(iter(memory.values())).values()))["batch"]
     lines += ["", f"Memory: {next(iter(next(iter(memory.values())).values()))['memory_kind']}, batch {batch}, "
               f"{device}, {args.threads} torch thread(s)."]
     (args.out / "horizon.md").write_text("\n".join(lines) + "\n")
     (args.out / "horizon.json").write_text(json.dumps(
         {"device": device, "threads": args.threads,
-         "rows": {p: {str(t): {**{k: v for k, v in r.items() if k != "spec"}, "memory": memory[p][t]}
+         "rows": {p: {str(t): {**{k: v for k, v in r.items() if k != "spec"}, "memory": memory[p][t],
+                              "memory_preset_widths": wide.get(p, {}).get(t)}
                       for t, r in by_t.items()} for p, by_t in table.items()}}, indent=1))
     print("\n".join(lines))
     print(f"wrote {args.out / 'horizon.png'}, horizon.md and horizon.json")
