@@ -65,13 +65,18 @@ def test_a_crash_mid_append_loses_only_that_episode_and_recording_resumes(tmp_pa
 
     with pytest.raises(ValueError, match="resume=True"):
         Recorder(path, cam)
-    with pytest.raises(RealDataError, match="same camera"):
+    with pytest.raises(RealDataError, match="same camera"), pytest.warns(UserWarning, match="interrupted"):
         Recorder(path, cam.replace(num_points=16), resume=True)
-    rec = Recorder(path, cam, resume=True)
+    with pytest.warns(UserWarning, match="interrupted"):  # the tail is still there until the next append
+        rec = Recorder(path, cam, resume=True)
     assert rec.n_episodes == 2
     _record(rec, eps[2:])
     whole = ReplayBuffer.load(write_dataset(tmp_path / "whole.zarr", eps, cam))
-    final = ReplayBuffer.load(path)  # no warning: the tail was overwritten
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no warning: the tail was overwritten
+        final = ReplayBuffer.load(path)
     assert final.n_episodes == 4
     for k in whole.data:
         assert np.array_equal(final.data[k], whole.data[k]), k
