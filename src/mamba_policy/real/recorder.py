@@ -59,6 +59,14 @@ def episode_columns(ep: Mapping[str, np.ndarray], camera: CameraConfig, i: int, 
     return cols
 
 
+def check_same_camera(path: str | os.PathLike, attrs: Mapping[str, Any], camera: CameraConfig) -> None:
+    """A dataset's clouds come from one camera: episodes added to it must be recorded with the same config."""
+    stored = attrs.get("camera_config_hash")
+    if stored != camera.hash():
+        raise RealDataError(f"{path} was recorded with camera {stored}, not {camera.hash()}: add episodes with "
+                            f"the same camera config, or record into another dataset")
+
+
 def append_episode(path: str | os.PathLike, episode: Mapping[str, np.ndarray], camera: CameraConfig) -> int:
     """Add one episode to a recorded dataset in place; returns its index.
 
@@ -70,10 +78,7 @@ def append_episode(path: str | os.PathLike, episode: Mapping[str, np.ndarray], c
     import zarr
 
     root = zarr.open_group(str(path), mode="r+")
-    stored = root.attrs.get("camera_config_hash")
-    if stored != camera.hash():
-        raise RealDataError(f"{path} was recorded with camera {stored}, not {camera.hash()}: record into "
-                            f"another dataset (a dataset's clouds come from one camera)")
+    check_same_camera(path, root.attrs, camera)
     data, ends_arr = root["data"], root["meta/episode_ends"]
     ends = np.asarray(ends_arr[...])
     n = int(ends[-1])
@@ -153,9 +158,7 @@ class Recorder:
                 from ..data.replay_buffer import ReplayBuffer
 
                 buf = ReplayBuffer.load(self.out, keys=["state"])
-                if buf.attrs.get("camera_config_hash") != camera.hash():
-                    raise RealDataError(f"{self.out} was recorded with camera {buf.attrs.get('camera_config_hash')}, "
-                                        f"not {camera.hash()}: resume with the same camera config")
+                check_same_camera(self.out, buf.attrs, camera)
                 self.n_episodes, self._written = buf.n_episodes, True
             elif not overwrite:
                 raise ValueError(f"{self.out} already exists; pass overwrite=True to replace it or resume=True "
