@@ -46,6 +46,11 @@ class CellResult:
     train_cpu_seconds: float = 0.0
     budget: Optional[dict] = None  # max_minutes and budget_clock of a run trained under a time budget
 
+    @property
+    def budget_seconds(self) -> float:
+        """Training seconds on the clock the run's budget counted (wall when it had none)."""
+        return self.train_cpu_seconds if (self.budget or {}).get("budget_clock") == "cpu" else self.train_seconds
+
 
 @dataclass
 class GroupStats:
@@ -135,7 +140,7 @@ def budget_section(groups: dict, present: list, labels: dict) -> list[str]:
             rows.append([t, labels[m], "no budget", *["–"] * 5])
             continue
         clock = b[0].get("budget_clock", "wall")
-        spent = [c.train_cpu_seconds if clock == "cpu" else c.train_seconds for c in cells]
+        spent = [c.budget_seconds for c in cells]
         steps = [c.steps for c in cells]
         rows.append([t, labels[m], f"{b[0]['max_minutes']:g} min ({clock})",
                      f"{int(np.median(steps))} ({min(steps)}–{max(steps)})",

@@ -10,15 +10,13 @@ from pathlib import Path
 import numpy as np
 
 
-
 def budget_minutes(cell, h: dict) -> float:
     """Training minutes (on the run's budget clock) at which evaluation ``h`` ran; runs that did not record it
     are placed by their share of the steps."""
     key = "train_cpu_seconds" if (cell.budget or {}).get("budget_clock") == "cpu" else "train_seconds"
     if key in h:
         return h[key] / 60
-    total = cell.train_cpu_seconds if key == "train_cpu_seconds" else cell.train_seconds
-    return h["step"] / max(1, cell.steps) * total / 60
+    return h["step"] / max(1, cell.steps) * cell.budget_seconds / 60
 
 
 def _series(cells, timed: bool) -> tuple[list[float], list[list[float]]]:
