@@ -64,21 +64,16 @@ def success_by_horizon(cells: list[dict]) -> dict[str, dict[int, dict]]:
 def training_memory(spec: dict, device: str, drop=(), batch: int | None = None) -> dict:
     """Peak memory of one training step of the cell's policy at its batch size (``drop``: override
     prefixes to leave out, e.g. the widths, to measure the preset's own)."""
-    from mamba_policy.bench_measure import TrainStep
-    from mamba_policy.policy import DiffusionPolicy
+    from mamba_policy.bench_measure import TrainStep, _make
     from mamba_policy.train import load_run_config
 
     overrides = [o for o in spec["overrides"] if not o.startswith(tuple(drop))]
     run = load_run_config(spec["task"], spec["preset"], spec["train_preset"], overrides)
-    torch.manual_seed(0)
-    policy = DiffusionPolicy(run.policy)
-    g = torch.Generator().manual_seed(0)
     c = run.policy
-    policy.normalizer.fit({"point_cloud": torch.rand(1000, 3, generator=g),
-                           "agent_pos": torch.rand(1000, c.state_dim, generator=g),
-                           "action": torch.rand(1000, c.action_dim, generator=g) * 2 - 1})
+    policy = _make(spec["preset"], spec["task"], c.num_points, device,
+                   [o.split(".", 1)[1] for o in overrides if o.startswith("policy.")])
     batch = batch or run.train.batch_size
-    step = TrainStep(policy.to(device), batch, device)
+    step = TrainStep(policy, batch, device)
     step()  # warm-up: first-call allocations are not the steady state
     return {**step.peak_memory_mb(), "batch": batch, "down_dims": list(c.down_dims)}
 
