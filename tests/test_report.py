@@ -35,12 +35,18 @@ def _fake_cell(root: Path, task: str, method: str, seed: int, rates: list[float]
     (d / CELL_DONE).write_text(json.dumps({"cell": spec.__dict__, "summary": summary, "final_eval": fe}))
 
 
-def test_report_of_a_hand_made_sweep_has_the_numbers_computed_by_hand(tmp_path):
+def _sweep_folder(tmp_path: Path, tasks: list[str], methods: list[str]) -> Path:
+    """An empty sweep folder whose sweep.json names the tasks and methods in table order."""
     root = tmp_path / "sweep"
     root.mkdir()
-    exp = {"name": "hand", "metric": "SR_5", "tasks": ["metaworld/assembly", "adroit/pen"],
-           "methods": [{"name": "dp3"}, {"name": "mp"}], "train_preset": "paper", "budgets": {}}
+    exp = {"name": "hand", "metric": "SR_5", "tasks": tasks, "methods": [{"name": m} for m in methods],
+           "train_preset": "paper", "budgets": {}}
     (root / "sweep.json").write_text(json.dumps({"experiment": exp}))
+    return root
+
+
+def test_report_of_a_hand_made_sweep_has_the_numbers_computed_by_hand(tmp_path):
+    root = _sweep_folder(tmp_path, ["metaworld/assembly", "adroit/pen"], ["dp3", "mp"])
     # best rates per seed: SR_1 45 / 60 / 55 -> the paper's example 53.3 ± 6.2 (population std)
     hist = {0: [0.10, 0.45, 0.30, 0.20, 0.40, 0.35], 1: [0.60, 0.50, 0.50, 0.40, 0.30], 2: [0.55, 0.55, 0.50]}
     finals = {0: (30, 100), 1: (40, 100), 2: (50, 100)}
@@ -98,11 +104,7 @@ def test_a_folder_without_cells_is_a_clear_error(tmp_path):
 
 
 def test_time_budget_cells_get_a_section_of_what_each_method_reached(tmp_path):
-    root = tmp_path / "sweep"
-    root.mkdir()
-    exp = {"name": "hand", "metric": "SR_5", "tasks": ["metaworld/assembly"],
-           "methods": [{"name": "dp3"}, {"name": "mp"}], "train_preset": "paper", "budgets": {}}
-    (root / "sweep.json").write_text(json.dumps({"experiment": exp}))
+    root = _sweep_folder(tmp_path, ["metaworld/assembly"], ["dp3", "mp"])
     for seed, (dp3_steps, mp_steps) in enumerate([(250, 900), (260, 1000), (240, 950)]):
         for method, steps in (("dp3", dp3_steps), ("mp", mp_steps)):
             _fake_cell(root, "metaworld/assembly", method, seed, [0.2, 0.4], (30, 100))
@@ -122,11 +124,7 @@ def test_time_budget_cells_get_a_section_of_what_each_method_reached(tmp_path):
 def test_an_archive_of_the_small_files_rebuilds_the_same_report(tmp_path):
     from mamba_policy.report import archive_cells
 
-    root = tmp_path / "sweep"
-    root.mkdir()
-    exp = {"name": "hand", "metric": "SR_5", "tasks": ["metaworld/assembly"],
-           "methods": [{"name": "mp"}, {"name": "dp3"}], "train_preset": "paper", "budgets": {}}
-    (root / "sweep.json").write_text(json.dumps({"experiment": exp}))
+    root = _sweep_folder(tmp_path, ["metaworld/assembly"], ["mp", "dp3"])
     for seed in (0, 1):
         _fake_cell(root, "metaworld/assembly", "mp", seed, [0.5, 0.7], (60 + seed, 100))
         _fake_cell(root, "metaworld/assembly", "dp3", seed, [0.3], (40, 100))
