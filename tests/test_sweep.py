@@ -108,6 +108,14 @@ def test_every_preset_and_budget_plans_valid_cells(tmp_path):
     cpu = load_experiment("main_table", "cpu")
     assert cpu.budget == "cpu" and cpu.train_preset == "cpu" and "policy.down_dims=[64,128,256]" in cpu.overrides
     assert load_experiment("main_table", "cpu", ["seeds=[0]", "final_eval_envs=3"]).seeds == [0]
+    # equal compute as step counts: a budget's method_overrides come after each method's own step count
+    steps = {c.method.name: load_run_config(c.spec.task, c.spec.preset, "paper", c.spec.overrides).train.max_steps
+             for c in plan_cells(load_experiment("equal_compute"), tmp_path / "ec") if c.spec.seed == 0}
+    assert steps == {"dp3": 280, "mamba_policy": 1010, "mamba_policy_released": 1285,
+                     "mamba_policy_280steps": 280, "mamba_policy_released_280steps": 280}
+    smoke = plan_cells(load_experiment("equal_compute", "smoke"), tmp_path / "ec-smoke")
+    assert {load_run_config(c.spec.task, c.spec.preset, "paper", c.spec.overrides).train.max_steps
+            for c in smoke} == {6}
 
 
 def test_bad_experiments_are_clear_errors(tmp_path):

@@ -75,12 +75,35 @@ def test_timed_evaluations_follow_the_budget_clock():
     assert clock.end_epoch(slow, Progress(), None, True)[2]  # the last epoch is evaluated (eval_at_end)
 
 
+def test_step_evaluations_follow_the_epochs_that_cross_each_multiple():
+    # 6 steps an epoch, an evaluation every 10 steps: due after the epochs ending at steps 12, 24, 30, 42, ...
+    cfg = SimpleNamespace(epochs=100, eval_every=0, eval_at_end=True, eval_every_steps=10, eval_every_minutes=None,
+                          max_minutes=None, budget_clock="wall")
+    progress = Progress()
+    clock = RunClock(progress, cfg)
+    due = []
+    for _ in range(7):
+        clock.start_epoch(0, progress.epoch, 4)
+        progress.step += 6
+        if clock.end_epoch(cfg, progress, None, False)[2]:
+            due.append(progress.step)
+    assert due == [12, 24, 30, 42]
+    resumed = Progress(epoch=progress.epoch, step=progress.step)  # a resumed run counts from where it stood
+    clock = RunClock(resumed, cfg)
+    for _ in range(2):
+        clock.start_epoch(0, resumed.epoch, 4)
+        resumed.step += 6
+        if clock.end_epoch(cfg, resumed, None, False)[2]:
+            due.append(resumed.step)
+    assert due == [12, 24, 30, 42, 54]  # not 48: the epoch from 42 to 48 crossed no multiple
+
+
 def test_bad_budget_settings_are_clear_errors():
     from mamba_policy.train import load_run_config
     from mamba_policy.train.config import check_train_config
 
     for bad, msg in (("train.max_minutes=0", "max_minutes"), ("train.eval_every_minutes=-1", "eval_every_minutes"),
-                     ("train.budget_clock=gpu", "budget_clock")):
+                     ("train.budget_clock=gpu", "budget_clock"), ("train.eval_every_steps=0", "eval_every_steps")):
         run = load_run_config("metaworld/reach", "mamba_policy_small", "cpu", [bad])
         with pytest.raises(ValueError, match=msg):
             check_train_config(run.train)
@@ -108,9 +131,12 @@ def test_training_stops_when_the_budget_is_spent(tmp_path, clock):
     steps = [rec for rec in logs if "loss" in rec]
     per_step = budget_s / len(steps)
     assert budget_s <= spent < budget_s + 5 * per_step + 0.5  # stopped within a step or so of the budget
-    assert 3 * 100000 > summary["steps"] == steps[-1]["step"] > 10
+    assert 3 * 100000 > summary["steps"] == steps[-1]["step"] > 2  # > 2: a loaded machine makes few steps in 3 s
     assert summary["max_minutes"] == pytest.approx(budget_s / 60) and summary["budget_clock"] == clock
     assert steps[-1]["lr"] < 0.02 * max(rec["lr"] for rec in steps)  # the cosine ended with the budget
+    # what the minutes bought depends on the chip: the summary says which, and how fast it multiplied
+    machine = json.loads((tmp_path / "run" / "summary.json").read_text())["machine"]
+    assert machine["threads"] == 1 and machine["torch"] == torch.__version__ and machine["fp32_matmul_gflops"] > 0.1
 
 
 def test_a_resumed_budget_run_spends_only_what_is_left(tmp_path):

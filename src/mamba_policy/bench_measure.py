@@ -68,6 +68,23 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+def machine_facts(device="cpu") -> dict:
+    """What a run's times depend on, saved beside them: the same CPU name can hide chips of different speed
+    (with and without AMX, say), so the fp32 matmul rate on the run's own threads goes with it."""
+    device = str(device)
+    facts = {"device": torch.cuda.get_device_name() if device.startswith("cuda") else cpu_name(),
+             "torch": torch.__version__, "threads": torch.get_num_threads()}
+    if not device.startswith("cuda"):
+        facts["cpu_capability"] = torch.backends.cpu.get_cpu_capability()
+        try:
+            flags = next((line for line in open("/proc/cpuinfo") if line.startswith("flags")), "").split()
+            facts["amx"] = "amx_tile" in flags
+        except OSError:
+            pass
+    facts["fp32_matmul_gflops"] = round(matmul_gflops(1024, 5, device), 1)
+    return facts
+
+
 def _sync(device) -> None:
     if str(device).startswith("cuda"):
         torch.cuda.synchronize()

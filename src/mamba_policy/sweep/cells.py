@@ -143,7 +143,7 @@ def needs_simulator(cell: Cell) -> bool:
     if cell.spec.final_eval_episodes > 0 or not Path(cell.spec.data).exists():
         return True
     run = load_run_config(cell.spec.task, cell.spec.preset, cell.spec.train_preset, cell.spec.overrides)
-    return run.train.eval_every > 0 or bool(run.train.eval_every_minutes)
+    return run.train.eval_every > 0 or bool(run.train.eval_every_minutes) or bool(run.train.eval_every_steps)
 
 
 def read_json(path: Path) -> dict | None:

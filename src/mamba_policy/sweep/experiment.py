@@ -44,6 +44,7 @@ class Budget:
     final_eval_envs: Optional[int] = None
     tasks: Optional[list[str]] = None  # the budget's tasks instead of the experiment's (e.g. one a CPU can learn)
     methods: Optional[list[str]] = None  # names of the experiment's methods to keep
+    method_overrides: list[str] = field(default_factory=list)  # after each method's own (e.g. a smaller step count)
 
 
 @dataclass
@@ -112,6 +113,9 @@ def load_experiment(source: str | os.PathLike, budget: str | None = None, sets: 
                 raise ValueError(f"budget {chosen} of {exp.name or source} keeps methods the experiment does not "
                                  f"have: {', '.join(unknown)}")
             reduced["methods"] = [m for m in exp.methods if m.name in b.methods]
+        if b.method_overrides:
+            reduced["methods"] = [dataclasses.replace(m, overrides=[*m.overrides, *b.method_overrides])
+                                  for m in reduced.get("methods", exp.methods)]
         exp = dataclasses.replace(exp, **reduced, overrides=list(exp.overrides) + list(b.overrides), budget=chosen)
     exp = apply_overrides(exp, list(sets), "experiment", str(source))
     if not exp.name:

@@ -37,6 +37,7 @@ class TrainConfig:
     ema_inv_gamma: float = 1.0
     eval_every: int = 200  # epochs; 0 = no evaluation during training
     eval_every_minutes: Optional[float] = None  # also evaluate after each this-many minutes of training time
+    eval_every_steps: Optional[int] = None  # also evaluate after the epoch that crosses each multiple of this many steps
     eval_episodes: int = 20
     eval_envs: int = 1
     eval_seed: int = 0
@@ -83,6 +84,7 @@ def check_train_config(cfg: TrainConfig) -> None:
                  "collect_workers"):
         number(name, 1)
     number("max_steps", 1, allow_none=True)
+    number("eval_every_steps", 1, allow_none=True)
     for name in ("max_minutes", "eval_every_minutes"):
         value = getattr(cfg, name)
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0):

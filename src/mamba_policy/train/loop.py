@@ -89,6 +89,7 @@ class RunClock:
         self.time = TrainClock(progress.train_seconds, progress.train_cpu_seconds)
         self.budget = Budget(getattr(cfg, "max_minutes", None), getattr(cfg, "budget_clock", "wall"), self.time)
         self._epoch_start = 0.0
+        self._epoch_first_step = progress.step
 
     def start_epoch(self, seed: int, epoch: int, n_windows: int) -> np.ndarray:
         """The epoch's window order: a function of (seed, epoch) alone, so a resumed run draws the batches
@@ -104,7 +105,8 @@ class RunClock:
                   ) -> tuple[bool, bool, bool]:
         """Count the epoch in ``progress``; then whether to stop now (``stop_after_epochs``), whether this
         was the last epoch, and whether an evaluation is due (every ``eval_every`` epochs, after an epoch
-        that crossed a multiple of ``eval_every_minutes`` of budget time, and after the last)."""
+        that crossed a multiple of ``eval_every_steps`` optimizer steps or of ``eval_every_minutes`` of budget
+        time, and after the last)."""
         progress.train_seconds, progress.train_cpu_seconds = self.time.bank()
         progress.epoch += 1
         epoch = progress.epoch
@@ -112,9 +114,12 @@ class RunClock:
         final = done or epoch >= cfg.epochs or stopping or self.budget.exhausted()
         minutes = getattr(cfg, "eval_every_minutes", None)
         timed = minutes_crossed(minutes, self._epoch_start, self.time.spent(self.budget.clock))
+        every_steps = getattr(cfg, "eval_every_steps", None)
+        stepped = bool(every_steps) and progress.step // every_steps > self._epoch_first_step // every_steps
+        self._epoch_first_step = progress.step
         scheduled = bool(cfg.eval_every and epoch % cfg.eval_every == 0)
-        at_end = bool(final and cfg.eval_at_end and (cfg.eval_every or minutes))
-        return stopping, final, scheduled or timed or at_end
+        at_end = bool(final and cfg.eval_at_end and (cfg.eval_every or minutes or every_steps))
+        return stopping, final, scheduled or stepped or timed or at_end
 
 
 def _agree(acc, flag: bool) -> bool:
@@ -402,5 +407,8 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
                "world_size": world, "param_checksum_per_rank": per_rank,
                "checkpoint": str(last_dir)}
     if main:
+        from ..bench_measure import machine_facts
+
+        summary["machine"] = machine_facts(acc.device)
         atomic_write_text(layout.summary, json.dumps(summary, indent=2))
     return summary

@@ -1,41 +1,44 @@
-# Paper-size policies at equal training time (docs/results.md, "Paper sizes at equal compute"). The paper (Table I,
-# docs/reference.md §9.1) trains every method for the same 3000 epochs and reports the 47.9 M Mamba Policy ahead of the
-# 255 M DP3; a user with one machine gives each the same time instead. Here each cell trains for 15 minutes of its
-# process's CPU time on one torch thread (train.budget_clock=cpu: other work on the machine does not eat into it), with
-# the schedule of the train preset `paper` (AdamW 1e-4, batch 128, EMA, cosine with warm-up) fitted to those minutes
-# (train/budget.py). 10 scripted-expert demos, 512 points, horizon 4 / To 2 / Ta 3, the paper's widths.
-# Evaluations of 10 episodes after every 3 minutes of training (5 per cell, for SR_5), then the last EMA checkpoint on
-# 100 fresh episodes. `mamba_policy_released` is the network the authors trained (its attention never runs).
+# Paper-size policies at equal compute, as step counts (docs/results.md, "Paper sizes at equal compute"). The paper
+# (Table I, docs/reference.md §9.1) trains every method for the same 3000 epochs and reports the 47.9 M Mamba Policy
+# ahead of the 255 M DP3; a user with one machine gives each the same time instead. A time budget is not portable
+# (the steps a CPU-minute buys differ by a factor of 2 or more between the Xeons these ran on), so each method here
+# trains for the optimizer steps it reached in 15 minutes of one core in `equal_compute_minutes` (one torch thread,
+# CPU clock, the first machine), rounded to a multiple of 5: DP3 280 (it reached 282 and 294), Mamba Policy 1010
+# (1012), as released 1285 (1287). Every cell is then the same on every machine and resumes anywhere.
+# The training preset is `paper` otherwise (AdamW 1e-4, batch 128, EMA, cosine) with a 2.5 % warm-up (the share the
+# paper's 500 steps are of its schedule), 10 scripted-expert demos, 512 points, horizon 4 / To 2 / Ta 3, the paper's
+# widths. An evaluation of 10 episodes after the epochs that cross each fifth of the steps (5 per cell, for SR_5), then
+# the last EMA checkpoint on 100 fresh episodes. `mamba_policy_released` is the network the authors trained (its
+# attention never runs). The `*_280steps` methods are the equal-steps view: the Mamba Policies for DP3's 280 steps.
 name: equal_compute
-description: "Paper-size DP3, Mamba Policy and Mamba Policy as released, each given 15 CPU-minutes of training on one thread"
+description: "Paper-size DP3, Mamba Policy and Mamba Policy as released, each for the steps 15 minutes of one core bought it"
 paper: "docs/reference.md §9.1 (paper Table I), at equal training time instead of equal epochs"
 metric: SR_5
 tasks: [metaworld/assembly, metaworld/stick-push]
 methods:
-  - {name: dp3, label: "DP3 (255 M)"}
-  - {name: mamba_policy, label: "Mamba Policy (47.9 M)"}
-  - {name: mamba_policy_released, label: "Mamba Policy as released (31.4 M)"}
-  # Equal steps: DP3 reached 282 optimizer steps in its 15 minutes (assembly, seed 0); these train the others for
-  # 280 steps with the step schedule of the same shape (warm-up 7 steps, the ~2.5 % share DP3's fitted schedule
-  # gave it; cosine to zero at step 280) and an evaluation every 8 epochs (DP3's were every 8 epochs on assembly).
+  - {name: dp3, label: "DP3 (255 M)",
+     overrides: ["train.max_steps=280", "train.warmup_steps=7", "train.eval_every_steps=56"]}
+  - {name: mamba_policy, label: "Mamba Policy (47.9 M)",
+     overrides: ["train.max_steps=1010", "train.warmup_steps=25", "train.eval_every_steps=202"]}
+  - {name: mamba_policy_released, label: "Mamba Policy as released (31.4 M)",
+     overrides: ["train.max_steps=1285", "train.warmup_steps=32", "train.eval_every_steps=257"]}
   - {name: mamba_policy_280steps, preset: mamba_policy, label: "Mamba Policy (47.9 M), 280 steps",
-     overrides: ["train.max_minutes=null", "train.eval_every_minutes=null", "train.max_steps=280",
-                 "train.warmup_steps=7", "train.eval_every=8"]}
+     overrides: ["train.max_steps=280", "train.warmup_steps=7", "train.eval_every_steps=56"]}
   - {name: mamba_policy_released_280steps, preset: mamba_policy_released,
      label: "Mamba Policy as released (31.4 M), 280 steps",
-     overrides: ["train.max_minutes=null", "train.eval_every_minutes=null", "train.max_steps=280",
-                 "train.warmup_steps=7", "train.eval_every=8"]}
+     overrides: ["train.max_steps=280", "train.warmup_steps=7", "train.eval_every_steps=56"]}
 seeds: [0, 1, 2]
 train_preset: paper
-overrides: ["train.max_minutes=15", "train.budget_clock=cpu", "train.threads=1", "train.eval_every=0",
-            "train.eval_every_minutes=3", "train.eval_episodes=10", "train.eval_envs=5", "train.checkpoint_every=10"]
+overrides: ["train.threads=1", "train.eval_every=0", "train.eval_episodes=10", "train.eval_envs=5",
+            "train.checkpoint_every=10"]
 final_eval_episodes: 100
 final_eval_envs: 10
 budgets:
   smoke:
-    description: "plumbing check: one seed, tiny nets, 5 CPU-seconds of training with a timed evaluation after 2 s, 4 final episodes"
+    description: "plumbing check: one seed, tiny nets, 6 steps with an evaluation after every 2, 4 final episodes"
     seeds: [0]
-    overrides: ["policy.down_dims=[32,64,128]", "train.max_minutes=0.0834", "train.eval_every_minutes=0.0334",
-                "train.eval_episodes=2", "train.eval_envs=1", "train.checkpoint_every=1", "train.batch_size=16"]
+    overrides: ["policy.down_dims=[32,64,128]", "train.eval_episodes=2", "train.eval_envs=1",
+                "train.checkpoint_every=1", "train.batch_size=16"]
+    method_overrides: ["train.max_steps=6", "train.eval_every_steps=2", "train.warmup_steps=1"]  # after the methods' own
     final_eval_episodes: 4
     final_eval_envs: 2
