@@ -125,6 +125,9 @@ def test_an_archive_of_the_small_files_rebuilds_the_same_report(tmp_path):
     from mamba_policy.report import archive_cells
 
     root = _sweep_folder(tmp_path, ["metaworld/assembly"], ["mp", "dp3"])
+    spec = json.loads((root / "sweep.json").read_text())
+    spec["experiment"]["seeds"] = [0, 1, 2]
+    (root / "sweep.json").write_text(json.dumps(spec))
     for seed in (0, 1):
         _fake_cell(root, "metaworld/assembly", "mp", seed, [0.5, 0.7], (60 + seed, 100))
         _fake_cell(root, "metaworld/assembly", "dp3", seed, [0.3], (40, 100))
@@ -139,3 +142,8 @@ def test_an_archive_of_the_small_files_rebuilds_the_same_report(tmp_path):
     first = Path(make_report(root, tmp_path / "r1")["table_csv"]).read_text()
     again = Path(make_report(tmp_path / "archive", tmp_path / "r2")["table_csv"]).read_text()
     assert first == again and "mp" in first.splitlines()[1]  # the experiment's method order survives
+    # the archive holds only the finished cells, yet its report still counts against the experiment's plan
+    swept, archived = (tmp_path / "r1" / "report.md").read_text(), (tmp_path / "r2" / "report.md").read_text()
+    assert "Cells finished: 4 of 6." in swept and "Cells finished: 4 of 6." in archived
+    assert "Unfinished (1)" in swept and "Not started, or not in this folder: 1." in swept
+    assert "Unfinished" not in archived and "Not started, or not in this folder: 2." in archived

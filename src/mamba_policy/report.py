@@ -219,7 +219,9 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
         lines += [exp["description"], ""]
     if budget and exp.get("budgets", {}).get(budget, {}).get("description"):
         lines += [f"Budget {budget}: {exp['budgets'][budget]['description']}.", ""]
-    total = len(cells) + len(unfinished)
+    # an archive holds only finished cells: the experiment's plan says how many there are to finish
+    planned = len(exp.get("tasks", [])) * len(exp.get("methods", [])) * len(exp.get("seeds", []))
+    total = max(len(cells) + len(unfinished), planned)
     lines += [f"Cells finished: {len(cells)} of {total}. Train preset `{exp.get('train_preset', '?')}`"
               + (f", overrides `{' '.join(exp['overrides'])}`" if exp.get("overrides") else "")
               + f". Paper reference: {exp.get('paper') or 'none given'}.", ""]
@@ -306,6 +308,8 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
     lines += [_md_table(["Task", "Method", "seed", "steps", "epochs", "train s", "evals", *KS, "final"], rows), ""]
     if unfinished:
         lines += [f"Unfinished ({len(unfinished)}): " + ", ".join(f"`{u}`" for u in unfinished), ""]
+    if total > len(cells) + len(unfinished):
+        lines += [f"Not started, or not in this folder: {total - len(cells) - len(unfinished)}.", ""]
     atomic_write_text(out_dir / "report.md", "\n".join(lines))
 
     header = ["task", "method", "label", "seeds", "n_seeds"]
