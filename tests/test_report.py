@@ -131,6 +131,10 @@ def test_an_archive_of_the_small_files_rebuilds_the_same_report(tmp_path):
     for seed in (0, 1):
         _fake_cell(root, "metaworld/assembly", "mp", seed, [0.5, 0.7], (60 + seed, 100))
         _fake_cell(root, "metaworld/assembly", "dp3", seed, [0.3], (40, 100))
+    done = root / "metaworld_assembly__mp__seed0" / CELL_DONE
+    rec = json.loads(done.read_text())
+    rec["summary"].update(train_cpu_seconds=9.2, machine={"device": "a CPU", "fp32_matmul_gflops": 53.6})
+    done.write_text(json.dumps(rec))
     ckpt = root / "metaworld_assembly__mp__seed0" / "checkpoints" / "last"
     ckpt.mkdir(parents=True)
     (ckpt / "model.safetensors").write_bytes(b"0" * 1000)
@@ -147,3 +151,6 @@ def test_an_archive_of_the_small_files_rebuilds_the_same_report(tmp_path):
     assert "Cells finished: 4 of 6." in swept and "Cells finished: 4 of 6." in archived
     assert "Unfinished (1)" in swept and "Not started, or not in this folder: 1." in swept
     assert "Unfinished" not in archived and "Not started, or not in this folder: 2." in archived
+    # the cells table carries each run's CPU seconds and its machine's matmul rate, where the run recorded them
+    assert "| metaworld/assembly | MP | 0 | 2000 | 400 | 10 | 9 | 54 | 2 |" in archived
+    assert "| metaworld/assembly | MP | 1 | 2000 | 400 | 10 | – | – | 2 |" in archived

@@ -45,6 +45,7 @@ class CellResult:
     final: Optional[dict] = None  # success_rate, successes, episodes, ci95
     train_cpu_seconds: float = 0.0
     budget: Optional[dict] = None  # max_minutes and budget_clock of a run trained under a time budget
+    machine: Optional[dict] = None  # what trained it (summary.json "machine"; absent in older runs)
 
     @property
     def budget_seconds(self) -> float:
@@ -98,7 +99,8 @@ def load_sweep(sweep_dir: str | os.PathLike) -> tuple[dict, list[CellResult], li
                                s.get("eval_history", []), int(s["steps"]),
                                int(s["epochs"]), float(s.get("train_seconds", 0.0)), rec.get("final_eval"),
                                float(s.get("train_cpu_seconds", 0.0)),
-                               {k: s[k] for k in ("max_minutes", "budget_clock")} if s.get("max_minutes") else None))
+                               {k: s[k] for k in ("max_minutes", "budget_clock")} if s.get("max_minutes") else None,
+                               s.get("machine")))
     if not done and not unfinished:
         raise FileNotFoundError(f"{root} holds no sweep cells (no */{RunLayout.CELL_SPEC}); "
                                 "run `mamba-policy sweep` first")
@@ -296,16 +298,22 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
     draw_bars(groups, stats, tasks, methods, labels, metric, bars)
     lines += ["## Plots", "", f"![success during training]({curves.name})", "", f"![per task]({bars.name})", ""]
 
-    lines += ["## Cells", ""]
+    lines += ["## Cells", "", "train s: wall seconds of training; CPU s: the training process's CPU seconds; "
+              "GFLOP/s: the machine's 1024² fp32 matmul rate on the run's threads, measured when training ended "
+              "(– where the run did not record it), which tells apart chips that share a name.", ""]
     rows = []
     for t in tasks:
         for m in methods:
             for c in sorted(groups.get((t, m), []), key=lambda c: c.seed):
                 f = c.final
+                gflops = (c.machine or {}).get("fp32_matmul_gflops")
                 rows.append([t, labels[m], str(c.seed), str(c.steps), str(c.epochs), f"{c.train_seconds:.0f}",
+                             f"{c.train_cpu_seconds:.0f}" if c.train_cpu_seconds else "–",
+                             f"{gflops:.0f}" if gflops else "–",
                              str(len(c.history)), *[_pct(c.sr[k]) for k in KS],
                              f"{_pct(f['success_rate'])} ({f['successes']}/{f['episodes']})" if f else "–"])
-    lines += [_md_table(["Task", "Method", "seed", "steps", "epochs", "train s", "evals", *KS, "final"], rows), ""]
+    lines += [_md_table(["Task", "Method", "seed", "steps", "epochs", "train s", "CPU s", "GFLOP/s", "evals", *KS,
+                         "final"], rows), ""]
     if unfinished:
         lines += [f"Unfinished ({len(unfinished)}): " + ", ".join(f"`{u}`" for u in unfinished), ""]
     if total > len(cells) + len(unfinished):
