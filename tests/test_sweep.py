@@ -17,7 +17,7 @@ from mamba_policy.layout import RunLayout
 from mamba_policy.report import make_report
 from mamba_policy.sweep import (CELL_DONE, LocalExecutor, SlurmExecutor, SweepOptions, cell_status,
                                 cluster_resources, list_experiments, load_experiment, make_executor, make_plan,
-                                plan_cells, simulator_missing, sweep, write_cell_spec)
+                                plan_cells, restore_cells, simulator_missing, sweep, write_cell_spec)
 from test_report import _csv
 from test_train import TINY, synthetic_demos
 
@@ -159,6 +159,38 @@ def test_a_cell_started_with_another_configuration_is_refused(tmp_path):
         sweep(str(exp_path), SweepOptions(out=str(tmp_path / "out"), sets=["final_eval_episodes=5"]), log=lambda *a: None)
     # the number of evaluation processes does not change results: not a different cell
     assert cell_status(plan_cells(load_experiment(exp_path, sets=["final_eval_envs=2"]), tmp_path / "out")[0]) == "new"
+
+
+def test_finished_cells_restored_from_an_archive_are_not_run_again(tmp_path):
+    import dataclasses
+
+    exp_path = tiny_experiment(tmp_path)
+    archive = tmp_path / "archive"
+    for cell in plan_cells(load_experiment(exp_path), archive):  # as another machine's sweep left them
+        write_cell_spec(cell)
+        (cell.run_dir / "summary.json").write_text(json.dumps({"steps": 7 + cell.spec.seed}))
+        (cell.run_dir / CELL_DONE).write_text(json.dumps({"cell": dataclasses.asdict(cell.spec), "summary": {}}))
+    other = plan_cells(load_experiment(exp_path, sets=["final_eval_episodes=5"]), tmp_path / "other")
+    messages = []
+    assert restore_cells(other, archive, messages.append) == []  # not the same cells: nothing is taken
+    assert "different configuration (final_eval_episodes)" in messages[0]
+    assert all(cell_status(c) == "new" for c in other)
+
+    out = tmp_path / "out"
+    cells = plan_cells(load_experiment(exp_path), out)
+    write_cell_spec(cells[1])
+    (cells[1].run_dir / "log.jsonl").write_text("{}\n")  # seed 1 started here: its own run is kept
+    messages.clear()
+    assert restore_cells(cells, archive, messages.append) == [cells[0].key]
+    assert cell_status(cells[0]) == "done" and cell_status(cells[1]) == "restart"
+    assert json.loads((cells[0].run_dir / "summary.json").read_text()) == {"steps": 7}
+    assert any("has a run of its own" in m for m in messages)
+    # the sweep's own --restore: with every cell restored, nothing runs
+    log = []
+    assert sweep(str(exp_path), SweepOptions(out=str(tmp_path / "fresh"), restore=str(archive)), log=log.append) == []
+    assert "restored 2 finished cell(s)" in " ".join(log) and "every cell is done" in log[-1]
+    with pytest.raises(FileNotFoundError, match="no folder"):
+        restore_cells(cells, tmp_path / "nowhere")
 
 
 # ------------------------------------------------------------------------------------------------ running

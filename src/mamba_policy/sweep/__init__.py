@@ -8,7 +8,7 @@ or a SLURM job array through submitit, sized by :mod:`.cluster`'s profiles and c
 
 from ..layout import RunLayout, SweepLayout
 from .cells import (DEMO_SEED, Cell, CellBusy, CellSpec, Outcome, Plan, cell_name, cell_status, default_out,
-                    done_line, make_plan, needs_simulator, plan_cells, run_cell, simulator_missing,
+                    done_line, make_plan, needs_simulator, plan_cells, restore_cells, run_cell, simulator_missing,
                     write_cell_spec)
 from .cli import _cell_main, add_cli
 from .cluster import ClusterProfile, SlurmResourceError, cluster_resources, list_cluster_profiles
@@ -28,5 +28,5 @@ __all__ = ["CELL_DONE", "CELL_SPEC", "DEMO_SEED", "EXECUTORS", "FINAL_EVAL_DIR",
            "SlurmConfig", "SlurmExecutor", "SlurmResourceError", "SlurmSubmitError", "SweepOptions", "add_cli",
            "cell_name", "cell_status", "cluster_resources", "default_out",
            "done_line", "list_cluster_profiles", "list_experiments", "load_experiment", "make_executor", "make_plan", "needs_simulator",
-           "plan_cells", "run_cell", "run_local", "simulator_missing", "sweep", "validate_experiment",
+           "plan_cells", "restore_cells", "run_cell", "run_local", "simulator_missing", "sweep", "validate_experiment",
            "write_cell_spec"]

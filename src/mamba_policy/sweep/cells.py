@@ -183,6 +183,36 @@ def _identity(spec_dict: dict) -> dict:
         return spec_dict
 
 
+def restore_cells(cells: list[Cell], archive: str | os.PathLike, log: Callable[..., None] = print) -> list[str]:
+    """Copy finished cells from an archive (``report --archive``, or another machine's sweep folder) into
+    this sweep's cells that have not started, so a study split over machines or sessions runs each cell
+    once. Only a cell whose configuration equals the plan's is taken; ``cell_done.json`` is copied last."""
+    source, restored = Path(archive), []
+    if not source.is_dir():
+        raise FileNotFoundError(f"--restore: no folder {source}")
+    for cell in cells:
+        src = source / cell.run_dir.name
+        done = read_json(src / RunLayout.CELL_DONE)
+        if done is None:
+            continue
+        if _identity(done.get("cell", {})) != cell.spec.identity():
+            diff = sorted(k for k, v in cell.spec.identity().items() if _identity(done.get("cell", {})).get(k) != v)
+            log(f"not restored {cell.key}: {src} was run with a different configuration ({', '.join(diff)})")
+            continue
+        if cell_status(cell) != "new":
+            if cell_status(cell) != "done":
+                log(f"not restored {cell.key}: {cell.run_dir} has a run of its own ({cell_status(cell)})")
+            continue
+        files = sorted((f for f in src.rglob("*") if f.is_file()), key=lambda f: f.name == RunLayout.CELL_DONE)
+        for f in files:
+            target = cell.run_dir / f.relative_to(src)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(f, target)
+        restored.append(cell.key)
+    log(f"restored {len(restored)} finished cell(s) from {source}")
+    return restored
+
+
 def write_cell_spec(cell: Cell) -> None:
     path = cell.layout.cell_spec
     old = read_json(path)

@@ -18,7 +18,7 @@ def _run(args: argparse.Namespace) -> int:
     options = SweepOptions(executor=args.executor, jobs=args.jobs, dry_run=args.dry_run, out=args.out,
                            budget=args.budget, tasks=_split(args.tasks), methods=_split(args.methods),
                            sets=args.set or (), cluster=args.slurm_cluster, wait=not args.no_wait,
-                           cluster_profile=args.cluster_profile)
+                           cluster_profile=args.cluster_profile, restore=args.restore)
     from .slurm import SlurmSubmitError
 
     try:
@@ -52,6 +52,10 @@ def add_cli(sub) -> None:
     p.add_argument("--tasks", action="append", metavar="T[,T]",
                    help="only these tasks (task id, task name, or suite such as metaworld)")
     p.add_argument("--methods", action="append", metavar="M[,M]", help="only these methods")
+    p.add_argument("--restore", metavar="DIR",
+                   help="first copy the finished cells in DIR (a `report --archive` folder, or another machine's "
+                   "sweep folder) into the cells here that have not started, when their configuration is the "
+                   "same: a study split over machines runs each cell once")
     p.add_argument("--set", action="append", metavar="key=value",
                    help="override an experiment field, e.g. --set seeds=[0] --set final_eval_envs=4")
     p.add_argument("--slurm-cluster", choices=("slurm", "local", "debug"), default="slurm",

@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 
 from ..fileio import atomic_write_text
 from ..layout import SweepLayout
-from .cells import Outcome, make_plan, write_cell_spec
+from .cells import Outcome, make_plan, restore_cells, write_cell_spec
 from .experiment import Experiment
 from .local import LocalExecutor
 from .slurm import SlurmExecutor
@@ -36,6 +36,7 @@ class SweepOptions:
     cluster: str = "slurm"  # submitit backend for the slurm executor (local/debug run here)
     wait: bool = True  # slurm: wait for the jobs
     cluster_profile: Optional[str] = None  # slurm: resources per cell (presets/clusters; default gpu)
+    restore: Optional[str] = None  # a folder of finished cells (report --archive) to take instead of rerunning
 
 
 def make_executor(options: SweepOptions, exp: Experiment, out_dir: Path, log: Callable[..., None] = print):
@@ -80,6 +81,13 @@ def sweep(experiment: str, options: SweepOptions | None = None, log: Callable[..
         f"{exp.train_preset}; final evaluation {exp.final_eval_episodes} episodes per cell; folder {out_dir}")
     if exp.overrides:
         log(f"overrides of every cell: {' '.join(exp.overrides)}")
+    if o.restore:
+        if o.dry_run:
+            log(f"dry run: nothing restored from {o.restore}")
+        else:
+            restored = set(restore_cells(cells, o.restore, log))
+            statuses.update({k: "done" for k in restored})
+            blocked = [c for c in blocked if c.key not in restored]
     if o.dry_run:
         rows = [[str(i + 1), c.spec.task, c.spec.method, str(c.spec.seed), statuses[c.key], _shown(c.run_dir),
                  " ".join([c.spec.preset, *c.method.overrides])] for i, c in enumerate(cells)]
