@@ -7,9 +7,9 @@
 # horizon 4 / To 2 / Ta 3, the paper's widths. Evaluations of 10 episodes after every 3 minutes of training (5 per
 # cell, for SR_5), then the last EMA checkpoint on 100 fresh episodes. `mamba_policy_released` is the network the
 # authors trained (its attention never runs).
-# The steps a CPU-minute buys differ from machine to machine (one Xeon ran these policies 2.4x slower per CPU-second
-# than another), so this answers "which is better in 15 minutes of *my* CPU"; `equal_compute` runs the same study
-# as fixed step counts, taken from this preset's first cells, and gives the same numbers on every machine.
+# The steps a CPU-minute buys differ from machine to machine (one Xeon ran the same cells 2.6-2.9x slower per
+# CPU-second than another), so this answers "which is better in 15 minutes of *my* CPU"; `equal_compute` runs the
+# same study as fixed step counts, taken from this preset's first cells, and gives the same numbers on every machine.
 name: equal_compute_minutes
 description: "Paper-size DP3, Mamba Policy and Mamba Policy as released, each given 15 CPU-minutes of training on one thread"
 paper: "docs/reference.md §9.1 (paper Table I), at equal training time instead of equal epochs"
