@@ -195,13 +195,14 @@ def restore_cells(cells: list[Cell], archive: str | os.PathLike, log: Callable[.
         done = read_json(src / RunLayout.CELL_DONE)
         if done is None:
             continue
-        if _identity(done.get("cell", {})) != cell.spec.identity():
-            diff = sorted(k for k, v in cell.spec.identity().items() if _identity(done.get("cell", {})).get(k) != v)
+        diff = _changed_fields(done.get("cell", {}), cell.spec)
+        if diff:
             log(f"not restored {cell.key}: {src} was run with a different configuration ({', '.join(diff)})")
             continue
-        if cell_status(cell) != "new":
-            if cell_status(cell) != "done":
-                log(f"not restored {cell.key}: {cell.run_dir} has a run of its own ({cell_status(cell)})")
+        status = cell_status(cell)
+        if status != "new":
+            if status != "done":
+                log(f"not restored {cell.key}: {cell.run_dir} has a run of its own ({status})")
             continue
         files = sorted((f for f in src.rglob("*") if f.is_file()), key=lambda f: f.name == RunLayout.CELL_DONE)
         for f in files:
@@ -213,11 +214,17 @@ def restore_cells(cells: list[Cell], archive: str | os.PathLike, log: Callable[.
     return restored
 
 
+def _changed_fields(old_spec: dict, spec: CellSpec) -> list[str]:
+    """The fields of ``spec``'s identity that a recorded spec gives differently (none: the same cell)."""
+    old, new = _identity(old_spec), spec.identity()
+    return sorted(k for k in new.keys() | old.keys() if old.get(k) != new.get(k))
+
+
 def write_cell_spec(cell: Cell) -> None:
     path = cell.layout.cell_spec
     old = read_json(path)
-    if old is not None and _identity(old) != cell.spec.identity():
-        diff = sorted(k for k, v in cell.spec.identity().items() if _identity(old).get(k) != v)
+    diff = _changed_fields(old, cell.spec) if old is not None else []
+    if diff:
         raise ValueError(f"{cell.run_dir} was started with a different configuration ({', '.join(diff)} "
                          f"changed); delete it or sweep into another --out")
     atomic_write_text(path, json.dumps(dataclasses.asdict(cell.spec), indent=2))
