@@ -80,6 +80,28 @@ def test_main_table_dry_run_lists_tasks_x_methods_x_three_seeds(tmp_path, capsys
     assert "adroit" not in out
 
 
+def test_a_seed_filter_runs_part_of_a_study_and_keeps_its_record(tmp_path, capsys):
+    from mamba_policy.cli import main
+
+    out = tmp_path / "mt"
+    assert main(["sweep", "main_table", "--dry-run", "--out", str(out), "--tasks", "metaworld",
+                 "--seeds", "2", "--seeds", "0"]) == 0
+    text = capsys.readouterr().out
+    assert "12 cells = 3 tasks × 2 methods × 2 seeds" in text
+    plan = make_plan("main_table", out=str(out), tasks=["metaworld"], seeds=[2])
+    assert {c.spec.seed for c in plan.cells} == {2} and plan.experiment.seeds == [0, 1, 2]
+    with pytest.raises(ValueError, match=r"--seeds 7: the experiment's seeds are 0, 1, 2"):
+        make_plan("main_table", out=str(out), seeds=[7])
+    with pytest.raises(SystemExit, match="--seeds takes integers"):
+        main(["sweep", "main_table", "--dry-run", "--out", str(out), "--seeds", "first"])
+    # a real (tiny) sweep of one seed writes the whole seed list into its record, so the report plans for both
+    tiny, run_out = tiny_experiment(tmp_path, epochs=1), tmp_path / "tiny"
+    sweep(str(tiny), SweepOptions(out=str(run_out), seeds=[1]), log=lambda *a: None)
+    record = json.loads((run_out / "sweep.json").read_text())
+    assert record["experiment"]["seeds"] == [0, 1]
+    assert sorted(p.name for p in run_out.iterdir() if p.is_dir()) == ["metaworld_reach__dp3_tiny__seed1"]
+
+
 @pytest.mark.skipif(not ADROIT_MISSING, reason="Adroit is implemented")
 def test_a_task_without_simulator_is_refused_with_the_filter_to_use(tmp_path):
     with pytest.raises(ValueError, match=r"need a simulator.*--tasks metaworld/assembly"):

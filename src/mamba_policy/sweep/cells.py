@@ -93,8 +93,11 @@ def _matches(task: str, wanted: str) -> bool:
 
 
 def plan_cells(exp: Experiment, out: str | os.PathLike, tasks: list[str] | None = None,
-               methods: list[str] | None = None) -> list[Cell]:
-    """The cells in the order they run: seed-major, so a complete first seed of the table comes first."""
+               methods: list[str] | None = None, seeds: list[int] | None = None) -> list[Cell]:
+    """The cells in the order they run: seed-major, so a complete first seed of the table comes first.
+
+    ``tasks``, ``methods`` and ``seeds`` pick a part of the experiment without changing it (the sweep record
+    and the report still plan against all of its cells)."""
     from ..train import default_data_path, load_run_config
 
     chosen_tasks = exp.tasks
@@ -111,9 +114,16 @@ def plan_cells(exp: Experiment, out: str | os.PathLike, tasks: list[str] | None 
             raise ValueError(f"--methods {','.join(unknown)}: the experiment's methods are "
                              f"{', '.join(m.name for m in exp.methods)}")
         chosen_methods = [m for m in exp.methods if m.name in methods]
+    chosen_seeds = list(exp.seeds)
+    if seeds is not None:
+        unknown = [s for s in seeds if s not in exp.seeds]
+        if unknown:
+            raise ValueError(f"--seeds {','.join(map(str, unknown))}: the experiment's seeds are "
+                             f"{', '.join(map(str, exp.seeds))}")
+        chosen_seeds = [s for s in exp.seeds if s in seeds]
     out = Path(out).absolute()
     cells = []
-    for seed in exp.seeds:
+    for seed in chosen_seeds:
         for task in chosen_tasks:
             for m in chosen_methods:
                 overrides = ["train.progress=false", *exp.overrides, *m.overrides, f"train.seed={seed}"]
@@ -243,10 +253,11 @@ class Plan:
 
 
 def make_plan(experiment: str, out: str | None = None, budget: str | None = None, tasks: list[str] | None = None,
-              methods: list[str] | None = None, sets: list[str] | tuple = ()) -> Plan:
+              methods: list[str] | None = None, sets: list[str] | tuple = (), seeds: list[int] | None = None
+              ) -> Plan:
     exp = load_experiment(experiment, budget, sets)
     out_dir = Path(out) if out else default_out(exp)
-    cells = plan_cells(exp, out_dir, tasks, methods)
+    cells = plan_cells(exp, out_dir, tasks, methods, seeds)
     statuses = {c.key: cell_status(c) for c in cells}
     missing = {t: why for t in dict.fromkeys(c.spec.task for c in cells) if (why := simulator_missing(t))}
     blocked = [c for c in cells if c.spec.task in missing and statuses[c.key] != "done" and needs_simulator(c)]

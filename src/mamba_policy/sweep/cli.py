@@ -12,11 +12,22 @@ def _split(values: list[str] | None) -> list[str] | None:
     return [v.strip() for item in values for v in item.split(",") if v.strip()]
 
 
+def _seeds(values: list[str] | None) -> list[int] | None:
+    words = _split(values)
+    if words is None:
+        return None
+    try:
+        return [int(w) for w in words]
+    except ValueError:
+        raise SystemExit(f"mamba-policy sweep: --seeds takes integers, got {','.join(words)}") from None
+
+
 def _run(args: argparse.Namespace) -> int:
     from .run import SweepOptions, sweep
 
     options = SweepOptions(executor=args.executor, jobs=args.jobs, dry_run=args.dry_run, out=args.out,
                            budget=args.budget, tasks=_split(args.tasks), methods=_split(args.methods),
+                           seeds=_seeds(args.seeds),
                            sets=args.set or (), cluster=args.slurm_cluster, wait=not args.no_wait,
                            cluster_profile=args.cluster_profile, restore=args.restore)
     from .slurm import SlurmSubmitError
@@ -52,6 +63,9 @@ def add_cli(sub) -> None:
     p.add_argument("--tasks", action="append", metavar="T[,T]",
                    help="only these tasks (task id, task name, or suite such as metaworld)")
     p.add_argument("--methods", action="append", metavar="M[,M]", help="only these methods")
+    p.add_argument("--seeds", action="append", metavar="S[,S]",
+                   help="only these of the experiment's seeds (unlike --set seeds=[..], the sweep record and the "
+                   "report still plan against every seed)")
     p.add_argument("--restore", metavar="DIR",
                    help="first copy the finished cells in DIR (a `report --archive` folder, or another machine's "
                    "sweep folder) into the cells here that have not started, when their configuration is the "

@@ -32,6 +32,7 @@ class SweepOptions:
     budget: Optional[str] = None
     tasks: Optional[list[str]] = None  # task ids, names or suites
     methods: Optional[list[str]] = None
+    seeds: Optional[list[int]] = None  # only these of the experiment's seeds (the record keeps them all)
     sets: Sequence[str] = ()  # key=value overrides of experiment fields
     cluster: str = "slurm"  # submitit backend for the slurm executor (local/debug run here)
     wait: bool = True  # slurm: wait for the jobs
@@ -71,13 +72,13 @@ def sweep(experiment: str, options: SweepOptions | None = None, log: Callable[..
           ) -> list[Outcome]:
     """Plan the experiment's cells, print them (dry run) or run the ones not done yet."""
     o = options or SweepOptions()
-    plan = make_plan(experiment, o.out, o.budget, o.tasks, o.methods, o.sets)
+    plan = make_plan(experiment, o.out, o.budget, o.tasks, o.methods, o.sets, o.seeds)
     exp, out_dir, cells, statuses, missing, blocked = (plan.experiment, plan.out, plan.cells, plan.statuses,
                                                        plan.missing, plan.blocked)
     n_t, n_m = len({c.spec.task for c in cells}), len({c.spec.method for c in cells})
     log(f"experiment {exp.name}" + (f" (budget {exp.budget})" if exp.budget else " (full budget)")
         + f": {_plural(len(cells), 'cell')} = {_plural(n_t, 'task')} × {_plural(n_m, 'method')} × "
-        f"{_plural(len(exp.seeds), 'seed')}; train preset "
+        f"{_plural(len({c.spec.seed for c in cells}), 'seed')}; train preset "
         f"{exp.train_preset}; final evaluation {exp.final_eval_episodes} episodes per cell; folder {out_dir}")
     if exp.overrides:
         log(f"overrides of every cell: {' '.join(exp.overrides)}")
