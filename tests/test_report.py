@@ -121,6 +121,44 @@ def test_time_budget_cells_get_a_section_of_what_each_method_reached(tmp_path):
     assert "| metaworld/assembly | MP | 15 min (cpu) | 950 (900–1000) |" in md
 
 
+def test_an_experiments_views_get_one_table_each_over_their_methods(tmp_path):
+    root = _sweep_folder(tmp_path, ["metaworld/assembly"], ["dp3", "mp", "mp_short"])
+    spec = json.loads((root / "sweep.json").read_text())
+    spec["experiment"]["views"] = [{"title": "Equal compute", "note": "what a core bought", "methods": ["dp3", "mp"]},
+                                   {"title": "Equal steps", "methods": ["dp3", "mp_short", "not_run"]}]
+    (root / "sweep.json").write_text(json.dumps(spec))
+    cpu = {"dp3": (280, 1960.0), "mp": (1010, 1414.0), "mp_short": (280, 392.0)}
+    for seed, k in ((0, 41), (1, 47)):
+        for method, (steps, cpu_s) in cpu.items():
+            _fake_cell(root, "metaworld/assembly", method, seed, [0.2, 0.6], (k + (40 if method == "mp" else 0), 100))
+            done = root / f"metaworld_assembly__{method}__seed{seed}" / CELL_DONE
+            rec = json.loads(done.read_text())
+            rec["summary"].update(steps=steps, train_cpu_seconds=cpu_s * (1 + seed))  # seed 1: a slower machine
+            done.write_text(json.dumps(rec))
+    md = Path(make_report(root)["markdown"]).read_text()
+    compute, steps = md.split("## Equal compute\n")[1].split("## Equal steps\n")
+    steps = steps.split("## Plots")[0]
+    assert "what a core bought" in compute
+    # median over seeds of CPU s / step: dp3 (7.0, 14.0) -> 10.50; mp (1.4, 2.8) -> 2.10
+    lo, hi = wilson_interval(41 + 47, 200)
+    assert (f"| metaworld/assembly | DP3 | 0, 1 | 280 | 10.50 | 40.0 ± 0.0 | 44.0 ± 3.0 | 88/200 "
+            f"[{100 * lo:.1f}, {100 * hi:.1f}] |") in compute
+    assert "| metaworld/assembly | MP | 0, 1 | 1010 | 2.10 | 40.0 ± 0.0 | 84.0 ± 3.0 | 168/200" in compute
+    assert "MP_SHORT" not in compute and "| MP |" not in steps
+    assert "| metaworld/assembly | MP_SHORT | 0, 1 | 280 | 2.10 |" in steps and "| DP3 |" in steps
+
+
+def test_a_view_naming_a_method_the_experiment_lacks_is_refused(tmp_path):
+    from mamba_policy.sweep import load_experiment
+
+    with pytest.raises(ValueError, match=r"view 'v'.*unknown: nope"):
+        load_experiment("equal_compute", sets=["views=[{title: v, methods: [dp3, nope]}]"])
+    # a budget that keeps fewer methods keeps only those in its views
+    two = tmp_path / "two.yaml"
+    two.write_text("base: equal_compute\nbudgets:\n  two: {methods: [dp3, mamba_policy]}\n")
+    assert [v.methods for v in load_experiment(str(two), "two").views] == [["dp3", "mamba_policy"], ["dp3"]]
+
+
 def test_an_archive_of_the_small_files_rebuilds_the_same_report(tmp_path):
     from mamba_policy.report import archive_cells
 

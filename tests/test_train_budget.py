@@ -143,12 +143,14 @@ def test_a_resumed_budget_run_spends_only_what_is_left(tmp_path):
     from mamba_policy.train import train
 
     data = synthetic_demos(tmp_path / "demos.zarr")
-    budget_s = 4.0
-    run = _run(data, [f"train.max_minutes={budget_s / 60}"])
-    first = train(run, tmp_path / "run", stop_after_epochs=3)
-    assert first["train_seconds"] < budget_s
+    budget_s = 4.0  # on the CPU clock, which other work on the machine does not inflate
+    run = _run(data, [f"train.max_minutes={budget_s / 60}", "train.budget_clock=cpu"])
+    first = train(run, tmp_path / "run", stop_after_epochs=6)
+    spent = first["train_cpu_seconds"]
+    assert 0 < spent < budget_s
     second = train(run, tmp_path / "run", resume=True)
     assert second["steps"] > first["steps"]
-    assert budget_s <= second["train_seconds"] < budget_s + 1.0  # not a fresh budget on top of the first part
+    # a fresh budget on top of the first part would end at budget_s + spent; the overshoot is one step
+    assert budget_s <= second["train_cpu_seconds"] < budget_s + min(1.0, spent / 2)
     again = train(run, tmp_path / "run", resume=True)  # a spent budget trains no further
     assert again["steps"] == second["steps"]

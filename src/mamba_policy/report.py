@@ -159,6 +159,40 @@ def budget_section(groups: dict, present: list, labels: dict) -> list[str]:
             _md_table(header, rows), ""]
 
 
+def view_sections(views: list[dict], groups: dict, stats: dict, tasks: list, methods: list, labels: dict,
+                  metric: str) -> list[str]:
+    """The experiment's views: one table each over some of its methods (e.g. equal compute, equal steps),
+    with what a reader compares them by: steps, CPU time a step, the paper's metric and the final success."""
+    lines = []
+    for v in views:
+        chosen = [m for m in v.get("methods", []) if m in methods]
+        rows = []
+        for t in tasks:
+            for m in chosen:
+                g = stats.get((t, m))
+                if g is None:
+                    continue
+                cells = groups[(t, m)]
+                steps = sorted({c.steps for c in cells})
+                cpu = [c.train_cpu_seconds / c.steps for c in cells if c.train_cpu_seconds and c.steps]
+                rows.append([t, labels[m], ", ".join(map(str, g.seeds)), "/".join(map(str, steps)),
+                             f"{float(np.median(cpu)):.2f}" if cpu else "–",
+                             _pm(g.sr_mean[metric], g.sr_std[metric]), _pm(g.final_mean, g.final_std),
+                             f"{g.pooled['successes']}/{g.pooled['episodes']} {_ci(g.pooled['ci95'])}"
+                             if g.pooled else "–"])
+        if not rows:
+            continue
+        lines += [f"## {v['title']}", ""]
+        if v.get("note"):
+            lines += [v["note"], ""]
+        lines += [_md_table(["Task", "Method", "seeds", "steps", "CPU s / step, median", f"{metric}, mean ± std",
+                             "final, mean ± std", "final pooled [95% CI]"], rows), ""]
+    if lines:
+        lines += ["CPU s / step: the training process's CPU seconds a step on whichever machine ran the cell (the "
+                  "Cells table gives each one's matmul rate); compare them within one machine.", ""]
+    return lines
+
+
 def _pct(x: Optional[float]) -> str:
     return "–" if x is None else f"{100 * x:.1f}"
 
@@ -290,6 +324,7 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
         lines += ["No cell ran a final evaluation (final_eval_episodes was 0): only the paper's metric is "
                   "available.", ""]
 
+    lines += view_sections(exp.get("views") or [], groups, stats, tasks, methods, labels, metric)
     if any(c.budget for c in cells):
         lines += budget_section(groups, present, labels)
 

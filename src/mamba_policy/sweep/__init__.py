@@ -12,8 +12,8 @@ from .cells import (DEMO_SEED, Cell, CellBusy, CellSpec, Outcome, Plan, cell_nam
                     write_cell_spec)
 from .cli import _cell_main, add_cli
 from .cluster import ClusterProfile, SlurmResourceError, cluster_resources, list_cluster_profiles
-from .experiment import (METRICS, Budget, Experiment, Method, SlurmConfig, list_experiments, load_experiment,
-                         validate_experiment)
+from .experiment import (METRICS, Budget, Experiment, Method, SlurmConfig, View, list_experiments,
+                         load_experiment, validate_experiment)
 from .local import LocalExecutor, run_local
 from .run import EXECUTORS, SweepOptions, make_executor, sweep
 from .slurm import CellJob, SlurmExecutor, SlurmSubmitError
@@ -25,7 +25,7 @@ SWEEP_SPEC = SweepLayout.SPEC
 
 __all__ = ["CELL_DONE", "CELL_SPEC", "DEMO_SEED", "EXECUTORS", "FINAL_EVAL_DIR", "METRICS", "SWEEP_SPEC", "Budget",
            "Cell", "CellBusy", "CellJob", "CellSpec", "ClusterProfile", "Experiment", "LocalExecutor", "Method", "Outcome", "Plan",
-           "SlurmConfig", "SlurmExecutor", "SlurmResourceError", "SlurmSubmitError", "SweepOptions", "add_cli",
+           "SlurmConfig", "SlurmExecutor", "SlurmResourceError", "SlurmSubmitError", "SweepOptions", "View", "add_cli",
            "cell_name", "cell_status", "cluster_resources", "default_out",
            "done_line", "list_cluster_profiles", "list_experiments", "load_experiment", "make_executor", "make_plan", "needs_simulator",
            "plan_cells", "restore_cells", "run_cell", "run_local", "simulator_missing", "sweep", "validate_experiment",

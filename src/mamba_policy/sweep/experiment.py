@@ -33,6 +33,15 @@ class Method:
 
 
 @dataclass
+class View:
+    """A table of the report over some of the methods, e.g. equal compute and equal steps of one study."""
+
+    title: str = ""
+    methods: list[str] = field(default_factory=list)  # names of the experiment's methods, in table order
+    note: str = ""  # one sentence under the title: what the view compares
+
+
+@dataclass
 class Budget:
     """A named reduction of the full budget; unset fields keep the experiment's values."""
 
@@ -81,6 +90,7 @@ class Experiment:
     data: dict[str, str] = field(default_factory=dict)  # task id -> demonstrations (default: train's path)
     budget: Optional[str] = None  # the selected budget (--budget wins)
     budgets: dict[str, Budget] = field(default_factory=dict)
+    views: list[View] = field(default_factory=list)  # extra report tables over subsets of the methods
     slurm: SlurmConfig = field(default_factory=SlurmConfig)
 
     @staticmethod
@@ -113,6 +123,8 @@ def load_experiment(source: str | os.PathLike, budget: str | None = None, sets: 
                 raise ValueError(f"budget {chosen} of {exp.name or source} keeps methods the experiment does not "
                                  f"have: {', '.join(unknown)}")
             reduced["methods"] = [m for m in exp.methods if m.name in b.methods]
+            reduced["views"] = [dataclasses.replace(v, methods=[n for n in v.methods if n in b.methods])
+                                for v in exp.views]
         if b.method_overrides:
             reduced["methods"] = [dataclasses.replace(m, overrides=[*m.overrides, *b.method_overrides])
                                   for m in reduced.get("methods", exp.methods)]
@@ -155,6 +167,11 @@ def validate_experiment(exp: Experiment) -> None:
     if exp.final_eval_episodes < 0 or exp.final_eval_envs < 1:
         raise ValueError(f"final_eval_episodes must be ≥ 0 and final_eval_envs ≥ 1, got "
                          f"{exp.final_eval_episodes} and {exp.final_eval_envs}")
+    for v in exp.views:
+        unknown = [n for n in v.methods if n not in names]
+        if not v.title or unknown:
+            raise ValueError(f"view {v.title!r} must have a title and name only the experiment's methods "
+                             f"({', '.join(names)}); unknown: {', '.join(unknown) or 'none'}")
     stray = sorted(set(exp.data) - set(exp.tasks))
     if stray:
         raise ValueError(f"data names tasks that are not in the experiment: {stray}")

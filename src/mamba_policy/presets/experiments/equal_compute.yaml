@@ -27,6 +27,13 @@ methods:
   - {name: mamba_policy_released_280steps, preset: mamba_policy_released,
      label: "Mamba Policy as released (31.4 M), 280 steps",
      overrides: ["train.max_steps=280", "train.warmup_steps=7", "train.eval_every_steps=56"]}
+views:
+  - title: "Equal compute: the steps 15 CPU-minutes bought each method"
+    note: "DP3 280 steps, Mamba Policy 1010, as released 1285: what one core's 15 minutes of training bought each on the machine that fixed them."
+    methods: [dp3, mamba_policy, mamba_policy_released]
+  - title: "Equal steps: DP3's 280"
+    note: "The same 280 optimizer steps, warm-up and evaluations for all three; DP3's rows are its cells of the equal-compute view."
+    methods: [dp3, mamba_policy_280steps, mamba_policy_released_280steps]
 seeds: [0, 1, 2]
 train_preset: paper
 overrides: ["train.threads=1", "train.eval_every=0", "train.eval_episodes=10", "train.eval_envs=5",
