@@ -178,8 +178,7 @@ def view_sections(views: list[dict], groups: dict, stats: dict, tasks: list, met
                 rows.append([t, labels[m], ", ".join(map(str, g.seeds)), "/".join(map(str, steps)),
                              f"{float(np.median(cpu)):.2f}" if cpu else "–",
                              _pm(g.sr_mean[metric], g.sr_std[metric]), _pm(g.final_mean, g.final_std),
-                             f"{g.pooled['successes']}/{g.pooled['episodes']} {_ci(g.pooled['ci95'])}"
-                             if g.pooled else "–"])
+                             _pooled(g)])
         if not rows:
             continue
         lines += [f"## {v['title']}", ""]
@@ -204,6 +203,13 @@ def _pm(mean: Optional[float], std: Optional[float]) -> str:
 def _ci(lo_hi) -> str:
     lo, hi = lo_hi
     return f"[{100 * lo:.1f}, {100 * hi:.1f}]"
+
+
+def _pooled(g: GroupStats) -> str:
+    """All seeds' final episodes together: successes/episodes [Wilson 95% CI]."""
+    if g.pooled is None:
+        return "–"
+    return f"{g.pooled['successes']}/{g.pooled['episodes']} {_ci(g.pooled['ci95'])}"
 
 
 def _headers(tasks: list[str]) -> dict[str, str]:
@@ -315,7 +321,7 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
             per = "; ".join(f"s{c.seed}: {_pct(f['success_rate'])} {_ci(f['ci95'])}"
                             for c, f in zip(sorted(groups[(t, m)], key=lambda c: c.seed), finals))
             rows.append([t, labels[m], per, _pm(g.final_mean, g.final_std),
-                         f"{g.pooled['successes']}/{g.pooled['episodes']} {_ci(g.pooled['ci95'])}",
+                         _pooled(g),
                          _pct(g.sr_mean[metric]),
                          "–" if g.gap[metric] is None else f"{100 * g.gap[metric]:+.1f}"])
         lines += [_md_table(["Task", "Method", "final success per seed [95% CI]", "mean ± std", "pooled [95% CI]",
