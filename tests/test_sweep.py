@@ -215,6 +215,42 @@ def test_finished_cells_restored_from_an_archive_are_not_run_again(tmp_path):
         restore_cells(cells, tmp_path / "nowhere")
 
 
+def test_cells_restore_into_a_checkout_at_another_path_but_not_onto_other_demos(tmp_path):
+    import dataclasses
+
+    import zarr
+
+    from mamba_policy.sweep.cells import demos_digest
+
+    def archive_of(root: Path) -> Path:  # a finished study, as another checkout left it
+        for cell in plan_cells(load_experiment(tiny_experiment(root)), root / "archive"):
+            write_cell_spec(cell)
+            (cell.run_dir / CELL_DONE).write_text(json.dumps({"cell": dataclasses.asdict(cell.spec), "summary": {}}))
+        return root / "archive"
+
+    archive = archive_of(tmp_path / "first")
+    moved = plan_cells(load_experiment(tiny_experiment(tmp_path / "moved")), tmp_path / "moved" / "out")
+    assert moved[0].spec.data != json.loads((archive / moved[0].key / CELL_DONE).read_text())["cell"]["data"]
+    assert moved[0].spec.demos and moved[0].spec.demos == demos_digest(tmp_path / "first" / "demos.zarr")
+    assert restore_cells(moved, archive, lambda *a: None) == [c.key for c in moved]
+
+    other = tmp_path / "other"  # the same file name, but demonstrations collected another way
+    zarr.open_group(str(tiny_experiment(other).parent / "demos.zarr"), mode="a").attrs["seeds"] = [7, 8]
+    messages = []
+    cells = plan_cells(load_experiment(other / "tiny.yaml"), other / "out")
+    assert restore_cells(cells, archive, messages.append) == []
+    assert "different configuration (demos)" in messages[0]
+    # a record from before its demos existed (no digest) is compared by the demonstrations' file name alone
+    legacy = tmp_path / "legacy"
+    for cell in plan_cells(load_experiment(tiny_experiment(other)), legacy):
+        spec = dict(dataclasses.asdict(cell.spec), data=f"/elsewhere/{Path(cell.spec.data).name}")
+        spec.pop("demos")
+        cell.run_dir.mkdir(parents=True)
+        (cell.run_dir / CELL_DONE).write_text(json.dumps({"cell": spec, "summary": {}}))
+    assert len(restore_cells(cells, legacy, lambda *a: None)) == 2
+    assert demos_digest(tmp_path / "nowhere.zarr") == ""
+
+
 # ------------------------------------------------------------------------------------------------ running
 
 

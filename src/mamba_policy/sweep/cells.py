@@ -43,13 +43,36 @@ class CellSpec:
     final_eval_seed: int
     final_eval_envs: int = 1
     label: str = ""
+    demos: str = ""  # digest of the demonstrations' collection record (:func:`demos_digest`); "" before they exist
 
     def identity(self) -> dict:
-        """The fields that decide the cell's results (not how many processes evaluate it)."""
+        """The fields that decide the cell's results: not how many processes evaluate it, nor where the checkout
+        lies (the demonstrations count by file name and, once both sides know it, by their digest), so finished
+        cells restore into a clone at another path."""
         d = dataclasses.asdict(self)
         for k in ("final_eval_envs", "label", "experiment"):
             d.pop(k)
+        d["data"] = Path(self.data).name
         return d
+
+
+def demos_digest(path: str | os.PathLike) -> str:
+    """A short digest of how a demonstrations file was collected (its attributes: task, camera, crop, seeds,
+    episode lengths; not the library versions), or "" when there is no such file or it records nothing."""
+    path = Path(path)
+    if not path.is_dir():
+        return ""
+    import hashlib
+
+    import zarr
+
+    try:
+        attrs = {k: v for k, v in dict(zarr.open_group(str(path), mode="r").attrs).items() if k != "versions"}
+    except Exception:  # not a zarr group: the training run reports what is wrong with it
+        return ""
+    if not attrs:
+        return ""
+    return hashlib.sha256(json.dumps(attrs, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
 @dataclass
@@ -122,7 +145,7 @@ def plan_cells(exp: Experiment, out: str | os.PathLike, tasks: list[str] | None 
                              f"{', '.join(map(str, exp.seeds))}")
         chosen_seeds = [s for s in exp.seeds if s in seeds]
     out = Path(out).absolute()
-    cells = []
+    cells, digests = [], {}
     for seed in chosen_seeds:
         for task in chosen_tasks:
             for m in chosen_methods:
@@ -132,10 +155,12 @@ def plan_cells(exp: Experiment, out: str | os.PathLike, tasks: list[str] | None 
                 except ValueError as err:
                     raise ValueError(f"cell {task} / {m.name} / seed {seed}: {err}") from None
                 data = exp.data.get(task)
-                data_path = Path(data) if data else default_data_path(task, run.policy.num_points)
-                spec = CellSpec(exp.name, task, m.name, m.preset, seed, exp.train_preset, overrides,
-                                str(data_path.absolute()), exp.final_eval_episodes, exp.final_eval_seed,
-                                exp.final_eval_envs, m.label or m.name)
+                data_path = str((Path(data) if data else default_data_path(task, run.policy.num_points)).absolute())
+                if data_path not in digests:
+                    digests[data_path] = demos_digest(data_path)
+                spec = CellSpec(exp.name, task, m.name, m.preset, seed, exp.train_preset, overrides, data_path,
+                                exp.final_eval_episodes, exp.final_eval_seed, exp.final_eval_envs, m.label or m.name,
+                                digests[data_path])
                 cells.append(Cell(spec, out / cell_name(task, m.name, seed), m))
     return cells
 
@@ -173,7 +198,7 @@ def cell_status(cell: Cell) -> str:
     checkpoint) | changed (cell.json differs from the experiment)."""
     d = cell.layout
     old = read_json(d.cell_spec)
-    if old is not None and _identity(old) != cell.spec.identity():
+    if old is not None and _changed_fields(old, cell.spec):
         return "changed"
     if d.cell_done.is_file():
         return "done"
@@ -226,7 +251,9 @@ def restore_cells(cells: list[Cell], archive: str | os.PathLike, log: Callable[.
 
 def _changed_fields(old_spec: dict, spec: CellSpec) -> list[str]:
     """The fields of ``spec``'s identity that a recorded spec gives differently (none: the same cell)."""
-    old, new = _identity(old_spec), spec.identity()
+    old, new = dict(_identity(old_spec)), spec.identity()
+    if not (old.get("demos") and new.get("demos")):  # one side ran (or plans) before its demos existed
+        old.pop("demos", None), new.pop("demos", None)
     return sorted(k for k in new.keys() | old.keys() if old.get(k) != new.get(k))
 
 
@@ -344,6 +371,7 @@ def run_cell(cell_dir: str | os.PathLike, log: Callable[..., None] = print) -> d
             log(f"{cell_dir.name}: {'resuming' if resume else 'starting'} {spec.method} on {spec.task}, "
                 f"seed {spec.seed}")
             summary = train(run, cell_dir, resume=resume)
+        spec = dataclasses.replace(spec, demos=demos_digest(spec.data) or spec.demos)  # the demos it trained on
         final = None
         if spec.final_eval_episodes > 0:
             final = _final_eval(layout, spec, log)
