@@ -146,6 +146,11 @@ def test_an_experiments_views_get_one_table_each_over_their_methods(tmp_path):
     assert "| metaworld/assembly | MP | 0, 1 | 1010 | 2.10 | 40.0 ± 0.0 | 84.0 ± 3.0 | 168/200" in compute
     assert "MP_SHORT" not in compute and "| MP |" not in steps
     assert "| metaworld/assembly | MP_SHORT | 0, 1 | 280 | 2.10 |" in steps and "| DP3 |" in steps
+    # a label the experiment gives now names the method everywhere, whatever its cells recorded
+    spec["experiment"]["methods"][1]["label"] = "Mamba Policy (47.9 M)"
+    (root / "sweep.json").write_text(json.dumps(spec))
+    md = Path(make_report(root)["markdown"]).read_text()
+    assert "| metaworld/assembly | Mamba Policy (47.9 M) | 0, 1 | 1010 |" in md and "| MP |" not in md
 
 
 def test_a_view_naming_a_method_the_experiment_lacks_is_refused(tmp_path):

@@ -87,6 +87,8 @@ def load_sweep(sweep_dir: str | os.PathLike) -> tuple[dict, list[CellResult], li
         raise FileNotFoundError(f"no sweep folder {root}")
     sweep = SweepLayout(root)
     exp = json.loads(sweep.spec.read_text())["experiment"] if sweep.spec.is_file() else {}
+    # the experiment's label names a method; a cell's record keeps the one it ran under, which may be older
+    named = {m["name"]: m["label"] for m in exp.get("methods", []) if m.get("label")}
     done, unfinished = [], []
     for cell in sweep.cells():
         if not cell.cell_done.is_file():
@@ -94,7 +96,8 @@ def load_sweep(sweep_dir: str | os.PathLike) -> tuple[dict, list[CellResult], li
             continue
         rec = json.loads(cell.cell_done.read_text())
         c, s = rec["cell"], rec["summary"]
-        done.append(CellResult(c["task"], c["method"], c.get("label") or c["method"], int(c["seed"]),
+        done.append(CellResult(c["task"], c["method"], named.get(c["method"]) or c.get("label") or c["method"],
+                               int(c["seed"]),
                                {k: float(s[k]) if s.get("eval_history") else None for k in KS},
                                s.get("eval_history", []), int(s["steps"]),
                                int(s["epochs"]), float(s.get("train_seconds", 0.0)), rec.get("final_eval"),

@@ -10,6 +10,7 @@
 # widths. An evaluation of 10 episodes after the epochs that cross each fifth of the steps (5 per cell, for SR_5), then
 # the last EMA checkpoint on 100 fresh episodes. `mamba_policy_released` is the network the authors trained (its
 # attention never runs). The `*_280steps` methods are the equal-steps view: the Mamba Policies for DP3's 280 steps.
+# Labels count denoiser parameters, as the paper does (`mamba-policy info`; the point encoder adds 0.06 M to each).
 name: equal_compute
 description: "Paper-size DP3, Mamba Policy and Mamba Policy as released, each for the steps 15 minutes of one core bought it"
 paper: "docs/reference.md §9.1 (paper Table I), at equal training time instead of equal epochs"
@@ -20,12 +21,12 @@ methods:
      overrides: ["train.max_steps=280", "train.warmup_steps=7", "train.eval_every_steps=56"]}
   - {name: mamba_policy, label: "Mamba Policy (47.9 M)",
      overrides: ["train.max_steps=1010", "train.warmup_steps=25", "train.eval_every_steps=202"]}
-  - {name: mamba_policy_released, label: "Mamba Policy as released (31.4 M)",
+  - {name: mamba_policy_released, label: "Mamba Policy as released (31.3 M)",
      overrides: ["train.max_steps=1285", "train.warmup_steps=32", "train.eval_every_steps=257"]}
   - {name: mamba_policy_280steps, preset: mamba_policy, label: "Mamba Policy (47.9 M), 280 steps",
      overrides: ["train.max_steps=280", "train.warmup_steps=7", "train.eval_every_steps=56"]}
   - {name: mamba_policy_released_280steps, preset: mamba_policy_released,
-     label: "Mamba Policy as released (31.4 M), 280 steps",
+     label: "Mamba Policy as released (31.3 M), 280 steps",
      overrides: ["train.max_steps=280", "train.warmup_steps=7", "train.eval_every_steps=56"]}
 views:
   - title: "Equal compute: the steps 15 CPU-minutes bought each method"

@@ -18,7 +18,7 @@ tasks: [metaworld/assembly, metaworld/stick-push]
 methods:
   - {name: dp3, label: "DP3 (255 M)"}
   - {name: mamba_policy, label: "Mamba Policy (47.9 M)"}
-  - {name: mamba_policy_released, label: "Mamba Policy as released (31.4 M)"}
+  - {name: mamba_policy_released, label: "Mamba Policy as released (31.3 M)"}
 seeds: [0, 1, 2]
 train_preset: paper
 overrides: ["train.max_minutes=15", "train.budget_clock=cpu", "train.threads=1", "train.eval_every=0",
