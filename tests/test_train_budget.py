@@ -54,6 +54,19 @@ def test_no_budget_leaves_the_step_schedule_alone():
         Budget(1.0, "gpu", TrainClock())
 
 
+@pytest.mark.parametrize("clock", ["wall", "cpu"])
+def test_a_run_resumed_from_its_checkpoint_counts_its_budget_on_from_what_it_banked(clock):
+    """The bookkeeping of a resume, on each clock: the checkpoint's progress seeds the clock the budget reads
+    (the training test resumes on the CPU clock only, which load on the machine cannot inflate)."""
+    cfg = SimpleNamespace(max_minutes=1.0, budget_clock=clock)
+    banked = {"train_seconds": 50.0, "train_cpu_seconds": 20.0}  # on a shared machine CPU time runs behind
+    budget = RunClock(Progress(epoch=7, step=70, **banked), cfg).budget
+    expected = 50.0 if clock == "wall" else 20.0
+    assert budget.fraction() == pytest.approx(expected / 60.0, abs=0.01) and not budget.exhausted()
+    spent = {"train_seconds": 60.0, "train_cpu_seconds": 60.0}
+    assert RunClock(Progress(epoch=9, step=90, **spent), cfg).budget.exhausted()  # a spent budget stops at once
+
+
 def test_minutes_crossed():
     assert minutes_crossed(1.0, 59.0, 61.0)
     assert not minutes_crossed(1.0, 61.0, 119.0)
