@@ -183,7 +183,7 @@ def test_a_cell_started_with_another_configuration_is_refused(tmp_path):
     assert cell_status(plan_cells(load_experiment(exp_path, sets=["final_eval_envs=2"]), tmp_path / "out")[0]) == "new"
 
 
-def test_finished_cells_restored_from_an_archive_are_not_run_again(tmp_path):
+def test_finished_cells_restored_from_an_archive_are_not_run_again(tmp_path, monkeypatch):
     import dataclasses
 
     exp_path = tiny_experiment(tmp_path)
@@ -209,8 +209,16 @@ def test_finished_cells_restored_from_an_archive_are_not_run_again(tmp_path):
     assert any("has a run of its own" in m for m in messages)
     # the sweep's own --restore: with every cell restored, nothing runs
     log = []
+    monkeypatch.setattr(sys, "argv", ["mamba-policy", "sweep", "tiny", "--restore", "A"])
     assert sweep(str(exp_path), SweepOptions(out=str(tmp_path / "fresh"), restore=str(archive)), log=log.append) == []
     assert "restored 2 finished cell(s)" in " ".join(log) and "every cell is done" in log[-1]
+    # the sweep record keeps every distinct command that worked on the folder, in order, each once
+    for argv in (["mamba-policy", "sweep", "tiny", "--seeds", "1"], ["mamba-policy", "sweep", "tiny", "--restore", "A"]):
+        monkeypatch.setattr(sys, "argv", argv)
+        sweep(str(exp_path), SweepOptions(out=str(tmp_path / "fresh")), log=log.append)
+    record = json.loads((tmp_path / "fresh" / "sweep.json").read_text())
+    assert record["commands"] == ["mamba-policy sweep tiny --restore A", "mamba-policy sweep tiny --seeds 1"]
+    assert record["command"] == "mamba-policy sweep tiny --restore A"  # the last one
     with pytest.raises(FileNotFoundError, match="no folder"):
         restore_cells(cells, tmp_path / "nowhere")
 

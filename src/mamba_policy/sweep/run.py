@@ -13,7 +13,7 @@ from omegaconf import OmegaConf
 
 from ..fileio import atomic_write_text
 from ..layout import SweepLayout
-from .cells import Outcome, make_plan, restore_cells, write_cell_spec
+from .cells import Outcome, make_plan, read_json, restore_cells, write_cell_spec
 from .experiment import Experiment
 from .local import LocalExecutor
 from .slurm import SlurmExecutor
@@ -116,9 +116,14 @@ def sweep(experiment: str, options: SweepOptions | None = None, log: Callable[..
         executor = make_executor(o, exp, out_dir, log)
         executor.check(todo)
     out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(SweepLayout(out_dir).spec, json.dumps(
+    spec_path = SweepLayout(out_dir).spec
+    # a study split by --methods/--seeds or resumed over sessions is built by several commands: keep each once
+    before = read_json(spec_path) or {}
+    commands = before.get("commands") or ([before["command"]] if before.get("command") else [])
+    command = " ".join(sys.argv)
+    atomic_write_text(spec_path, json.dumps(
         {"experiment": OmegaConf.to_container(OmegaConf.structured(exp)), "source": str(experiment),
-         "command": " ".join(sys.argv)}, indent=2))
+         "command": command, "commands": commands + [command] * (command not in commands)}, indent=2))
     for c in cells:
         if statuses[c.key] == "done":
             log(f"skipped {c.key}: done")
