@@ -84,11 +84,14 @@ def test_the_runner_sends_what_it_executed_and_what_it_has_queued(service):
                                                                      infer(obs, step, noise, prefix))[1]
     runner.run(max_ticks=30)
     assert runner.stats["inpainted_requests"] >= 2
-    for step, prefix in [s for s in sent if s[1] is not None]:
-        first, actions = prefix
-        assert first == step - 1 and len(actions) >= 2  # one executed step (To = 2), then queued ones
-    for _, (first, actions) in [s for s in sent if s[1] is not None]:  # the executed step reached the robot
-        assert any(np.allclose(actions[0], a, atol=1e-6) for a in robot.sent)
+    prefixed = [s for s in sent if s[1] is not None]
+    for step, (first, actions) in prefixed:
+        # within the observations sent (To = 2): the step executed before the newest one, else (nothing
+        # executed yet, as at tick 0 when the measured delay asks at once) the queued ones from it on
+        assert step - 1 <= first <= step and len(actions) >= 1
+        assert any(np.allclose(actions[0], a, atol=1e-6) for a in robot.sent)  # it reached (or reaches) the robot
+    if runner.stats["overrun_ticks"] == 0:  # on time, every tick before a request ran: one was executed
+        assert any(first == step - 1 and len(actions) >= 2 for step, (first, actions) in prefixed)
     off = RunnerConfig(seed=0)  # off by default
     quiet = Runner(InProcessClient(service), FakeRobot(period=0.05), config=off)
     quiet.run(max_ticks=10)

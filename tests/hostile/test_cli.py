@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -146,9 +148,17 @@ def test_two_collect_processes_to_one_out(tmp_path):
            "32", "--quiet", "--out", str(tmp_path / "d.zarr")]
     first = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     lock = tmp_path / ".d.zarr.lock"
-    while not lock.exists() and first.poll() is None:
-        pass
-    second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    deadline = time.monotonic() + 120
+    # the lock holds its owner's pid once taken; then the first is paused so that, however loaded the machine,
+    # the second starts while the first is still writing
+    while not (lock.exists() and lock.read_text().strip() == str(first.pid)):
+        assert first.poll() is None and time.monotonic() < deadline, "the first collect never took its lock"
+        time.sleep(0.01)
+    first.send_signal(signal.SIGSTOP)
+    try:
+        second = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=120)
+    finally:
+        first.send_signal(signal.SIGCONT)
     first.communicate(timeout=300)
     assert first.returncode == 0
     assert second.returncode == 2 and "being written by another process" in second.stderr
