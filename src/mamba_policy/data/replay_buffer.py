@@ -232,6 +232,17 @@ def is_dataset(path: str | os.PathLike) -> bool:
     return (p / DATA_GROUP).is_dir() and (p / EPISODE_ENDS).is_dir()
 
 
+def dataset_attrs(path: str | os.PathLike) -> dict[str, Any]:
+    """A demonstration file's attributes without reading its arrays; {} when there is none or it cannot be
+    read (the dataset loader reports why)."""
+    try:
+        import zarr
+
+        return dict(zarr.open_group(str(path), mode="r").attrs)
+    except Exception:  # noqa: BLE001
+        return {}
+
+
 def check_replaceable(target: Path, overwrite: bool) -> None:
     """An existing ``target`` may be replaced only with ``overwrite`` and only when it is a dataset: the
     directory named by a mistyped ``--out`` (a run, a folder of notes) is never deleted."""

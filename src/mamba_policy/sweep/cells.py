@@ -59,17 +59,11 @@ class CellSpec:
 def demos_digest(path: str | os.PathLike) -> str:
     """A short digest of how a demonstrations file was collected (its attributes: task, camera, crop, seeds,
     episode lengths; not the library versions), or "" when there is no such file or it records nothing."""
-    path = Path(path)
-    if not path.is_dir():
-        return ""
     import hashlib
 
-    import zarr
+    from ..data.replay_buffer import dataset_attrs
 
-    try:
-        attrs = {k: v for k, v in dict(zarr.open_group(str(path), mode="r").attrs).items() if k != "versions"}
-    except Exception:  # not a zarr group: the training run reports what is wrong with it
-        return ""
+    attrs = {k: v for k, v in dataset_attrs(path).items() if k != "versions"}
     if not attrs:
         return ""
     return hashlib.sha256(json.dumps(attrs, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -253,7 +247,8 @@ def _changed_fields(old_spec: dict, spec: CellSpec) -> list[str]:
     """The fields of ``spec``'s identity that a recorded spec gives differently (none: the same cell)."""
     old, new = dict(_identity(old_spec)), spec.identity()
     if not (old.get("demos") and new.get("demos")):  # one side ran (or plans) before its demos existed
-        old.pop("demos", None), new.pop("demos", None)
+        old.pop("demos", None)
+        new.pop("demos", None)
     return sorted(k for k in new.keys() | old.keys() if old.get(k) != new.get(k))
 
 

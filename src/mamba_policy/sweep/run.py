@@ -123,7 +123,7 @@ def sweep(experiment: str, options: SweepOptions | None = None, log: Callable[..
     command = " ".join(sys.argv)
     atomic_write_text(spec_path, json.dumps(
         {"experiment": OmegaConf.to_container(OmegaConf.structured(exp)), "source": str(experiment),
-         "command": command, "commands": commands + [command] * (command not in commands)}, indent=2))
+         "command": command, "commands": commands if command in commands else [*commands, command]}, indent=2))
     for c in cells:
         if statuses[c.key] == "done":
             log(f"skipped {c.key}: done")

@@ -174,12 +174,9 @@ def ensure_demos(run: RunConfig, log=print) -> Path:
 
 def dataset_camera(path: Path) -> dict:
     """``camera_config`` and ``camera_config_hash`` of a recorded or imported dataset ({} otherwise)."""
-    try:
-        import zarr
+    from ..data.replay_buffer import dataset_attrs
 
-        attrs = dict(zarr.open_group(str(path), mode="r").attrs)
-    except Exception:  # noqa: BLE001 - unreadable files are reported by the dataset loader
-        return {}
+    attrs = dataset_attrs(path)
     return {k: attrs[k] for k in ("camera_config", "camera_config_hash") if k in attrs}
 
 
