@@ -137,7 +137,7 @@ def test_an_experiments_views_get_one_table_each_over_their_methods(tmp_path):
             done.write_text(json.dumps(rec))
     md = Path(make_report(root)["markdown"]).read_text()
     compute, steps = md.split("## Equal compute\n")[1].split("## Equal steps\n")
-    steps = steps.split("## Plots")[0]
+    steps = steps.split("\n## ")[0]
     assert "what a core bought" in compute
     # median over seeds of CPU s / step: dp3 (7.0, 14.0) -> 10.50; mp (1.4, 2.8) -> 2.10
     lo, hi = wilson_interval(41 + 47, 200)
@@ -151,6 +151,36 @@ def test_an_experiments_views_get_one_table_each_over_their_methods(tmp_path):
     (root / "sweep.json").write_text(json.dumps(spec))
     md = Path(make_report(root)["markdown"]).read_text()
     assert "| metaworld/assembly | Mamba Policy (47.9 M) | 0, 1 | 1010 |" in md and "| MP |" not in md
+
+
+def test_cpu_time_a_step_is_a_median_per_machine_and_network_with_ratios_only_within_a_machine(tmp_path):
+    root = _sweep_folder(tmp_path, ["metaworld/assembly", "metaworld/stick-push"], ["dp3", "mp", "mp_short"])
+    spec = json.loads((root / "sweep.json").read_text())
+    for m, preset in zip(spec["experiment"]["methods"], ("dp3", "mamba_policy", "mamba_policy")):
+        m["preset"] = preset  # mp and mp_short train one network for different step counts
+    (root / "sweep.json").write_text(json.dumps(spec))
+    fast = {"device": "Chip A", "cpu_capability": "AVX2", "threads": 1}
+    slow = {"device": "Chip B", "cpu_capability": "AVX512", "threads": 1}
+    # (method, task, seed): steps, CPU seconds, machine
+    runs = {("dp3", "metaworld/assembly", 0): (100, 400.0, fast), ("dp3", "metaworld/stick-push", 0): (100, 300.0, fast),
+            ("mp", "metaworld/assembly", 0): (400, 400.0, fast), ("mp_short", "metaworld/assembly", 0): (100, 200.0, fast),
+            ("mp_short", "metaworld/stick-push", 0): (100, 150.0, fast),
+            ("mp", "metaworld/stick-push", 0): (400, 1200.0, slow), ("dp3", "metaworld/assembly", 1): (100, 900.0, None)}
+    for (method, task, seed), (steps, cpu_s, machine) in runs.items():
+        _fake_cell(root, task, method, seed, [0.5], (50, 100))
+        done = root / f"{task.replace('/', '_')}__{method}__seed{seed}" / CELL_DONE
+        rec = json.loads(done.read_text())
+        rec["summary"].update(steps=steps, train_cpu_seconds=cpu_s, **({"machine": machine} if machine else {}))
+        done.write_text(json.dumps(rec))
+    md = Path(make_report(root)["markdown"]).read_text()
+    section = md.split("## CPU seconds a training step, per machine\n")[1].split("\n## ")[0]
+    # Chip A: DP3 median(4.0, 3.0) = 3.50; the Mamba network pools mp and mp_short: median(1.0, 2.0, 1.5) = 1.50
+    assert "| Chip A (AVX2), 1 thread | DP3 | 2 | 3.50 | 3.00–4.00 | – |" in section
+    assert "| Chip A (AVX2), 1 thread | MP | 3 | 1.50 | 1.00–2.00 | 2.3 |" in section
+    # no DP3 cell on Chip B, so no ratio there; a run that recorded no machine is kept apart
+    assert "| Chip B (AVX512), 1 thread | MP | 1 | 3.00 | 3.00–3.00 | – |" in section
+    assert "| not recorded | DP3 | 1 | 9.00 | 9.00–9.00 | – |" in section
+    assert "MP_SHORT" not in section and section.index("Chip A") < section.index("Chip B") < section.index("not rec")
 
 
 def test_a_view_naming_a_method_the_experiment_lacks_is_refused(tmp_path):

@@ -46,6 +46,7 @@ class CellResult:
     train_cpu_seconds: float = 0.0
     budget: Optional[dict] = None  # max_minutes and budget_clock of a run trained under a time budget
     machine: Optional[dict] = None  # what trained it (summary.json "machine"; absent in older runs)
+    preset: Optional[str] = None  # the policy preset: the network, whatever steps the method trains it for
 
     @property
     def budget_seconds(self) -> float:
@@ -103,7 +104,7 @@ def load_sweep(sweep_dir: str | os.PathLike) -> tuple[dict, list[CellResult], li
                                int(s["epochs"]), float(s.get("train_seconds", 0.0)), rec.get("final_eval"),
                                float(s.get("train_cpu_seconds", 0.0)),
                                {k: s[k] for k in ("max_minutes", "budget_clock")} if s.get("max_minutes") else None,
-                               s.get("machine")))
+                               s.get("machine"), c.get("preset")))
     if not done and not unfinished:
         raise FileNotFoundError(f"{root} holds no sweep cells (no */{RunLayout.CELL_SPEC}); "
                                 "run `mamba-policy sweep` first")
@@ -193,6 +194,54 @@ def view_sections(views: list[dict], groups: dict, stats: dict, tasks: list, met
         lines += ["CPU s / step: the training process's CPU seconds a step on whichever machine ran the cell (the "
                   "Cells table gives each one's matmul rate); compare them within one machine.", ""]
     return lines
+
+
+def machine_name(machine: Optional[dict]) -> str:
+    """A machine as its run recorded it: chip name, instruction set and training threads."""
+    if not machine:
+        return "not recorded"
+    threads = machine.get("threads")
+    return (f"{machine.get('device', '?')} ({machine.get('cpu_capability', '?')})"
+            + (f", {threads} thread{'s' if threads != 1 else ''}" if threads else ""))
+
+
+def machine_section(cells: list[CellResult], exp: dict, methods: list[str], labels: dict) -> list[str]:
+    """CPU seconds a training step per machine and network, with the first network's median over each:
+    a step's cost is the network's, not the method's, so cells that train one network for different step
+    counts pool, and ratios are only taken within one machine."""
+    timed = [c for c in cells if c.train_cpu_seconds and c.steps]
+    if not timed:
+        return []
+    presets = {m["name"]: m.get("preset") for m in exp.get("methods", [])}
+    network = {m: presets.get(m) or next((c.preset for c in cells if c.method == m and c.preset), m) for m in methods}
+    nets: list[str] = []  # in the experiment's method order; a network is named after its first method
+    net_label: dict[str, str] = {}
+    for m in methods:
+        if network[m] not in nets:
+            nets.append(network[m])
+            net_label[network[m]] = labels[m]
+    per: dict[tuple[str, str], list[float]] = {}
+    for c in timed:
+        per.setdefault((machine_name(c.machine), network.get(c.method, c.method)), []).append(
+            c.train_cpu_seconds / c.steps)
+    machines = sorted({k[0] for k in per}, key=lambda n: (n == "not recorded", n))
+    base = nets[0]
+    rows = []
+    for mach in machines:
+        ref = per.get((mach, base))
+        for n in nets:
+            v = per.get((mach, n))
+            if not v:
+                continue
+            med = float(np.median(v))
+            ratio = f"{float(np.median(ref)) / med:.1f}" if ref and n != base else "–"
+            rows.append([mach, net_label[n], str(len(v)), f"{med:.2f}", f"{min(v):.2f}–{max(v):.2f}", ratio])
+    return ["## CPU seconds a training step, per machine", "",
+            "Medians over the cells each machine trained, by network (methods that train one network for "
+            f"different step counts pool); the last column is {net_label[base]}'s median on the same machine "
+            "over this one's. The spread within a row is the machine's load.", "",
+            _md_table(["Machine", "Network", "cells", "CPU s / step, median", "range",
+                       f"{net_label[base]} ÷ this"], rows), ""]
 
 
 def _pct(x: Optional[float]) -> str:
@@ -334,6 +383,7 @@ def make_report(sweep_dir: str | os.PathLike, out: str | os.PathLike | None = No
                   "available.", ""]
 
     lines += view_sections(exp.get("views") or [], groups, stats, tasks, methods, labels, metric)
+    lines += machine_section(cells, exp, methods, labels)
     if any(c.budget for c in cells):
         lines += budget_section(groups, present, labels)
 
