@@ -53,6 +53,11 @@ class CellResult:
         """Training seconds on the clock the run's budget counted (wall when it had none)."""
         return self.train_cpu_seconds if (self.budget or {}).get("budget_clock") == "cpu" else self.train_seconds
 
+    @property
+    def cpu_per_step(self) -> Optional[float]:
+        """The training process's CPU seconds a step; None where the run did not record its CPU time."""
+        return self.train_cpu_seconds / self.steps if self.train_cpu_seconds and self.steps else None
+
 
 @dataclass
 class GroupStats:
@@ -178,7 +183,7 @@ def view_sections(views: list[dict], groups: dict, stats: dict, tasks: list, met
                     continue
                 cells = groups[(t, m)]
                 steps = sorted({c.steps for c in cells})
-                cpu = [c.train_cpu_seconds / c.steps for c in cells if c.train_cpu_seconds and c.steps]
+                cpu = [c.cpu_per_step for c in cells if c.cpu_per_step is not None]
                 rows.append([t, labels[m], ", ".join(map(str, g.seeds)), "/".join(map(str, steps)),
                              f"{float(np.median(cpu)):.2f}" if cpu else "–",
                              _pm(g.sr_mean[metric], g.sr_std[metric]), _pm(g.final_mean, g.final_std),
@@ -209,7 +214,7 @@ def machine_section(cells: list[CellResult], exp: dict, methods: list[str], labe
     """CPU seconds a training step per machine and network, with the first network's median over each:
     a step's cost is the network's, not the method's, so cells that train one network for different step
     counts pool, and ratios are only taken within one machine."""
-    timed = [c for c in cells if c.train_cpu_seconds and c.steps]
+    timed = [c for c in cells if c.cpu_per_step is not None]
     if not timed:
         return []
     presets = {m["name"]: m.get("preset") for m in exp.get("methods", [])}
@@ -222,8 +227,7 @@ def machine_section(cells: list[CellResult], exp: dict, methods: list[str], labe
             net_label[network[m]] = labels[m]
     per: dict[tuple[str, str], list[float]] = {}
     for c in timed:
-        per.setdefault((machine_name(c.machine), network.get(c.method, c.method)), []).append(
-            c.train_cpu_seconds / c.steps)
+        per.setdefault((machine_name(c.machine), network[c.method]), []).append(c.cpu_per_step)
     machines = sorted({k[0] for k in per}, key=lambda n: (n == "not recorded", n))
     base = nets[0]
     rows = []
