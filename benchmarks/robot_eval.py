@@ -85,9 +85,10 @@ def simrobot_mode(args, policy) -> dict:
         for ms in args.latency_ms:
             proxy = FaultProxy(url, Faults(rtt_s=ms / 1e3, jitter_s=args.jitter_ms / 1e3))
             client = PolicyClient(proxy.start())
-            runner = Runner(client, robot, config=RunnerConfig(seed=args.seed, join=args.join, inpaint=args.inpaint))
+            runner = Runner(client, robot, robot.safety_config(args.max_delta),
+                            RunnerConfig(seed=args.seed, join=args.join, inpaint=args.inpaint))
             successes, empty, dropped, rtts, t0 = [], 0, 0, [], time.monotonic()
-            missed, overrun, lengths = 0, 0, []
+            missed, overrun, lengths, outside, stops, clipped, limited = 0, 0, [], 0, 0, 0, 0
             covers = True
             for e in range(args.episodes):
                 robot.reset(seed=eval_seed(args.seed, e))
@@ -103,7 +104,13 @@ def simrobot_mode(args, policy) -> dict:
                 missed += robot.missed_steps
                 overrun += out["runner"].get("overrun_ticks", 0)
                 lengths.append(robot.steps)
+                outside += robot.commands_outside
+                stops += int(robot.safety_stopped)
+                clipped += out["safety"].get("clipped", 0)
+                limited += out["safety"].get("rate_limited", 0)
                 runner.stats.clear()
+                runner.safety.counts.clear()
+            runner.close()
             client.close()
             proxy.stop()
             rows.append({"latency_ms": ms, "join": args.join, "inpaint": args.inpaint,
@@ -112,17 +119,21 @@ def simrobot_mode(args, policy) -> dict:
                          "episode_steps_mean": float(np.mean(lengths)),
                          "failed_episode_steps": [n for n, ok in zip(lengths, successes) if not ok],
                          "dropped_steps": dropped, "rtt_ms_p50": float(np.median(rtts)), "covers_delay": covers,
+                         "commands_outside_limits": outside, "safety_stops": stops, "clipped": clipped,
+                         "rate_limited": limited, "max_delta": args.max_delta,
+                         "warmup_ms": client.hello.get("warmup_ms") if client.hello else None,
                          "seconds": round(time.monotonic() - t0, 1)})
             print(json.dumps(rows[-1]), flush=True)
     finally:
         robot.close()
         server.stop()
         service.close()
-    print("| injected RTT | success | empty-queue ticks | dropped in-flight steps | RTT p50 |")
-    print("|---|---|---|---|---|")
+    print("| injected RTT | success | empty-queue ticks | dropped in-flight steps | RTT p50 | outside limits | "
+          "safety stops |")
+    print("|---|---|---|---|---|---|---|")
     for r in rows:
         print(f"| {r['latency_ms']} ms | {r['success']:.0%} | {r['empty_queue_ticks']} | {r['dropped_steps']} | "
-              f"{r['rtt_ms_p50']:.0f} ms |")
+              f"{r['rtt_ms_p50']:.0f} ms | {r['commands_outside_limits']} | {r['safety_stops']} |")
     return {"task": task, "hz": args.hz, "episodes": args.episodes, "rows": rows}
 
 
@@ -140,6 +151,9 @@ def main() -> None:
                    help="simrobot mode: how the runner joins chunks (default ensemble)")
     p.add_argument("--inpaint", action="store_true",
                    help="simrobot mode: the runner sends its committed actions for the server to inpaint")
+    p.add_argument("--max-delta", type=float, default=1.0,
+                   help="simrobot mode: the arm's largest change of an action dimension per tick (range 2; default 1)")
+    p.add_argument("--json", help="also write the result here")
     p.add_argument("--inference", default="torch", help="the server's sampler in simrobot mode: torch, onnx, openvino")
     args = p.parse_args()
     from mamba_policy.policy import DiffusionPolicy
@@ -147,6 +161,9 @@ def main() -> None:
     policy = DiffusionPolicy.from_pretrained(args.checkpoint).eval()
     result = server_mode(args, policy) if args.mode == "server" else simrobot_mode(args, policy)
     print(json.dumps(result, indent=1))
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(result, f, indent=1)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@ takes a checked prefix on the trajectory's ticks; the runner sends what it has e
 import numpy as np
 import pytest
 import torch
-from test_runner import FakeRobot
+from test_runner import FakeRobot, limits
 from test_server import infer_msg, observation, raw, roundtrip, tiny_policy
 
 from mamba_policy.deploy import protocol as P
@@ -77,7 +77,7 @@ def test_a_bad_prefix_gets_a_named_error(service, prefix, code):
 
 def test_the_runner_sends_what_it_executed_and_what_it_has_queued(service):
     robot = FakeRobot(period=0.05)
-    runner = Runner(InProcessClient(service), robot, config=RunnerConfig(seed=0, inpaint=True))
+    runner = Runner(InProcessClient(service), robot, limits(), RunnerConfig(seed=0, inpaint=True))
     sent = []
     infer = runner.client.infer
     runner.client.infer = lambda obs, step, noise=None, prefix=None: (sent.append((step, prefix)),
@@ -93,6 +93,6 @@ def test_the_runner_sends_what_it_executed_and_what_it_has_queued(service):
     if runner.stats["overrun_ticks"] == 0:  # on time, every tick before a request ran: one was executed
         assert any(first == step - 1 and len(actions) >= 2 for step, (first, actions) in prefixed)
     off = RunnerConfig(seed=0)  # off by default
-    quiet = Runner(InProcessClient(service), FakeRobot(period=0.05), config=off)
+    quiet = Runner(InProcessClient(service), FakeRobot(period=0.05), limits(), off)
     quiet.run(max_ticks=10)
     assert quiet.stats.get("inpainted_requests", 0) == 0

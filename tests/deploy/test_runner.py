@@ -23,12 +23,18 @@ from mamba_policy.deploy.server import PolicyServer, PolicyService
 pytestmark = pytest.mark.timeout(180)
 
 
+def limits(**kw):
+    """Wide limits for the tiny policy's 4-D actions (the tests here are about timing, not clipping)."""
+    return SafetyConfig([-5] * 4, [5] * 4, **{"max_delta": 10.0, "action_mode": "absolute", **kw})
+
+
 class FakeRobot:
     """A fresh frame at every read; records what the safety layer let through."""
 
     def __init__(self, period):
         self.control_period, self.frame = period, 0
         self.sent, self.holds, self.stops = [], 0, 0
+        self.events = []  # (kind, action or None) in the order the robot got them
         rng = np.random.default_rng(0)
         self.cloud = rng.normal(size=(512, 3)).astype(np.float32)
 
@@ -39,12 +45,18 @@ class FakeRobot:
 
     def send_action(self, a):
         self.sent.append(np.array(a))
+        self.events.append(("send", np.array(a)))
 
     def hold(self):
         self.holds += 1
+        self.events.append(("hold", None))
 
     def stop(self):
         self.stops += 1
+        self.events.append(("stop", None))
+
+    def current_action(self):
+        return self.sent[-1] if self.sent else np.zeros(4, np.float32)
 
 
 @pytest.fixture(scope="module")
@@ -67,16 +79,17 @@ def test_no_starvation_under_injected_latency(server, rtt):
     proxy, url = through_proxy(server, rtt_s=rtt, jitter_s=0.02)
     try:
         robot = FakeRobot(period=0.1)
-        runner = Runner(PolicyClient(url), robot, config=RunnerConfig(seed=0))
+        runner = Runner(PolicyClient(url), robot, limits(), RunnerConfig(seed=0))
         out = runner.run(max_ticks=40)
     finally:
         proxy.stop()
     assert out["covers_delay"] and out["delay_ticks"] >= (2 if rtt else 1)
     stats = out["runner"]
     assert stats.get("empty_queue_ticks", 0) == 0, out
-    # the robot held only while the first chunk was on its way
-    assert stats["chunks"] >= 4 and len(robot.sent) >= 30 and robot.stops == 0
-    assert robot.holds <= stats.get("waiting_ticks", 0) <= 10
+    # the robot held only while the first chunk was on its way, and at the end, before the run's stop
+    assert stats["chunks"] >= 4 and len(robot.sent) >= 30 and robot.stops == 1
+    assert [k for k, _ in robot.events[-2:]] == ["hold", "stop"] and "stop" not in out["safety"]
+    assert robot.holds - 1 <= stats.get("waiting_ticks", 0) <= 10
     if rtt:
         assert stats["dropped_steps"] > 0  # the ticks that passed in flight were not executed late
 
@@ -84,8 +97,8 @@ def test_no_starvation_under_injected_latency(server, rtt):
 def test_a_chunk_too_short_for_the_delay_is_reported_at_start(server, caplog):
     proxy, url = through_proxy(server, rtt_s=0.4)
     try:
-        runner = Runner(PolicyClient(url), FakeRobot(period=0.02),
-                        config=RunnerConfig(warmup_requests=1, probe_requests=1))
+        runner = Runner(PolicyClient(url), FakeRobot(period=0.02), limits(),
+                        RunnerConfig(warmup_requests=1, probe_requests=1))
         with caplog.at_level(logging.WARNING, logger="mamba_policy.runner"):
             info = runner.start()
     finally:
@@ -98,7 +111,7 @@ def test_replies_to_abandoned_requests_are_never_executed(server):
     proxy, url = through_proxy(server, rtt_s=0.3)
     try:
         robot = FakeRobot(period=0.02)
-        runner = Runner(PolicyClient(url), robot, SafetyConfig([-5] * 4, [5] * 4, hold_after=0.1, stop_after=5.0),
+        runner = Runner(PolicyClient(url), robot, limits(hold_after=0.1, stop_after=5.0),
                         RunnerConfig(request_timeout=0.1))
         for tick in range(40):  # every request is given up before its reply can arrive
             runner.step(tick)
@@ -113,12 +126,12 @@ def test_duplicated_and_reordered_replies_are_discarded(server):
     proxy, url = through_proxy(server, duplicate=1.0, reorder=0.2, seed=1)
     try:
         robot = FakeRobot(period=0.05)
-        runner = Runner(PolicyClient(url), robot, config=RunnerConfig(request_timeout=0.5))
+        runner = Runner(PolicyClient(url), robot, limits(), RunnerConfig(request_timeout=0.5))
         out = runner.run(max_ticks=40)
     finally:
         proxy.stop()
     assert out["runner"]["stale_replies"] >= 3
-    assert all(np.isfinite(a).all() for a in robot.sent) and robot.stops == 0
+    assert all(np.isfinite(a).all() for a in robot.sent) and "stop" not in out["safety"]
 
 
 def _free_port():
@@ -149,7 +162,7 @@ def test_sigkill_of_the_server_then_hold_stop_reconnect_and_reset(tmp_path):
     try:
         robot = FakeRobot(period=0.02)
         runner = Runner(PolicyClient(f"ws://127.0.0.1:{port}"), robot,
-                        SafetyConfig([-5] * 4, [5] * 4, hold_after=0.1, stop_after=0.4),
+                        limits(hold_after=0.1, stop_after=0.4),
                         RunnerConfig(auto_rearm=True, reconnect_interval=0.2, seed=0))
         runner.start()
         killed_at = {}
@@ -181,7 +194,7 @@ def test_sigkill_of_the_server_then_hold_stop_reconnect_and_reset(tmp_path):
 
 def test_ensembling_averages_the_newest_chunks_predictions_for_each_tick(server):
     robot = FakeRobot(period=0.05)
-    runner = Runner(PolicyClient(server), robot, config=RunnerConfig(ensemble_chunks=2, ensemble_decay=1.0))
+    runner = Runner(PolicyClient(server), robot, limits(), RunnerConfig(ensemble_chunks=2, ensemble_decay=1.0))
     try:
         a, b, c = (np.full((15, 4), v, np.float32) for v in (1.0, 2.0, 4.0))
         runner._merge(a, 0, 0)

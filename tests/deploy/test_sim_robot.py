@@ -35,7 +35,8 @@ def test_the_world_moves_on_while_the_caller_is_late():
         frame = robot.get_observation().frame_id
         clock.t += 0.1
         robot.hold()
-        assert robot.get_observation().frame_id == frame + 1 and robot.holds == 1
+        later = robot.get_observation()  # a new frame, stamped when it was read
+        assert later.frame_id > frame and later.timestamp == clock.t and robot.holds == 1
     finally:
         robot.close()
 
@@ -45,7 +46,8 @@ def test_a_policy_drives_the_sim_robot_through_the_runner():
     robot = SimRobot("metaworld/assembly", control_hz=20, render_mode=None)
     try:
         robot.reset(seed=0)
-        runner = Runner(InProcessClient(service), robot, config=RunnerConfig(warmup_requests=1, probe_requests=1))
+        runner = Runner(InProcessClient(service), robot, robot.safety_config(),
+                        RunnerConfig(warmup_requests=1, probe_requests=1))
         out = runner.run(max_ticks=20)
     finally:
         robot.close()

@@ -46,6 +46,7 @@ def test_the_runner_refuses_a_robot_whose_camera_is_not_the_checkpoints(tmp_path
     import pytest
 
     from mamba_policy.deploy.runner import CameraMismatchError, Runner
+    from mamba_policy.deploy.safety import SafetyConfig
     from mamba_policy.deploy.server import InProcessClient, PolicyService
     from mamba_policy.policy import DiffusionPolicy
 
@@ -62,15 +63,21 @@ def test_the_runner_refuses_a_robot_whose_camera_is_not_the_checkpoints(tmp_path
         def send_action(self, a):
             self.sent.append(a)
 
+        def current_action(self):
+            return np.zeros(dim)
+
     try:
         client = InProcessClient(service)
-        assert client.connect()["preprocessing"]["camera_config_hash"] == cam.hash()
-        assert Runner(client, Arm(cam)).camera_hash == cam.hash()
+        hello = client.connect()
+        assert hello["preprocessing"]["camera_config_hash"] == cam.hash()
+        dim = hello["action_dim"]
+        limits = SafetyConfig([-10.0] * dim, [10.0] * dim, 1.0, "absolute")
+        assert Runner(client, Arm(cam), limits).camera_hash == cam.hash()
         moved = Arm(cam.replace(T_base_cam=pose_matrix(np.diag([1.0, -1, -1]), [0, 0, 1.05])))
         with pytest.raises(CameraMismatchError, match=cam.hash()):
-            Runner(client, moved)
+            Runner(client, moved, limits)
         assert moved.sent == []
         with pytest.raises(CameraMismatchError):
-            Runner(client, Arm(cam.replace(min_neighbours=3).hash()))  # a hash string works too
+            Runner(client, Arm(cam.replace(min_neighbours=3).hash()), limits)  # a hash string works too
     finally:
         service.close()

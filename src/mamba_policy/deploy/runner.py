@@ -9,6 +9,11 @@ chunks predicted for it (temporal ensembling; or a crossfade of the first overla
 a server that inpaints gets the actions the robot is committed to with each request. An empty queue
 means the safety layer decides (repeat briefly, hold, stop). The runner refuses to start when the robot's
 camera is not the one the policy was trained with. Needs no torch.
+
+Nothing from the server is trusted: the hello's shapes are checked and its action range can only narrow the
+robot's own limits, and every reply is checked against the hello (dtype, shape, finite, the tick it answers)
+before it touches the queue; a bad reply counts as no reply. However :meth:`Runner.run` ends (a finished
+task, an exception, Ctrl-C) it ends through the safety layer: hold, then stop.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from .client import ClientBase, ServerError
-from .safety import SafetyConfig, SafetyLayer
+from .safety import SafetyConfig, SafetyError, SafetyLayer
 
 log = logging.getLogger("mamba_policy.runner")
 
@@ -51,6 +56,9 @@ class Robot(Protocol):
     def hold(self) -> None: ...  # keep still (hold the current pose)
 
     def stop(self) -> None: ...  # stop safely; a re-arm is needed before the next command
+    # (stop may be called from the safety watchdog's thread while the control loop is hung)
+
+    def current_action(self) -> np.ndarray: ...  # the command that keeps the robot where it is now
 
     # optional: ``camera_config`` (a real.CameraConfig, or its hash as a str), compared with the checkpoint's
 
@@ -63,6 +71,21 @@ def age_weights(n: int, decay: float) -> np.ndarray:
 
 class CameraMismatchError(RuntimeError):
     """The robot's camera config (intrinsics, pose, crop, points, filters) is not the checkpoint's."""
+
+
+class ServerSpecError(ValueError):
+    """The server's hello does not describe a policy this robot can run (sizes, bounds, horizons)."""
+
+
+class StartError(RuntimeError):
+    """The runner could not start safely (no usable frame, no valid first chunk); nothing has moved."""
+
+
+def _positive_int(hello: dict, key: str, most: int) -> int:
+    v = hello.get(key)
+    if isinstance(v, bool) or not isinstance(v, int) or not 1 <= v <= most:
+        raise ServerSpecError(f"the server's hello has {key}={v!r}; need an integer in 1..{most}")
+    return v
 
 
 def check_camera(hello: dict, robot: Any) -> str | None:
@@ -100,28 +123,51 @@ class RunnerConfig:
     reconnect_interval: float = 0.5
     auto_rearm: bool = False         # re-arm after a stop once the server is back (simulators, tests)
     seed: int | None = None          # noise seed sent with every reset
+    start_timeout: float = 30.0      # start(): each blocking round trip (a first chunk may compile a model)
+    start_frame_timeout: float = 2.0  # start(): how long to wait for a usable (fresh, finite) frame
+    max_open_loop: float = 2.0       # seconds of actions a chunk may queue ahead: a long chunk, then silence,
+                                     # never runs the robot open loop for longer than this
 
     def __post_init__(self) -> None:
         if self.join not in ("ensemble", "crossfade"):
             raise ValueError(f"join must be 'ensemble' or 'crossfade', got {self.join!r}")
         if self.ensemble_chunks < 1 or self.ensemble_decay < 0:
             raise ValueError("ensemble_chunks must be >= 1 and ensemble_decay >= 0")
+        for name in ("request_timeout", "start_timeout", "start_frame_timeout", "max_open_loop"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise ValueError(f"{name} must be a positive number of seconds, got {v!r}")
 
 
 class Runner:
-    def __init__(self, client: ClientBase, robot: Robot, safety: SafetyConfig | None = None,
-                 config: RunnerConfig | None = None, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], None] = time.sleep) -> None:
+    """``safety`` holds the robot's own limits (required: a server cannot supply them); the hello's
+    ``action_bounds`` only narrow them."""
+
+    def __init__(self, client: ClientBase, robot: Robot, safety: SafetyConfig, config: RunnerConfig | None = None,
+                 clock: Callable[[], float] = time.monotonic, sleep: Callable[[float], None] = time.sleep) -> None:
+        if not isinstance(safety, SafetyConfig):
+            raise TypeError("Runner needs a SafetyConfig with the robot's own limits (low, high, max_delta, "
+                            "action_mode); the server's action_bounds can only narrow them")
         self.client, self.config, self.clock, self.sleep = client, config or RunnerConfig(), clock, sleep
         if client.hello is None:
             client.connect()
         hello = client.hello
         self.camera_hash = check_camera(hello, robot)  # before anything can reach the robot
-        self.n_obs_steps, self.n_action_steps = hello["n_obs_steps"], hello["n_action_steps"]
-        self.chunk_length = hello["chunk_length"]
-        if safety is None:
-            b = hello["action_bounds"]
-            safety = SafetyConfig(b["low"], b["high"])
+        self.n_obs_steps = _positive_int(hello, "n_obs_steps", 64)
+        self.chunk_length = _positive_int(hello, "chunk_length", 4096)
+        self.n_action_steps = _positive_int(hello, "n_action_steps", self.chunk_length)
+        self.action_dim = _positive_int(hello, "action_dim", 4096)
+        if self.action_dim != safety.dim:
+            raise ServerSpecError(f"the served policy commands {self.action_dim} dimensions but the robot's "
+                                  f"safety limits have {safety.dim}")
+        bounds = hello.get("action_bounds")
+        if bounds is not None:
+            if not isinstance(bounds, dict) or set(bounds) != {"low", "high"}:
+                raise ServerSpecError("the server's hello has action_bounds that are not {low, high}")
+            try:
+                safety = safety.narrowed(bounds["low"], bounds["high"], "the server")
+            except ValueError as err:
+                raise ServerSpecError(str(err)) from None
         self.safety = SafetyLayer(robot, safety, clock)  # the only path to the robot
         self.period = self.safety.control_period
         self.stats: Counter[str] = Counter()
@@ -136,7 +182,7 @@ class Runner:
         self.predictions: dict[int, list[np.ndarray]] = {}  # tick → what the recent chunks said for it
         self.executed: dict[int, np.ndarray] = {}  # tick → the action that reached the robot
         self.history: deque[tuple[int, dict]] = deque(maxlen=self.n_obs_steps)
-        self._outstanding: tuple[int, float, int] | None = None  # request id, sent at, tick
+        self._outstanding: tuple[int, float, int] | None = None  # request id, sent at, its step
         self._chunk_start: int | None = None
         self._started = False  # a chunk has arrived since the last reset
         self._warmup_left = self.config.warmup_requests
@@ -156,17 +202,48 @@ class Runner:
             return
         self.rtts.append(rtt)
 
+    def _fresh_observation(self) -> dict[str, np.ndarray]:
+        """A usable frame (fresh, new, finite, on this clock) for start(), waiting a little for one: a stale
+        frame must never feed the chunk the robot starts with."""
+        deadline = self.safety.now() + self.config.start_frame_timeout
+        while True:
+            seen = dict(self.safety.counts)
+            obs, usable = self.safety.observe()
+            if usable:
+                return {k: np.asarray(v, np.float32) for k, v in obs.data.items()}
+            if self.safety.now() >= deadline:
+                why = [k for k, n in self.safety.counts.items() if n > seen.get(k, 0)]
+                raise StartError(f"no usable camera frame within {self.config.start_frame_timeout:.1f} s "
+                                 f"({', '.join(why) or 'no frame'}; the safety log names each): the robot was "
+                                 "not armed")
+            self.sleep(min(self.period, 0.05))
+
+    def _first_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        try:
+            reply = self.client.infer_blocking({k: v[None] for k, v in obs.items()}, 0,
+                                               timeout=self.config.start_timeout)
+        except (ServerError, TimeoutError, ConnectionError) as err:
+            raise StartError(f"no first chunk from the server: {err}; the robot was not armed") from None
+        actions, why = self._check_reply(reply, 0)
+        if actions is None:
+            raise StartError(f"the server's first chunk was refused ({why}); the robot was not armed")
+        return actions
+
     def start(self) -> dict:
         """Reset the session, measure the round trip with the robot still, say whether a chunk covers it,
-        and fetch the first chunk (for tick 0 of :meth:`run`)."""
+        and fetch the first chunk (for tick 0 of :meth:`run`) from a fresh frame; then arm."""
         c = self.config
         self.client.reset(c.seed)
-        obs, _ = self.safety.observe()
-        stacked = {k: np.asarray(v, np.float32)[None] for k, v in obs.data.items()}
+        stacked = {k: v[None] for k, v in self._fresh_observation().items()}
         for i in range(c.warmup_requests + c.probe_requests):
-            t = self.clock()
-            reply = self.client.infer_blocking(stacked, 0, timeout=10.0)
-            self._record_rtt(reply["rtt_s"] if reply.get("rtt_s") is not None else self.clock() - t)
+            t = self.safety.now()
+            try:
+                reply = self.client.infer_blocking(stacked, 0, timeout=c.start_timeout)
+            except (ServerError, TimeoutError, ConnectionError) as err:
+                raise StartError(f"round-trip probe {i + 1} failed: {err}; the robot was not armed") from None
+            rtt = reply.get("rtt_s")
+            self._record_rtt(rtt if isinstance(rtt, float) and math.isfinite(rtt) and rtt >= 0
+                             else self.safety.now() - t)
         self._warmup_left = 0
         d = self.delay_ticks()
         # one request is in flight at a time, so a chunk arriving d ticks after its observation must
@@ -186,12 +263,12 @@ class Runner:
         log.info("runner start: %s", info)
         self.client.reset(c.seed)
         self._reset_state()
-        # the first chunk is fetched with the robot still, so the timeline starts with a full queue
-        obs, _ = self.safety.observe()
-        self.history.append((0, {k: np.asarray(v, np.float32) for k, v in obs.data.items()}))
-        reply = self.client.infer_blocking({k: v[None] for k, v in self.history[-1][1].items()}, 0, timeout=10.0)
+        # the first chunk is fetched with the robot still, from a fresh frame, so the timeline starts full
+        obs = self._fresh_observation()
+        self.history.append((0, obs))
+        actions = self._first_chunk(obs)
         self._warmup_left = 0
-        self._merge(reply["actions"], 0, 0)
+        self._merge(actions, 0, 0)
         self.safety.arm()
         return info
 
@@ -226,7 +303,7 @@ class Runner:
             return True
         if not self._down:
             self._lost(ConnectionError("the connection closed"))
-        now = self.clock()
+        now = self.safety.now()
         if now - self._last_connect_try < self.config.reconnect_interval:
             return False
         self._last_connect_try = now
@@ -243,7 +320,10 @@ class Runner:
         self._reset_state()
         self.rtts.clear()
         if not self.safety.armed and self.config.auto_rearm:
-            self.safety.arm()
+            try:
+                self.safety.arm()
+            except SafetyError as err:
+                log.warning("could not re-arm: %s", err)
         return True
 
     def _lost(self, err: Exception) -> None:
@@ -254,27 +334,54 @@ class Runner:
         self.client.connected = False
         self._outstanding = None
 
+    def _check_reply(self, reply: Any, step: int) -> tuple[np.ndarray | None, str]:
+        """The reply's actions if it is a result for observation tick ``step`` of shape (chunk_length,
+        action_dim), float32 and finite; else None and why."""
+        if not isinstance(reply, dict) or reply.get("type") != "result":
+            return None, "not a result"
+        start = reply.get("start_step")
+        if isinstance(start, bool) or not isinstance(start, int):
+            return None, f"start_step {str(start)[:40]!r} is not an integer"
+        if start != step:
+            return None, f"start_step {start} answers another tick than the request's {step}"
+        a = reply.get("actions")
+        if not isinstance(a, np.ndarray) or a.dtype != np.float32:
+            return None, f"actions are not a float32 array ({type(a).__name__})"
+        if a.shape != (self.chunk_length, self.action_dim):
+            return None, f"actions of shape {a.shape}, the hello says ({self.chunk_length}, {self.action_dim})"
+        if not np.isfinite(a).all():
+            return None, "actions hold NaN or inf"
+        return a, ""
+
     def _take_replies(self, tick: int) -> None:
         try:
             replies = self.client.poll()
         except ConnectionError as err:
             return self._lost(err)
-        now = self.clock()
+        now = self.safety.now()
         for reply in replies:
+            if not isinstance(reply, dict):
+                self.stats["bad_replies"] += 1
+                continue
             rid = reply.get("request_id")
-            if self._outstanding is None or rid != self._outstanding[0]:
-                if reply["type"] in ("result", "error"):
+            if self._outstanding is None or isinstance(rid, bool) or rid != self._outstanding[0]:
+                if reply.get("type") in ("result", "error"):
                     self.stats["stale_replies"] += 1
                 continue
-            _, sent_at, _ = self._outstanding
+            _, sent_at, step = self._outstanding
             self._outstanding = None
-            if reply["type"] == "error":
-                self.stats[f"server_error_{reply.get('code')}"] += 1
-                log.warning("server error: %s: %s", reply.get("code"), reply.get("message"))
+            if reply.get("type") == "error":
+                self.stats[f"server_error_{str(reply.get('code'))[:40]}"] += 1
+                log.warning("server error: %s: %s", str(reply.get("code"))[:40], str(reply.get("message"))[:300])
+                continue
+            actions, why = self._check_reply(reply, step)
+            if actions is None:  # counts as no reply: the queue (then the safety layer) covers the tick
+                self.stats["bad_replies"] += 1
+                log.warning("refused a reply to request %s: %s", rid, why)
                 continue
             rtt = reply.get("rtt_s")
-            self._record_rtt(rtt if rtt is not None else now - sent_at)
-            self._merge(reply["actions"], int(reply["start_step"]), tick)
+            self._record_rtt(rtt if isinstance(rtt, float) and math.isfinite(rtt) and rtt >= 0 else now - sent_at)
+            self._merge(actions, step, tick)
         if self._outstanding is not None and now - self._outstanding[1] > self.config.request_timeout:
             self.stats["timeouts"] += 1
             self._outstanding = None  # its reply, if it ever comes, is stale
@@ -282,7 +389,8 @@ class Runner:
     def _merge(self, actions: np.ndarray, start: int, tick: int) -> None:
         late = max(0, tick - start)
         self.stats["dropped_steps"] += min(late, len(actions))
-        new = {start + i: a for i, a in enumerate(actions) if start + i >= tick}
+        horizon = tick + max(1, math.floor(self.config.max_open_loop / self.period))
+        new = {start + i: a for i, a in enumerate(actions) if tick <= start + i < horizon}
         if not new:
             return
         if self.config.join == "ensemble":
@@ -332,7 +440,7 @@ class Runner:
             rid = self.client.infer(obs, newest, prefix=self._committed(newest, tick))
         except ConnectionError as err:
             return self._lost(err)
-        self._outstanding = (rid, self.clock(), tick)
+        self._outstanding = (rid, self.safety.now(), newest)
         self.stats["requests"] += 1
 
     def _committed(self, newest: int, tick: int) -> tuple[int, np.ndarray] | None:
@@ -360,21 +468,41 @@ class Runner:
 
     def run(self, max_ticks: int | None = None, until: Callable[[], bool] | None = None,
             start: bool = True) -> dict:
-        """Tick at the robot's control period in wall-clock time until ``until()`` or ``max_ticks``."""
-        info = self.start() if start else {}
-        t0 = self.clock()
-        tick = 0
-        while (max_ticks is None or tick < max_ticks) and not (until and until()):
-            self.step(tick)
-            tick += 1
-            now = self.clock()
-            behind = math.floor((now - t0) / self.period) - tick
-            if behind > 0:  # a tick took too long: the timeline moves on, the robot does not wait
-                self.stats["overrun_ticks"] += behind
-                tick += behind
-            self.sleep(max(0.0, t0 + tick * self.period - self.clock()))
-        self.stats["ticks"] = tick
-        return {**info, **self.summary()}
+        """Tick at the robot's control period until ``until()`` or ``max_ticks``. However it ends (done, an
+        exception, KeyboardInterrupt) the robot is held, then stopped; the next run's start() re-arms."""
+        ended, kind = "the run finished", "run_end"
+        try:
+            info = self.start() if start else {}
+            t0 = self.safety.now()
+            tick = 0
+            while (max_ticks is None or tick < max_ticks) and not (until and until()):
+                self.step(tick)
+                tick += 1
+                now = self.safety.now()
+                behind = math.floor((now - t0) / self.period) - tick
+                if behind > 0:  # a tick took too long: the timeline moves on, the robot does not wait
+                    self.stats["overrun_ticks"] += behind
+                    tick += behind
+                # never longer than a period, whatever the clock claims
+                self.sleep(min(self.period, max(0.0, t0 + tick * self.period - self.safety.now())))
+            self.stats["ticks"] = tick
+            return {**info, **self.summary()}
+        except BaseException as err:
+            ended, kind = f"the runner failed: {type(err).__name__}: {' '.join(str(err).split())[:200]}", "stop"
+            raise
+        finally:
+            try:
+                self.safety.hold(ended)
+            finally:
+                self.safety.stop(ended, kind)
+
+    def close(self) -> None:
+        """Stop the robot, end the watchdog thread and close the connection."""
+        try:
+            self.safety.stop("runner closed")
+        finally:
+            self.safety.close()
+            self.client.close()
 
     def summary(self) -> dict[str, Any]:
         rtts = np.asarray(self.rtts) * 1e3 if self.rtts else np.zeros(1)

@@ -3,7 +3,8 @@
 The env advances one step per control period of real time: a tick the runner spends waiting for the
 network is a tick the arm spends holding, as on hardware. If the caller comes back more than half a period
 late the missed periods are stepped with the hold action first (and counted), so a slow loop cannot slow
-the world down.
+the world down. A stop before the episode is over ends it as a failure (a real arm that stops has failed
+the task), so a loop waiting for ``done`` never waits on a stopped robot.
 """
 
 from __future__ import annotations
@@ -14,14 +15,15 @@ from typing import Callable
 import numpy as np
 
 from .runner import Observation
+from .safety import SafetyConfig
 
 
 class SimRobot:
     """A task's simulator (``mamba_policy.sim.make_env``) as a robot at ``control_hz``.
 
     Holding keeps the last gripper command and moves nowhere (MetaWorld actions are position deltas); on
-    suites with absolute targets (Adroit) it repeats the last action. ``stop`` holds and marks the robot
-    stopped; the simulation goes on, as a real world does."""
+    suites with absolute targets (Adroit) it repeats the last action. ``stop`` holds, marks the robot
+    stopped and, before the episode is over, ends it as a failure (``safety_stopped``)."""
 
     def __init__(self, task: str, control_hz: float = 10.0, num_points: int = 512,
                  clock: Callable[[], float] = time.monotonic, **env_kwargs) -> None:
@@ -39,7 +41,8 @@ class SimRobot:
     def reset(self, seed: int | None = None) -> Observation:
         obs, _ = self.env.reset(seed=seed)
         self.frame_id, self.steps, self.missed_steps, self.holds = 0, 0, 0, 0
-        self.success = self.done = self.stopped = False
+        self.commands_outside = 0  # commands outside the action space that reached the arm (checked here too)
+        self.success = self.done = self.stopped = self.safety_stopped = False
         self.reward = 0.0
         self._last_action = np.zeros(self.action_dim, np.float32)
         self._obs = self._observation(obs)
@@ -76,6 +79,13 @@ class SimRobot:
             self._step(self._hold_action())
         self._t_last = now
 
+    def safety_config(self, max_delta: float = 1.0, **kw) -> SafetyConfig:
+        """The simulated arm's own limits: its action space, a change per tick of ``max_delta`` (of a range of 2),
+        and its action mode (MetaWorld moves by deltas, Adroit to absolute targets)."""
+        space = self.env.action_space
+        return SafetyConfig(np.asarray(space.low, np.float64).tolist(), np.asarray(space.high, np.float64).tolist(),
+                            max_delta, "delta" if self.delta_actions else "absolute", **kw)
+
     def resync(self) -> None:
         """Start the wall clock afresh (after a pause that is not part of the episode, e.g. runner.start)."""
         self._t_last = self.clock()
@@ -83,13 +93,21 @@ class SimRobot:
     # ------------------------------------------------------------------ the Robot protocol
 
     def get_observation(self) -> Observation:
-        return self._obs
+        """A camera frame now: the world is as the last step left it (a still arm's camera keeps sending
+        frames of the same scene, each with its own capture time and number)."""
+        self.frame_id += 1
+        return Observation(self._obs.data, self.clock(), self.frame_id)
 
     def send_action(self, action: np.ndarray) -> None:
         self._catch_up()
         if self.stopped:
             return self._step(self._hold_action())
-        self._last_action = np.asarray(action, np.float32)
+        space = self.env.action_space
+        a = np.asarray(action, np.float32)
+        if a.shape != space.shape or not np.isfinite(a).all() or (a < space.low - 1e-6).any() \
+                or (a > space.high + 1e-6).any():
+            self.commands_outside += 1
+        self._last_action = a
         self._step(self._last_action)
 
     def hold(self) -> None:
@@ -97,9 +115,15 @@ class SimRobot:
         self.holds += 1
         self._step(self._hold_action())
 
+    def current_action(self) -> np.ndarray:
+        return self._hold_action()
+
     def stop(self) -> None:
+        if not self.done:
+            self.safety_stopped = True
         self.stopped = True
         self.hold()
+        self.done = True
 
     def close(self) -> None:
         self.env.close()
