@@ -1,5 +1,6 @@
 """The policy server over real websockets: every bad message gets a named error and the server keeps
-serving; hello describes the checkpoint; sessions keep their own history; four sessions under load."""
+serving; hello describes the checkpoint; sessions are issued by the server, belong to their connection and
+resume only with their token; health details need the token; TLS; four sessions under load."""
 
 import hashlib
 import json
@@ -54,10 +55,17 @@ def raw(url):
 
 def roundtrip(ws, data):
     ws.send(data)
-    return P.unpack(ws.recv(timeout=30))
+    return P.unpack(ws.recv(timeout=30), max_objects=65536)
 
 
-def infer_msg(obs, sid="s", rid=2, step=0, **extra):
+def hello(ws, rid=1, **body):
+    """A raw hello; returns the session id the server issued."""
+    reply = roundtrip(ws, P.pack(P.message("hello", None, rid, **body)))
+    assert reply["type"] == "hello", reply
+    return reply["session_id"]
+
+
+def infer_msg(obs, sid, rid=2, step=0, **extra):
     return P.message("infer", sid, rid, obs={k: P.encode_array(v) for k, v in obs.items()}, step=step, **extra)
 
 
@@ -70,12 +78,12 @@ def _array(dtype="float32", shape=(2, 9), data=None):
     return {"dtype": dtype, "shape": list(shape), "data": data if data is not None else bytes(4 * int(np.prod(shape)))}
 
 
-def bad_messages():
+def bad_messages(sid="s"):
     obs = observation()
     good_pc = P.encode_array(obs["point_cloud"])
     nan = obs["agent_pos"].copy()
     nan[1, 3] = np.nan
-    env = lambda **b: P.message("infer", "s", 2, step=0, **b)  # noqa: E731
+    env = lambda **b: P.message("infer", sid, 2, step=0, **b)  # noqa: E731
     return [
         ("malformed", b"\xc1\xc1 not msgpack"),
         ("malformed", pickle.dumps(Evil())),
@@ -95,20 +103,21 @@ def bad_messages():
         ("bad_shape", P.pack(env(obs={k: P.encode_array(v) for k, v in observation(3).items()}))),
         ("bad_shape", P.pack(env(obs={"point_cloud": good_pc, "agent_pos": P.encode_array(obs["agent_pos"][:1])}))),
         ("bad_request", P.pack(env(obs={"point_cloud": good_pc}))),
-        ("bad_request", P.pack({**infer_msg(obs), "step": "now"})),
+        ("bad_request", P.pack({**infer_msg(obs, sid), "step": "now"})),
         ("bad_array", P.pack(env(obs={"point_cloud": good_pc, "agent_pos": {"dtype": "float32", "shape": [2, -9], "data": b""}}))),
     ]
 
 
-@pytest.mark.parametrize("code,data", bad_messages(), ids=lambda x: x if isinstance(x, str) else "")
-def test_a_bad_message_gets_a_named_error_and_the_server_keeps_serving(served, code, data):
+@pytest.mark.parametrize("i", range(len(bad_messages())), ids=[c for c, _ in bad_messages()])
+def test_a_bad_message_gets_a_named_error_and_the_server_keeps_serving(served, i):
     service, url, _ = served
     with raw(url) as ws:
-        assert roundtrip(ws, P.pack(P.message("hello", "s", 1)))["type"] == "hello"
+        sid = hello(ws)
+        code, data = bad_messages(sid)[i]
         reply = roundtrip(ws, data)
         assert reply["type"] == "error" and reply["code"] == code, reply
         assert "\n" not in reply["message"] and "Traceback" not in reply["message"]
-        ok = roundtrip(ws, P.pack(infer_msg(observation(), rid=3)))
+        ok = roundtrip(ws, P.pack(infer_msg(observation(), sid, rid=3)))
         assert ok["type"] == "result" and ok["request_id"] == 3
         assert P.decode_array(ok["actions"], "a").shape == (15, 4)
     assert not os.path.exists("/tmp/pwned-by-pickle")
@@ -117,7 +126,7 @@ def test_a_bad_message_gets_a_named_error_and_the_server_keeps_serving(served, c
 def test_requests_before_hello_and_text_frames_are_refused(served):
     _, url, _ = served
     with raw(url) as ws:
-        assert roundtrip(ws, P.pack(infer_msg(observation())))["code"] == "hello_required"
+        assert roundtrip(ws, P.pack(infer_msg(observation(), "s")))["code"] == "hello_required"
         assert roundtrip(ws, "a text frame")["code"] == "malformed"
 
 
@@ -125,6 +134,9 @@ def test_hello_describes_the_checkpoint_and_health_answers(served):
     service, url, ckpt = served
     client = PolicyClient(url)
     hello = client.connect()
+    assert client.session_id == hello["session_id"] and len(hello["session_id"]) == 16
+    assert isinstance(hello["resume_token"], str) and len(hello["resume_token"]) >= 24
+    assert hello["warmup_ms"] > 0  # one chunk ran before the server took connections
     digest = hashlib.sha256((ckpt / "model.safetensors").read_bytes() + (ckpt / "config.json").read_bytes())
     assert hello["checkpoint_sha256"] == digest.hexdigest()
     assert (hello["horizon"], hello["n_obs_steps"], hello["n_action_steps"], hello["chunk_length"]) == (16, 2, 8, 15)
@@ -135,10 +147,12 @@ def test_hello_describes_the_checkpoint_and_health_answers(served):
     assert spec.shapes == {"point_cloud": (512, 3), "agent_pos": (9,)} and spec.dtype == "float32"
     assert hello["control_hz"] is None and hello["preprocessing"]["num_points"] == 512
     assert len(hello["preprocessing"]["sha256"]) == 16
-    assert client.wait_for(client.health())["status"] == "ok"
+    health = client.wait_for(client.health())  # loopback, no token: the details are open
+    assert health["status"] == "ok" and health["checkpoint_sha256"] == digest.hexdigest()
     client.close()
     with urllib.request.urlopen(url.replace("ws://", "http://") + "/healthz", timeout=10) as r:
-        assert r.status == 200 and json.loads(r.read())["status"] == "ok"
+        body = json.loads(r.read())
+        assert r.status == 200 and body["status"] == "ok" and body["checkpoint_sha256"] == digest.hexdigest()
 
 
 def test_a_token_is_required_when_set():

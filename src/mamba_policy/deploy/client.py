@@ -3,16 +3,18 @@
 A control loop cannot wait on the network, so :meth:`ClientBase.infer` only sends and returns the request
 id; replies arrive on a reader thread and are handed over by :meth:`ClientBase.poll`. The same interface is
 served by :class:`PolicyClient` (websockets) and by ``server.InProcessClient`` (no transport, for a robot
-whose computer runs the model itself). Needs numpy, msgpack and websockets; never torch.
+whose computer runs the model itself). The server issues the session id and a resume token in its hello;
+a reconnect presents both, so the session (its history and noise) carries over, and falls back to a new
+session when the server no longer knows it. Needs numpy, msgpack and websockets; never torch.
 """
 
 from __future__ import annotations
 
 import logging
 import queue
+import ssl
 import threading
 import time
-import uuid
 from collections.abc import Mapping
 from typing import Any
 
@@ -21,6 +23,9 @@ import numpy as np
 from . import protocol as P
 
 log = logging.getLogger("mamba_policy.client")
+
+# a hello carries the camera config and bounds: more objects than a request, still bounded
+REPLY_MAX_OBJECTS, REPLY_MAX_DEPTH = 65536, 32
 
 
 class ServerError(RuntimeError):
@@ -35,8 +40,10 @@ class ClientBase:
     """Request bookkeeping shared by every transport; subclasses move bytes (``_open``, ``_send_bytes``,
     ``_close``) and put received bytes into ``self._inbox``."""
 
-    def __init__(self, session_id: str | None = None, token: str | None = None) -> None:
-        self.session_id = session_id or uuid.uuid4().hex[:12]
+    def __init__(self, session_id: str | None = None, token: str | None = None,
+                 resume_token: str | None = None) -> None:
+        # both come from the server's hello; given here, they resume a session of an earlier client
+        self.session_id, self.resume_token = session_id, resume_token
         self.token = token
         self.hello: dict | None = None
         self.bad_replies = 0  # replies that did not decode (e.g. truncated on the way)
@@ -71,15 +78,44 @@ class ClientBase:
         return rid
 
     def connect(self, timeout: float = 10.0) -> dict:
-        """Open the transport and exchange hellos; returns the server's hello (the policy's spec)."""
+        """Open the transport and exchange hellos; returns the server's hello (the policy's spec).
+        Resumes this client's session when it has one and the server still knows it."""
+        deadline = time.monotonic() + timeout
         self._open(timeout)
-        rid = self._send("hello", token=self.token)
-        reply = self.wait_for(rid, timeout)
+        resume = self.session_id is not None and self.resume_token is not None
+        reply = self._hello(resume, deadline)
+        if reply["type"] == "error" and reply.get("code") == "bad_resume":
+            log.warning("the server does not know session %s any more; starting a new one", self.session_id)
+            reply = self._hello(False, deadline)
         if reply["type"] == "error":
             self.close()
             raise ServerError(reply)
+        if not isinstance(reply.get("session_id"), str):
+            self.close()
+            raise ConnectionError("the server's hello carries no session_id")
+        self.session_id, self.resume_token = reply["session_id"], reply.get("resume_token")
         self.hello = reply
         return reply
+
+    def _hello(self, resume: bool, deadline: float) -> dict:
+        if not resume:
+            self.session_id = self.resume_token = None
+        body = {"token": self.token}
+        if resume:
+            body["resume_token"] = self.resume_token
+        rid = self._send("hello", **body)
+        while (left := deadline - time.monotonic()) > 0:
+            try:
+                replies = self.poll(timeout=left)
+            except ConnectionError:
+                raise ConnectionError("the policy server closed the connection during the hello") from None
+            for i, reply in enumerate(replies):
+                # an error without a request id answers the connection (e.g. too_many_connections)
+                if reply.get("request_id") == rid or (reply["type"] == "error" and reply.get("request_id") is None):
+                    self._stash = replies[i + 1:] + self._stash
+                    return reply
+        self.close()
+        raise TimeoutError("no hello from the policy server within the timeout")
 
     @property
     def spec(self) -> P.ObsSpec:
@@ -126,7 +162,7 @@ class ClientBase:
                 raise ConnectionError("the policy server connection is closed")
             received_at, data = data
             try:
-                reply = P.unpack(data)
+                reply = P.unpack(data, max_objects=REPLY_MAX_OBJECTS, max_depth=REPLY_MAX_DEPTH)
                 if reply["type"] == "result":
                     reply["actions"] = P.decode_array(reply["actions"], "actions")
                 sent_at = self._sent_at.pop(reply.get("request_id"), None)
@@ -165,12 +201,19 @@ class ClientBase:
 
 
 class PolicyClient(ClientBase):
-    """A websocket connection to ``mamba-policy serve`` (``ws://host:port``)."""
+    """A websocket connection to ``mamba-policy serve`` (``ws://host:port``, or ``wss://`` for a server
+    with ``--tls-cert``: the certificate is verified against ``ca_file`` (a self-signed one: the cert
+    itself) or the system's CAs, host name included; or pass a ready ``ssl_context``)."""
 
     def __init__(self, url: str, session_id: str | None = None, token: str | None = None,
-                 max_bytes: int = 2 * P.MAX_MESSAGE_BYTES) -> None:
-        super().__init__(session_id, token)
+                 max_bytes: int = 2 * P.MAX_MESSAGE_BYTES, ca_file: str | None = None,
+                 ssl_context: ssl.SSLContext | None = None, resume_token: str | None = None) -> None:
+        super().__init__(session_id, token, resume_token)
         self.url, self.max_bytes = url, max_bytes
+        secure = url.startswith("wss://")
+        if (ca_file or ssl_context) and not secure:
+            raise ValueError(f"ca_file / ssl_context need a wss:// URL, got {url!r}")
+        self.ssl_context = (ssl_context or ssl.create_default_context(cafile=ca_file)) if secure else None
         self._ws = None
 
     def _open(self, timeout: float) -> None:
@@ -186,6 +229,8 @@ class PolicyClient(ClientBase):
         self._inbox = queue.Queue()
         self._stash = []
         try:
+            if self.ssl_context is not None:
+                direct["ssl"] = self.ssl_context
             self._ws = connect(self.url, open_timeout=timeout, compression=None, max_size=self.max_bytes,
                                **direct)
         except (OSError, TimeoutError) as err:

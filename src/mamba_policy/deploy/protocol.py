@@ -1,8 +1,10 @@
 """The wire format between a policy server and a robot: msgpack maps in a versioned envelope.
 
-Nothing here can build an object from the network: msgpack is read with ``raw=False``,
-``strict_map_key=True`` and an ext hook that refuses every extension type, and arrays are plain
-``{dtype, shape, data}`` maps whose dtype comes from an allow-list (no ``object``, so no pickle).
+Nothing here can build an object from the network: before msgpack sees a message, :func:`scan` walks its
+headers (a bounded number of objects and nesting levels, string map keys only, no extension type at all,
+so not even msgpack's own timestamp becomes an object), then msgpack reads it with ``raw=False`` and
+``strict_map_key=True``; arrays are plain ``{dtype, shape, data}`` maps whose dtype comes from an
+allow-list (no ``object``, so no pickle).
 Every message is validated completely (envelope, sizes, byte lengths, finite values, shapes against the
 server's observation spec) before any of it reaches a model. Imports numpy and msgpack only, so the
 robot computer needs no torch.
@@ -25,6 +27,9 @@ MESSAGE_TYPES = ("hello", "infer", "result", "reset", "error", "health")
 DTYPES = {"float32": "<f4", "float64": "<f8", "int32": "<i4", "int64": "<i8", "uint8": "u1", "bool": "?"}
 MAX_MESSAGE_BYTES = 8 * 2**20
 MAX_ARRAY_DIMS = 6
+# Decode work is bounded by what scan() allows: a real request holds a few dozen objects.
+MAX_OBJECTS = 4096
+MAX_DEPTH = 16
 
 # Every error a server sends names one of these.
 ERROR_CODES = (
@@ -41,6 +46,11 @@ ERROR_CODES = (
     "bad_request",       # a field missing or of the wrong type
     "hello_required",    # a request before the session's hello
     "unauthorized",      # wrong or missing token
+    "bad_resume",        # a hello naming a session that is unknown here or with a wrong resume token
+    "too_complex",       # more objects or deeper nesting than any request needs
+    "out_of_range",      # an observation far outside the range the policy was trained on
+    "rate_limited",      # more messages a second than the connection is allowed
+    "too_many_connections",  # the server's connection cap is reached; the connection is closed
     "superseded",        # a newer request of the same session replaced this one before it ran
     "internal",          # the model failed; the server logs the traceback, the reply has one line
 )
@@ -107,6 +117,79 @@ def _refuse_ext(code: int, data: bytes) -> Any:
     raise ProtocolError("malformed", f"msgpack extension type {code} is not accepted")
 
 
+# msgpack header byte → (kind, length of the size field or of the fixed payload); fix* formats are below
+_HEADERS = {
+    0xC0: ("atom", 0), 0xC2: ("atom", 0), 0xC3: ("atom", 0),
+    0xC4: ("bytes", 1), 0xC5: ("bytes", 2), 0xC6: ("bytes", 4),
+    0xC7: ("ext", 0), 0xC8: ("ext", 0), 0xC9: ("ext", 0),
+    0xCA: ("atom", 4), 0xCB: ("atom", 8),
+    0xCC: ("atom", 1), 0xCD: ("atom", 2), 0xCE: ("atom", 4), 0xCF: ("atom", 8),
+    0xD0: ("atom", 1), 0xD1: ("atom", 2), 0xD2: ("atom", 4), 0xD3: ("atom", 8),
+    0xD4: ("ext", 0), 0xD5: ("ext", 0), 0xD6: ("ext", 0), 0xD7: ("ext", 0), 0xD8: ("ext", 0),
+    0xD9: ("str", 1), 0xDA: ("str", 2), 0xDB: ("str", 4),
+    0xDC: ("array", 2), 0xDD: ("array", 4), 0xDE: ("map", 2), 0xDF: ("map", 4),
+}
+
+
+def scan(data: bytes, max_objects: int = MAX_OBJECTS, max_depth: int = MAX_DEPTH) -> None:
+    """Walk a msgpack message's headers without building anything and refuse it unless it is one
+    object of at most ``max_objects`` objects nested at most ``max_depth`` deep, with string map keys
+    and no extension type; the work is bounded by ``max_objects``, whatever the message's size."""
+    n, pos, objects = len(data), 0, 0
+    # per open container: items left, and whether the next item is a map key (maps alternate key, value)
+    stack: list[list] = []
+    while True:
+        if pos >= n:
+            raise ProtocolError("malformed", "not a msgpack message (truncated)")
+        objects += 1
+        if objects > max_objects:
+            raise ProtocolError("too_complex", f"more than {max_objects} msgpack objects in one message")
+        b = data[pos]
+        is_key = bool(stack) and stack[-1][1] and stack[-1][0] % 2 == 0
+        if b <= 0x7F or b >= 0xE0:
+            kind, size, pos = "atom", 0, pos + 1
+        elif b <= 0x8F:
+            kind, size, pos = "map", b & 0x0F, pos + 1
+        elif b <= 0x9F:
+            kind, size, pos = "array", b & 0x0F, pos + 1
+        elif b <= 0xBF:
+            kind, size, pos = "str", b & 0x1F, pos + 1
+        else:
+            kind, width = _HEADERS.get(b, ("bad", 0))
+            if kind == "bad":
+                raise ProtocolError("malformed", f"not a msgpack message (byte 0x{b:02x} at {pos})")
+            if kind == "ext":
+                at = pos + {0xC7: 2, 0xC8: 3, 0xC9: 5}.get(b, 1)  # the type byte follows the size field
+                code = data[at] - 256 * (data[at] > 127) if at < n else "?"
+                raise ProtocolError("malformed", f"msgpack extension types are not accepted (type {code})")
+            if kind == "atom":
+                size, pos = 0, pos + 1 + width
+            else:
+                if pos + 1 + width > n:
+                    raise ProtocolError("malformed", "not a msgpack message (truncated)")
+                size, pos = int.from_bytes(data[pos + 1:pos + 1 + width], "big"), pos + 1 + width
+        if is_key and kind != "str":
+            raise ProtocolError("malformed", "map keys must be strings")
+        if kind in ("str", "bytes"):
+            pos += size
+        if pos > n:
+            raise ProtocolError("malformed", "not a msgpack message (truncated)")
+        if stack:
+            stack[-1][0] -= 1
+        if kind in ("map", "array") and size:
+            if len(stack) >= max_depth:
+                raise ProtocolError("too_complex", f"nested deeper than {max_depth} levels")
+            if size > max_objects:
+                raise ProtocolError("too_complex", f"a container of {size} items is over the cap of {max_objects}")
+            stack.append([2 * size if kind == "map" else size, kind == "map"])
+        while stack and stack[-1][0] == 0:
+            stack.pop()
+        if not stack:
+            break
+    if pos != n:
+        raise ProtocolError("malformed", f"not a msgpack message ({n - pos} bytes after its end)")
+
+
 def pack(msg: Mapping[str, Any]) -> bytes:
     return msgpack.packb(msg, use_bin_type=True)
 
@@ -124,7 +207,8 @@ def error(code: str, text: str, session_id: str | None = None, request_id: int |
     return message("error", session_id, request_id, code=err.code, message=err.message)
 
 
-def unpack(data: Any, max_bytes: int = MAX_MESSAGE_BYTES) -> dict:
+def unpack(data: Any, max_bytes: int = MAX_MESSAGE_BYTES, max_objects: int = MAX_OBJECTS,
+           max_depth: int = MAX_DEPTH) -> dict:
     """Bytes from the network → a message map with a valid envelope, or ProtocolError."""
     if isinstance(data, str):
         raise ProtocolError("malformed", "text frames are not accepted; send msgpack as a binary frame")
@@ -132,9 +216,11 @@ def unpack(data: Any, max_bytes: int = MAX_MESSAGE_BYTES) -> dict:
         raise ProtocolError("malformed", "expected bytes")
     if len(data) > max_bytes:
         raise ProtocolError("too_large", f"message of {len(data)} bytes is over the cap of {max_bytes}")
+    data = bytes(data)
+    scan(data, max_objects, max_depth)
     try:
-        msg = msgpack.unpackb(bytes(data), raw=False, strict_map_key=True, ext_hook=_refuse_ext,
-                              use_list=True)
+        msg = msgpack.unpackb(data, raw=False, strict_map_key=True, ext_hook=_refuse_ext, use_list=True,
+                              max_array_len=max_objects, max_map_len=max_objects, max_ext_len=0)
     except ProtocolError:
         raise
     except Exception as err:  # msgpack raises several types (ExtraData, FormatError, ValueError, ...)
@@ -153,8 +239,8 @@ def unpack(data: Any, max_bytes: int = MAX_MESSAGE_BYTES) -> dict:
     sid, rid = msg.get("session_id"), msg.get("request_id")
     if sid is not None and (not isinstance(sid, str) or len(sid) > 128):
         raise ProtocolError("bad_envelope", "session_id must be a string of at most 128 characters or nil")
-    if rid is not None and (not isinstance(rid, int) or isinstance(rid, bool)):
-        raise ProtocolError("bad_envelope", "request_id must be an integer or nil")
+    if rid is not None and (not isinstance(rid, int) or isinstance(rid, bool) or not 0 <= rid < 2**63):
+        raise ProtocolError("bad_envelope", "request_id must be an integer in [0, 2**63) or nil")
     return msg
 
 

@@ -4,9 +4,49 @@ from __future__ import annotations
 
 import argparse
 import os
+import socket
+import sys
+
+
+def bind(host: str, port: int) -> socket.socket:
+    """The listening address, bound before the model loads so a busy port fails at once and clearly."""
+    family, kind, proto, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(addr)
+    except OSError:
+        sock.close()
+        raise
+    return sock
+
+
+def _tls(cert: str | None, key: str | None):
+    if not cert and not key:
+        return None
+    if not (cert and key):
+        raise ValueError("--tls-cert and --tls-key go together")
+    import ssl
+
+    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+    ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+    ctx.load_cert_chain(cert, key)
+    return ctx
 
 
 def _run(args: argparse.Namespace) -> int:
+    try:
+        ssl_context = _tls(args.tls_cert, args.tls_key)
+    except (ValueError, OSError) as err:  # ssl.SSLError is an OSError
+        print(f"mamba-policy serve: cannot use the TLS certificate: {err}", file=sys.stderr)
+        return 2
+    try:
+        sock = bind(args.host, args.port)
+    except OSError as err:
+        print(f"mamba-policy serve: cannot listen on {args.host}:{args.port}: {err.strerror or err}",
+              file=sys.stderr)
+        return 2
+
     import asyncio
     import json
     import logging
@@ -24,18 +64,26 @@ def _run(args: argparse.Namespace) -> int:
     meta = json.loads((Path(args.checkpoint) / "config.json").read_text())
     control_hz = args.control_hz if args.control_hz is not None else meta.get("control_hz")
     token = args.token or os.environ.get("MAMBA_POLICY_TOKEN") or None
+    # the sampler is built and one chunk run here (the warm-up), before the socket accepts anyone
     service = PolicyService(policy, backend=args.inference, precision=args.precision, threads=args.threads,
-                            checkpoint=args.checkpoint, token=token, control_hz=control_hz)
-    server = PolicyServer(service, args.host, args.port)
+                            checkpoint=args.checkpoint, token=token, control_hz=control_hz,
+                            rate_limit=args.rate_limit, burst=args.burst)
+    server = PolicyServer(service, args.host, args.port, max_connections=args.max_connections,
+                          ssl_context=ssl_context, allow_origins=args.allow_origin, sock=sock)
 
     def ready(port: int) -> None:
-        print(f"serving {args.checkpoint} on ws://{args.host}:{port} (health: http://{args.host}:{port}/healthz)",
-              flush=True)
+        scheme = "https" if ssl_context else "http"
+        print(f"serving {args.checkpoint} on {server.url} after a {service.info['warmup_ms']:.0f} ms warm-up "
+              f"(health: {scheme}://{args.host}:{port}/healthz)", flush=True)
 
     try:
         asyncio.run(server.serve(ready))
     except KeyboardInterrupt:
         pass
+    except OSError as err:  # the port was taken between the bind and listening
+        print(f"mamba-policy serve: cannot listen on {args.host}:{args.port}: {err.strerror or err}",
+              file=sys.stderr)
+        return 2
     finally:
         service.close()
     return 0
@@ -61,4 +109,14 @@ def add_cli(sub) -> None:
     p.add_argument("--token", help="shared secret every client must send in its hello")
     p.add_argument("--control-hz", type=float,
                    help="control rate announced to robots (default: the checkpoint's control_hz, if any)")
+    p.add_argument("--max-connections", type=int, default=64, metavar="N",
+                   help="open connections at most; one more is refused with too_many_connections (default 64)")
+    p.add_argument("--rate-limit", type=float, default=500.0, metavar="PER_S",
+                   help="messages a second per connection; more are answered rate_limited (default 500)")
+    p.add_argument("--burst", type=int, default=500, help="messages a connection may save up (default 500)")
+    p.add_argument("--tls-cert", metavar="PEM", help="serve wss:// with this certificate (chain) ...")
+    p.add_argument("--tls-key", metavar="PEM", help="... and its private key")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="a browser Origin to accept (repeatable); by default any request with an Origin header "
+                        "is refused, clients without one (robots) are accepted")
     p.set_defaults(func=_run)

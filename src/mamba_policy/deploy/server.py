@@ -4,8 +4,10 @@
 of it reaches the model and runs inference on one worker thread. Each session keeps its own observation
 history; while a session's request waits for the worker a newer one replaces it (the old one is answered
 ``superseded``), so a robot never gets a chunk computed from an observation it has already replaced.
-:class:`PolicyServer` puts the service on a websocket (plus ``GET /healthz``); :class:`InProcessClient` calls
-it directly with the robot client's interface.
+A session belongs to the connection whose hello created it: the server issues its id and a resume token,
+and only that token moves it to another connection. :class:`PolicyServer` puts the service on a websocket
+(plus ``GET /healthz``) with a connection cap, a bounded outbound queue per connection, optional TLS and an
+Origin allow-list; :class:`InProcessClient` calls the service directly with the robot client's interface.
 """
 
 from __future__ import annotations
@@ -13,15 +15,20 @@ from __future__ import annotations
 import asyncio
 import hashlib
 import hmac
+import ipaddress
 import json
 import logging
+import math
 import queue
+import secrets
+import socket
+import ssl
 import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 import torch
@@ -31,6 +38,25 @@ from .background import BackgroundServer
 from .client import ClientBase
 
 log = logging.getLogger("mamba_policy.serve")
+
+# Before a successful hello a connection is anyone: its messages are small, simple and few.
+PRE_HELLO_BYTES = 64 * 2**10
+PRE_HELLO_OBJECTS = 256
+PRE_HELLO_MESSAGES = 16
+# An observation is refused when a value lies more than this many training ranges outside the range
+# (in normalised units the range is [-1, 1], so accepted is [-1 - 2·margin, 1 + 2·margin]).
+RANGE_MARGIN = 1.0
+# close codes (RFC 6455): 1008 policy violation (slow reader, flooding), 1013 try again later (full)
+CLOSE_POLICY, CLOSE_FULL = 1008, 1013
+
+
+def is_loopback(host: str | None) -> bool:
+    if host in ("localhost", "127.0.0.1", "::1"):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except (TypeError, ValueError):
+        return False
 
 
 def checkpoint_sha256(directory: str | Path) -> str:
@@ -68,21 +94,29 @@ def preprocessing_info(config, crop: Any = None, camera: dict | None = None) -> 
     return info
 
 
-@dataclass
 class Session:
-    id: str
-    n_obs_steps: int
-    history: OrderedDict = field(default_factory=OrderedDict)  # tick → {key: (…) array}
-    generator: torch.Generator = field(default_factory=torch.Generator)
-    requests: int = 0
-    last_request_id: int = -1
+    """One robot's state; ``owner`` is the connection it belongs to (None while it waits to be resumed)."""
+
+    def __init__(self, n_obs_steps: int, owner: "Connection | None") -> None:
+        self.id = secrets.token_hex(8)
+        self.resume_token = secrets.token_urlsafe(24)
+        self.n_obs_steps = n_obs_steps
+        self.owner = owner
+        self.detached_at: float | None = None
+        self.history: OrderedDict = OrderedDict()  # tick → {key: (…) array}
+        self.generator = torch.Generator()
+        self.generator.seed()
+        self.lock = threading.Lock()  # the worker reads the history while the loop may reset it
+        self.requests = 0
+        self.last_request_id = -1
 
     def reset(self, seed: int | None) -> None:
-        self.history.clear()
-        if seed is None:
-            self.generator.seed()
-        else:
-            self.generator.manual_seed(int(seed))
+        with self.lock:
+            self.history.clear()
+            if seed is None:
+                self.generator.seed()
+            else:
+                self.generator.manual_seed(int(seed))
 
     def observe(self, obs: dict[str, np.ndarray], step: int) -> dict[str, np.ndarray]:
         """Add the request's steps (the newest is ``step``) and return the model's To steps, the oldest
@@ -100,11 +134,33 @@ class Session:
 
 
 class Connection:
-    """Where replies of one client go; ``send`` must be callable from any thread."""
+    """One client: where its replies go (``send``, callable from any thread), how it is closed
+    (``close(code, reason)``), its session and its message budget (a token bucket)."""
 
-    def __init__(self, send: Callable[[dict], None]) -> None:
-        self.send = send
+    def __init__(self, send: Callable[[dict], None], close: Callable[[int, str], None] | None = None,
+                 rate: float = math.inf, burst: int = 1) -> None:
+        self.send, self.close = send, close or (lambda code, reason: None)
         self.session: Session | None = None
+        self.authorized = False  # a hello passed the token check
+        self.last_request_id = -1
+        self.messages = 0
+        self.rate, self.burst = float(rate), max(1, int(burst))
+        self._tokens, self._t = float(self.burst), time.monotonic()
+        self.limited_in_row = 0
+
+    def allow(self) -> bool:
+        """Take one message from the bucket (``rate`` a second, at most ``burst`` saved up)."""
+        if math.isinf(self.rate):
+            return True
+        now = time.monotonic()
+        self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate)
+        self._t = now
+        if self._tokens >= 1:
+            self._tokens -= 1
+            self.limited_in_row = 0
+            return True
+        self.limited_in_row += 1
+        return False
 
 
 @dataclass
@@ -121,18 +177,30 @@ class _Job:
 
 
 class PolicyService:
-    def __init__(self, policy, *, backend: str = "torch", precision: str = "fp32", threads: int | None = None,
+    """The model, its sessions and one inference worker; transport-independent (``handle`` + ``Connection``).
+
+    ``rate_limit`` (messages a second, ``burst`` saved up) applies to every connection; a session whose
+    connection was lost is kept ``resume_s`` seconds for a hello with its resume token. ``warmup`` runs one
+    full chunk on a dummy observation here, so a lazily compiled backend is ready before any client."""
+
+    def __init__(self, policy, backend: str = "torch", precision: str = "fp32", threads: int | None = None,
                  checkpoint: str | Path | None = None, token: str | None = None, control_hz: float | None = None,
-                 crop: Any = None, max_bytes: int = P.MAX_MESSAGE_BYTES) -> None:
+                 crop: Any = None, max_bytes: int = P.MAX_MESSAGE_BYTES, rate_limit: float = 500.0,
+                 burst: int = 500, resume_s: float = 60.0, max_detached: int = 64, warmup: bool = True) -> None:
         from .fast import make_sampler
 
         self.policy = policy.eval()
         self.sampler = make_sampler(policy, backend, precision, threads)
         c = policy.config
         self.config, self.token, self.max_bytes = c, token, max_bytes
+        self.rate_limit, self.burst, self.resume_s, self.max_detached = rate_limit, burst, resume_s, max_detached
+        # health details without a token: only where no token is set and nothing beyond this machine can ask
+        # (PolicyServer sets this from its address; an in-process service is this machine)
+        self.details_without_token = True
         channels = 6 if c.use_pc_color else 3
         self.spec = P.ObsSpec({"point_cloud": (c.num_points, channels), "agent_pos": (c.state_dim,)},
                               n_obs_steps=c.n_obs_steps, frame="world")
+        self._ranges = self._training_ranges()
         stats = policy.normalizer.stats("action")
         self.info = {
             "checkpoint_sha256": checkpoint_sha256(checkpoint) if checkpoint else None,
@@ -147,16 +215,24 @@ class PolicyService:
             "spacing": c.timestep_spacing,
             # infer may carry the actions the robot has committed to; they are inpainted into the chunk
             "inpainting": True,
+            "warmup_ms": None,
         }
         self.sessions: dict[str, Session] = {}
-        self.counts = {"requests": 0, "results": 0, "ignored_old_requests": 0, "inpainted": 0,
+        self.counts = {"requests": 0, "results": 0, "ignored_old_requests": 0, "inpainted": 0, "resumed": 0,
+                       "closed_slow_reader": 0, "closed_flooding": 0,
                        **{f"error_{code}": 0 for code in P.ERROR_CODES}}
         self._pending: OrderedDict[str, _Job] = OrderedDict()
         self._cv = threading.Condition()
         self._closed = False
         self._t0 = time.monotonic()
+        if warmup:
+            self.info["warmup_ms"] = round(self._warm_up(), 1)
         self._worker = threading.Thread(target=self._work, daemon=True, name="policy-worker")
         self._worker.start()
+
+    def connection(self, send: Callable[[dict], None], close: Callable[[int, str], None] | None = None) -> Connection:
+        """A new client of this service, with its rate limit."""
+        return Connection(send, close, self.rate_limit, self.burst)
 
     # ------------------------------------------------------------------ messages
 
@@ -165,55 +241,115 @@ class PolicyService:
         t_recv = time.perf_counter()
         sid = rid = None
         try:
-            msg = P.unpack(data, self.max_bytes)
+            conn.messages += 1
+            if not conn.allow():
+                if conn.limited_in_row > conn.burst:  # it ignores the errors: stop reading it
+                    self.counts["closed_flooding"] += 1
+                    conn.close(CLOSE_POLICY, "rate limit exceeded")
+                raise P.ProtocolError("rate_limited", f"over {self.rate_limit:g} messages a second "
+                                                      f"(burst {self.burst}); message dropped")
+            hello_done = conn.authorized
+            if not hello_done and conn.messages > PRE_HELLO_MESSAGES:
+                self.counts["closed_flooding"] += 1
+                conn.close(CLOSE_POLICY, "too many messages before a hello")
+                raise P.ProtocolError("hello_required", f"no successful hello in {PRE_HELLO_MESSAGES} messages")
+            if hello_done:
+                msg = P.unpack(data, self.max_bytes)
+            else:
+                msg = P.unpack(data, min(self.max_bytes, PRE_HELLO_BYTES), PRE_HELLO_OBJECTS)
             sid, rid = msg["session_id"], msg["request_id"]
-            self.counts["requests"] += 1
             kind = msg["type"]
+            if kind not in ("hello", "infer", "reset", "health"):
+                raise P.ProtocolError("unknown_type", f"a client may not send {kind!r} messages")
+            if rid is None:
+                raise P.ProtocolError("bad_envelope", f"{kind} needs an integer request_id")
+            if rid <= conn.last_request_id:
+                self.counts["ignored_old_requests"] += 1  # a duplicate or overtaken copy: answered once already
+                return None
+            conn.last_request_id = rid
+            self.counts["requests"] += 1
             if kind == "hello":
                 return conn.send(self._hello(msg, conn))
             if kind == "health":
-                return conn.send(P.message("health", sid, rid, **self.health()))
-            if kind not in ("infer", "reset"):
-                raise P.ProtocolError("unknown_type", f"a client may not send {kind!r} messages")
+                return conn.send(P.message("health", sid, rid, **self.health(self._details_for(conn))))
             session = conn.session
             if session is None or session.id != sid:
-                raise P.ProtocolError("hello_required", "send hello (with this session_id) first")
+                raise P.ProtocolError("hello_required", "send hello first and use the session_id its reply gives")
+            session.last_request_id = rid
             if kind == "reset":
                 seed = msg.get("seed")
-                if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool) or seed < 0):
-                    raise P.ProtocolError("bad_request", "seed must be a non-negative integer or nil")
+                if seed is not None and (not isinstance(seed, int) or isinstance(seed, bool) or not 0 <= seed < 2**63):
+                    raise P.ProtocolError("bad_request", "seed must be an integer in [0, 2**63) or nil")
                 session.reset(seed)
                 self._drop_pending(session.id)
                 return conn.send(P.message("reset", sid, rid))
-            if isinstance(rid, int) and rid <= session.last_request_id:
-                self.counts["ignored_old_requests"] += 1  # a duplicate or overtaken copy: answered once already
-                return None
-            session.last_request_id = rid if isinstance(rid, int) else session.last_request_id
             self._queue(self._infer_job(msg, conn, session, t_recv))
         except P.ProtocolError as err:
             self.counts[f"error_{err.code}"] += 1
-            conn.send(P.error(err.code, err.message, sid, rid))
+            conn.send(P.error(err.code, err.message, sid if isinstance(sid, str) else None,
+                              rid if isinstance(rid, int) else None))
+        except Exception as err:  # a check this side lacks: the log gets the traceback, the client one line
+            log.exception("refusing a message that broke a check")
+            self.counts["error_internal"] += 1
+            conn.send(P.error("internal", f"the server could not check this message ({type(err).__name__})",
+                              sid if isinstance(sid, str) else None, rid if isinstance(rid, int) else None))
+
+    def _details_for(self, conn: Connection) -> bool:
+        return conn.authorized if self.token is not None else self.details_without_token
 
     def _hello(self, msg: dict, conn: Connection) -> dict:
         token = msg.get("token")
         if self.token is not None and not (isinstance(token, str)
                                            and hmac.compare_digest(token.encode(), self.token.encode())):
             raise P.ProtocolError("unauthorized", "wrong or missing token")
-        sid = msg["session_id"]
-        if not sid:
-            raise P.ProtocolError("bad_envelope", "hello needs a session_id")
-        if conn.session is not None and conn.session.id != sid:
-            self.close_session(conn.session.id)
-        session = self.sessions.get(sid) or Session(sid, self.config.n_obs_steps)
-        session.reset(None)
-        self.sessions[sid] = conn.session = session
-        return P.message("hello", sid, msg["request_id"], **self.info)
+        sid, resume = msg["session_id"], msg.get("resume_token")
+        if sid is None:  # a new session; a connection holds one at a time
+            session = Session(self.config.n_obs_steps, conn)
+            if conn.session is not None:
+                self.close_session(conn.session.id)
+            self.sessions[session.id] = session
+        else:
+            session = self.sessions.get(sid)
+            if session is None or not (isinstance(resume, str)
+                                       and hmac.compare_digest(resume.encode(), session.resume_token.encode())):
+                raise P.ProtocolError("bad_resume", "session unknown here or wrong resume_token; send hello "
+                                                    "with a nil session_id for a new session")
+            if session.owner is not conn:  # the owner's link is gone (or half-open): the session moves here
+                if conn.session is not None:
+                    self.close_session(conn.session.id)
+                if session.owner is not None:
+                    session.owner.session = None
+                session.owner, session.detached_at = conn, None
+                self.counts["resumed"] += 1
+        conn.session, conn.authorized = session, True
+        conn.last_request_id = session.last_request_id = max(conn.last_request_id, session.last_request_id)
+        return P.message("hello", session.id, msg["request_id"], resume_token=session.resume_token, **self.info)
+
+    def disconnect(self, conn: Connection, clean: bool) -> None:
+        """The connection is gone: its session is closed after a clean close, kept for a resume otherwise."""
+        session, conn.session = conn.session, None
+        if session is None or session.owner is not conn:
+            return
+        if clean:
+            self.close_session(session.id)
+            return
+        session.owner, session.detached_at = None, time.monotonic()
+        self._drop_pending(session.id)
+        self._prune_detached()
+
+    def _prune_detached(self) -> None:
+        now = time.monotonic()
+        detached = sorted((s.detached_at, s.id) for s in list(self.sessions.values()) if s.owner is None)
+        for i, (at, sid) in enumerate(detached):
+            if now - at > self.resume_s or len(detached) - i > self.max_detached:
+                self.close_session(sid)
 
     def _infer_job(self, msg: dict, conn: Connection, session: Session, t_recv: float) -> _Job:
         step = msg.get("step")
-        if not isinstance(step, int) or isinstance(step, bool):
+        if not isinstance(step, int) or isinstance(step, bool) or not -2**62 < step < 2**62:
             raise P.ProtocolError("bad_request", "infer needs an integer step (the newest observation's tick)")
         obs = self.spec.check(msg.get("obs"), self.max_bytes)
+        self._check_range(obs)
         noise = msg.get("noise")
         if noise is not None:
             noise = P.decode_array(noise, "noise", self.max_bytes)
@@ -221,8 +357,36 @@ class PolicyService:
             if noise.dtype != np.float32 or noise.shape != shape:
                 raise P.ProtocolError("bad_shape", f"noise must be float32 of shape {shape}, got "
                                                    f"{noise.dtype.name} {noise.shape}")
+            if np.abs(noise).max(initial=0.0) > 100:
+                raise P.ProtocolError("out_of_range", "noise values must be standard normal draws (|x| <= 100)")
         return _Job(conn, session, msg["request_id"], obs, step, noise, self._check_prefix(msg.get("prefix")),
                     t_recv, (time.perf_counter() - t_recv) * 1e3)
+
+    def _training_ranges(self) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        """key → (scale, offset, min, max) of the normaliser, for the keys whose statistics fit the spec."""
+        out = {}
+        for key, tail in self.spec.shapes.items():
+            try:
+                st = self.policy.normalizer.stats(key)
+            except KeyError:
+                continue
+            scale, offset = (st[k].detach().cpu().double().numpy() for k in ("scale", "offset"))
+            if scale.shape == (tail[-1],):
+                out[key] = (scale, offset, st["min"].double().numpy(), st["max"].double().numpy())
+        return out
+
+    def _check_range(self, obs: dict[str, np.ndarray]) -> None:
+        """Refuse values far outside what the policy was trained on: their actions are meaningless (and
+        extreme ones overflow to NaN)."""
+        limit = 1.0 + 2.0 * RANGE_MARGIN
+        for key, (scale, offset, lo, hi) in self._ranges.items():
+            z = np.abs(obs[key].astype(np.float64) * scale + offset)
+            if (z > limit).any():
+                idx = np.unravel_index(int(np.argmax(z > limit)), z.shape)
+                d = idx[-1]
+                raise P.ProtocolError("out_of_range", f"{key}{list(map(int, idx))} = {float(obs[key][idx]):.4g} is "
+                                                      f"far outside the training range [{lo[d]:.4g}, {hi[d]:.4g}] "
+                                                      f"(more than {RANGE_MARGIN:g} range beyond it)")
 
     def _check_prefix(self, prefix: Any) -> tuple[int, np.ndarray] | None:
         """``{"start_step": tick, "actions": (k, Da) float32}`` → (tick, actions), checked; None if absent."""
@@ -232,27 +396,56 @@ class PolicyService:
         if not isinstance(prefix, dict) or set(prefix) != {"start_step", "actions"}:
             raise P.ProtocolError("bad_request", "prefix must be a map with exactly start_step and actions")
         start = prefix["start_step"]
-        if not isinstance(start, int) or isinstance(start, bool):
+        if not isinstance(start, int) or isinstance(start, bool) or not -2**62 < start < 2**62:
             raise P.ProtocolError("bad_request", "prefix start_step must be an integer tick")
         actions = P.decode_array(prefix["actions"], "prefix actions", self.max_bytes)
         if actions.dtype != np.float32 or actions.ndim != 2 or actions.shape[1] != c.action_dim \
                 or not 1 <= actions.shape[0] <= c.horizon:
             raise P.ProtocolError("bad_shape", f"prefix actions must be float32 (k, {c.action_dim}) with 1 <= k <= "
                                                f"{c.horizon}, got {actions.dtype.name} {actions.shape}")
+        a = self.policy.normalizer.stats("action")
+        lo, hi = a["min"].double().numpy(), a["max"].double().numpy()
+        span = np.maximum(hi - lo, 1.0)
+        if ((actions < lo - RANGE_MARGIN * span) | (actions > hi + RANGE_MARGIN * span)).any():
+            raise P.ProtocolError("out_of_range", "prefix actions lie far outside the demonstrations' action range")
         return start, actions  # decode_array refused NaN and inf
 
-    def health(self) -> dict:
+    def health(self, details: bool = True) -> dict:
+        """Liveness for anyone; uptime, sessions, counts and the checkpoint only for ``details``."""
+        if not details:
+            return {"status": "ok"}
         with self._cv:
             pending = len(self._pending)
-        return {"status": "ok", "uptime_s": round(time.monotonic() - self._t0, 3), "sessions": len(self.sessions),
-                "pending": pending, "counts": {k: v for k, v in self.counts.items() if v},
-                "checkpoint_sha256": self.info["checkpoint_sha256"]}
+        attached = sum(s.owner is not None for s in list(self.sessions.values()))
+        return {"status": "ok", "uptime_s": round(time.monotonic() - self._t0, 3), "sessions": attached,
+                "detached_sessions": len(self.sessions) - attached, "pending": pending,
+                "counts": {k: v for k, v in self.counts.items() if v},
+                "checkpoint_sha256": self.info["checkpoint_sha256"], "warmup_ms": self.info["warmup_ms"]}
 
     def close_session(self, session_id: str) -> None:
         self._drop_pending(session_id)
-        self.sessions.pop(session_id, None)
+        session = self.sessions.pop(session_id, None)
+        if session is not None and session.owner is not None and session.owner.session is session:
+            session.owner.session = None
 
     # ------------------------------------------------------------------ the worker
+
+    def _warm_up(self) -> float:
+        """One full chunk on an observation at the middle of the training range; its time in ms."""
+        c = self.config
+        batch = {}
+        for key, tail in self.spec.shapes.items():
+            a = np.zeros((1, c.n_obs_steps, *tail), np.float32)
+            if key in self._ranges:
+                _, _, lo, hi = self._ranges[key]
+                a[...] = ((lo + hi) / 2).astype(np.float32)
+            batch[key] = torch.from_numpy(a)
+        t = time.perf_counter()
+        with torch.inference_mode():
+            traj = self.sampler.predict_trajectory(batch, noise=torch.zeros((1, c.horizon, c.action_dim)))
+        if not torch.isfinite(traj).all():
+            raise ValueError("warm-up: the policy produced NaN or inf actions on a mid-range observation")
+        return (time.perf_counter() - t) * 1e3
 
     def _queue(self, job: _Job) -> None:
         with self._cv:
@@ -283,20 +476,26 @@ class PolicyService:
                 self.counts["error_internal"] += 1
                 reply = P.error("internal", f"inference failed: {type(err).__name__}", job.session.id,
                                 job.request_id)
-            job.conn.send(reply)
+            try:
+                job.conn.send(reply)
+            except Exception:  # the connection's loop is gone (server stopped)
+                log.debug("could not hand a reply to a closed connection", exc_info=True)
 
     @torch.inference_mode()
     def _run(self, job: _Job) -> dict:
         t_start = time.perf_counter()
         c = self.config
-        obs = job.session.observe(job.obs, job.step)
-        noise = (torch.from_numpy(job.noise.copy()) if job.noise is not None
-                 else torch.randn((c.horizon, c.action_dim), generator=job.session.generator))
+        with job.session.lock:
+            obs = job.session.observe(job.obs, job.step)
+            noise = (torch.from_numpy(job.noise.copy()) if job.noise is not None
+                     else torch.randn((c.horizon, c.action_dim), generator=job.session.generator))
         batch = {k: torch.from_numpy(v.astype(np.float32))[None] for k, v in obs.items()}
         known, mask = self._inpainting(job)
         traj = self.sampler.predict_trajectory(batch, noise=noise[None], known=known, mask=mask)
         t_done = time.perf_counter()
         actions = traj[0, c.n_obs_steps - 1:].cpu().numpy().astype(np.float32)
+        if not np.isfinite(actions).all():  # never hand a robot NaN or inf
+            raise FloatingPointError("the policy produced NaN or inf actions")
         job.session.requests += 1
         self.counts["results"] += 1
         timings = {"decode_ms": job.decode_ms, "queue_ms": (t_start - job.t_recv) * 1e3 - job.decode_ms,
@@ -311,6 +510,8 @@ class PolicyService:
         c = self.config
         start, actions = job.prefix
         first = start - (job.step - c.n_obs_steps + 1)
+        if abs(first) > 4 * c.horizon:
+            return None, None
         idx = np.arange(len(actions)) + first
         inside = (idx >= 0) & (idx < c.horizon)
         if not inside.any():
@@ -331,79 +532,160 @@ class PolicyService:
 class InProcessClient(ClientBase):
     """The robot client's interface on a service in this process: no socket, same bytes and checks."""
 
-    def __init__(self, service: PolicyService, session_id: str | None = None, token: str | None = None) -> None:
-        super().__init__(session_id, token)
+    def __init__(self, service: PolicyService, session_id: str | None = None, token: str | None = None,
+                 resume_token: str | None = None) -> None:
+        super().__init__(session_id, token, resume_token)
         self.service = service
         self._conn: Connection | None = None
 
     def _open(self, timeout: float) -> None:
+        self._close()
         self._inbox = queue.Queue()
+        self._stash = []
         inbox = self._inbox
-        self._conn = Connection(lambda msg: inbox.put((time.monotonic(), P.pack(msg))))
+
+        def close(code: int, reason: str) -> None:
+            self.connected = False
+            inbox.put(None)
+
+        self._conn = self.service.connection(lambda msg: inbox.put((time.monotonic(), P.pack(msg))), close)
         self.connected = True
 
     def _send_bytes(self, data: bytes) -> None:
-        if self._conn is None:
+        if self._conn is None or not self.connected:
             raise ConnectionError("not connected")
         self.service.handle(data, self._conn)
 
     def _close(self) -> None:
-        if self._conn is not None and self._conn.session is not None:
-            self.service.close_session(self._conn.session.id)
+        if self._conn is not None:
+            self.service.disconnect(self._conn, clean=True)
         self._conn = None
 
 
 class PolicyServer(BackgroundServer):
-    """The service on a websocket: binary msgpack messages on any path, ``GET /healthz`` as JSON."""
+    """The service on a websocket: binary msgpack messages on any path, ``GET /healthz`` as JSON.
 
-    def __init__(self, service: PolicyService, host: str = "127.0.0.1", port: int = 0) -> None:
+    ``max_connections`` caps open connections (one more is answered ``too_many_connections`` and closed
+    with 1013); each connection has at most ``outbound_queue`` replies waiting to be sent, and a client
+    that lets them pile up is closed with 1008. ``ssl_context`` serves wss://; ``allow_origins`` lists the
+    browser Origins accepted (clients that send no Origin, as robots do, always are). ``sock``: a socket
+    already bound (``serve`` binds before loading the model, so a busy port fails at once)."""
+
+    def __init__(self, service: PolicyService, host: str = "127.0.0.1", port: int = 0, *,
+                 max_connections: int = 64, outbound_queue: int = 64, ssl_context: ssl.SSLContext | None = None,
+                 allow_origins: Iterable[str] = (), sock: socket.socket | None = None) -> None:
         super().__init__()
         self.service, self.host, self.port = service, host, port
-        if host not in ("127.0.0.1", "localhost", "::1") and service.token is None:
+        self.max_connections, self.outbound_queue = int(max_connections), int(outbound_queue)
+        self.ssl_context, self.allow_origins, self.sock = ssl_context, list(allow_origins), sock
+        if sock is not None:
+            self.host, self.port = sock.getsockname()[:2]
+        service.details_without_token = is_loopback(self.host)
+        if not is_loopback(self.host) and service.token is None:
             log.warning("serving on %s without a token: anyone who can reach this port can drive the robot", host)
+        self.active = 0
         self._loop_thread = -1
 
     async def _handler(self, ws) -> None:
         loop = asyncio.get_running_loop()
+        if self.active >= self.max_connections:
+            self.service.counts["error_too_many_connections"] += 1
+            try:
+                await asyncio.wait_for(ws.send(P.pack(P.error(
+                    "too_many_connections", f"the server holds its maximum of {self.max_connections} connections; "
+                                            "try again later"))), 2.0)
+            finally:
+                await self._close(ws, CLOSE_FULL, "too many connections")
+            return
+        self.active += 1
+        out: asyncio.Queue[bytes] = asyncio.Queue()
+        writer = asyncio.create_task(self._writer(ws, out))
+        state = {"closing": False}
+
+        def close(code: int, reason: str) -> None:  # on the loop's thread
+            if not state["closing"]:
+                state["closing"] = True
+                writer.cancel()
+                loop.create_task(self._close(ws, code, reason))
+
+        def put(data: bytes) -> None:  # on the loop's thread
+            if state["closing"]:
+                return
+            if out.qsize() >= self.outbound_queue:
+                self.service.counts["closed_slow_reader"] += 1
+                log.warning("closing a connection that does not read its replies (%d waiting)", out.qsize())
+                close(CLOSE_POLICY, "outbound queue full: the client does not read its replies")
+                return
+            out.put_nowait(data)
 
         def send(msg: dict) -> None:
             data = P.pack(msg)
             if threading.get_ident() == self._loop_thread:
-                loop.create_task(self._safe_send(ws, data))
+                put(data)
             else:
-                asyncio.run_coroutine_threadsafe(self._safe_send(ws, data), loop)
+                loop.call_soon_threadsafe(put, data)
 
-        conn = Connection(send)
+        def close_from_any_thread(code: int, reason: str) -> None:
+            if threading.get_ident() == self._loop_thread:
+                close(code, reason)
+            else:
+                loop.call_soon_threadsafe(close, code, reason)
+
+        conn = self.service.connection(send, close_from_any_thread)
         try:
             async for data in ws:
+                authorized = conn.authorized
                 self.service.handle(data, conn)
+                if conn.authorized and not authorized:  # after the hello the full message size is allowed
+                    ws.protocol.max_message_size = 2 * self.service.max_bytes
         except Exception as err:  # a client that vanished mid-message
             log.info("connection ended: %s", err)
         finally:
-            if conn.session is not None:
-                self.service.close_session(conn.session.id)
+            self.active -= 1
+            writer.cancel()
+            self.service.disconnect(conn, clean=ws.close_code == 1000 and not state["closing"])
 
     @staticmethod
-    async def _safe_send(ws, data: bytes) -> None:
+    async def _writer(ws, out: asyncio.Queue) -> None:
         try:
-            await ws.send(data)
-        except Exception:  # the client is gone; its session is closed by the handler
+            while True:
+                await ws.send(await out.get())
+        except Exception:  # the client is gone; the handler closes its session
             pass
 
+    @staticmethod
+    async def _close(ws, code: int, reason: str) -> None:
+        """Close with ``code``; a peer that does not read the close frame is cut off after 2 s."""
+        try:
+            await asyncio.wait_for(ws.close(code, reason), 2.0)
+        except Exception:  # includes the timeout
+            pass
+        finally:
+            ws.transport.abort()
+
     def _health(self, connection, request):
-        if request.path.split("?")[0] == "/healthz":
-            return connection.respond(200, json.dumps(self.service.health()) + "\n")
-        return None
+        if request.path.split("?")[0] != "/healthz":
+            return None
+        svc = self.service
+        if svc.token is not None:
+            auth = request.headers.get("Authorization", "")
+            details = auth.startswith("Bearer ") and hmac.compare_digest(auth[7:].strip().encode(), svc.token.encode())
+        else:
+            details = svc.details_without_token
+        return connection.respond(200, json.dumps(svc.health(details)) + "\n")
 
     async def serve(self, ready: Callable[[int], None] | None = None) -> None:
         from websockets.asyncio.server import serve
 
         stop = self._serving()
         self._loop_thread = threading.get_ident()
-        async with serve(self._handler, self.host, self.port, process_request=self._health, compression=None,
-                         max_size=2 * self.service.max_bytes) as server:
+        where = {"sock": self.sock} if self.sock is not None else {"host": self.host, "port": self.port}
+        # until its hello succeeds a connection may send frames of PRE_HELLO_BYTES only (larger: close 1009)
+        async with serve(self._handler, **where, process_request=self._health, compression=None,
+                         max_size=PRE_HELLO_BYTES, ssl=self.ssl_context, origins=[None, *self.allow_origins],
+                         write_limit=2**16) as server:
             self.port = server.sockets[0].getsockname()[1]
-            log.info("serving %s on ws://%s:%d", self.service.info["policy"], self.host, self.port)
+            log.info("serving %s on %s", self.service.info["policy"], self.url)
             if ready:
                 ready(self.port)
             await stop.wait()
@@ -415,4 +697,5 @@ class PolicyServer(BackgroundServer):
 
     @property
     def url(self) -> str:
-        return f"ws://{self.host}:{self.port}"
+        host = f"[{self.host}]" if ":" in str(self.host) else self.host
+        return f"{'wss' if self.ssl_context else 'ws'}://{host}:{self.port}"
