@@ -110,6 +110,7 @@ def test_recorder_writes_each_episode_and_rebuild_clouds_uses_a_new_crop(tmp_pat
     rec.add(frames[0], [9, 9], [9], timestamp=0.0)
     rec.discard_episode()
     assert rec.end_episode() is None
+    rec.close()  # the writer commits in the background: wait for it before reading
     from mamba_policy.data.replay_buffer import ReplayBuffer
 
     buf = ReplayBuffer.load(tmp_path / "rec.zarr")

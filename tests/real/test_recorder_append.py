@@ -25,10 +25,12 @@ def _episodes(n: int, seed: int = 0, lengths=(7, 130, 5, 64)):
 
 
 def _record(rec: Recorder, episodes) -> None:
-    for ep in episodes:
-        for t in range(len(ep["depth"])):
-            rec.add(ep["depth"][t], ep["state"][t], ep["action"][t], ep["timestamp"][t])
-        rec.end_episode()
+    """Record `episodes` and close: the writer has committed everything when this returns."""
+    with rec:
+        for ep in episodes:
+            for t in range(len(ep["depth"])):
+                rec.add(ep["depth"][t], ep["state"][t], ep["action"][t], ep["timestamp"][t])
+            rec.end_episode()
 
 
 def test_appending_episodes_gives_the_dataset_written_at_once(tmp_path):
@@ -86,12 +88,13 @@ def test_an_episode_unlike_the_recording_is_refused_before_anything_is_written(t
     cam, (ep,) = _cam(), _episodes(1)
     path = tmp_path / "rec.zarr"
     _record(Recorder(path, cam), [ep])
-    rec = Recorder(path, cam, resume=True)
-    for t in range(3):
-        rec.add(ep["depth"][t], ep["state"][t], ep["action"][t], ep["timestamp"][t],
-                rgb=np.zeros((48, 64, 3), np.uint8))
-    with pytest.raises(RealDataError, match="every episode needs rgb"):
-        rec.end_episode()
+    with Recorder(path, cam, resume=True) as rec:  # refused at the first frame, on the control thread
+        with pytest.raises(RealDataError, match="episode 1, frame 0: .*every episode needs rgb"):
+            rec.add(ep["depth"][0], ep["state"][0], ep["action"][0], ep["timestamp"][0],
+                    rgb=np.zeros((48, 64, 3), np.uint8))
+        with pytest.raises(RealDataError, match="episode 1, frame 0: state has 3 values, the recording's have 2"):
+            rec.add(ep["depth"][0], [1, 2, 3], ep["action"][0], ep["timestamp"][0])
+        assert rec.steps_in_episode == 0 and rec.end_episode() is None
     root = zarr.open_group(str(path), mode="r")
     assert all(arr.shape[0] == len(ep["depth"]) for _, arr in root["data"].arrays())  # nothing grew
     assert ReplayBuffer.load(path).n_episodes == 1

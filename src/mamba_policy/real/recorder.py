@@ -3,13 +3,23 @@
 
 Beside the clouds a dataset keeps what they were made from: ``data/depth`` (raw uint16), ``data/extrinsics``
 (``T_base_cam`` per step), ``data/timestamp``, optional ``data/rgb``, and the attributes ``camera_config`` and
-``camera_config_hash``. Every write goes through `write_zarr`: a temporary directory renamed into place,
-so a failed import or an interrupted recording never leaves a partial dataset.
+``camera_config_hash``. Every write is atomic: `write_zarr` and a recording's first episode go to a
+temporary directory renamed into place, and later episodes are committed by one metadata write, so a failed
+import or an interrupted recording never leaves a partial dataset.
 """
 
 from __future__ import annotations
 
+import collections
+import dataclasses
+import math
 import os
+import shutil
+import sys
+import threading
+import time
+import warnings
+import weakref
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -21,19 +31,22 @@ from .cloud import depth_to_cloud
 from .errors import EmptyCropError, RealDataError, WrongEncodingError
 
 
+def frame_cloud(camera: CameraConfig, depth: np.ndarray, T_base_cam: np.ndarray | None = None,
+                rgb: np.ndarray | None = None, where: str = "frame") -> np.ndarray:
+    """One depth frame's cloud (P, 3|6); an empty crop is an error naming `where`, not a zero cloud."""
+    cloud = depth_to_cloud(depth, camera, T_base_cam=T_base_cam, rgb=rgb, warn=False)
+    if cloud.num_cropped == 0:
+        raise EmptyCropError(
+            f"{where}: no point inside the crop box {camera.crop.to_list() if camera.crop else None} "
+            f"({cloud.num_valid} valid depth pixels): check the crop and T_base_cam")
+    return cloud.points
+
+
 def episode_clouds(camera: CameraConfig, depth: np.ndarray, extrinsics: np.ndarray | None = None,
                    rgb: np.ndarray | None = None, where: str = "episode") -> np.ndarray:
     """Clouds (L, P, 3|6) of one episode's depth frames; an empty crop names the frame."""
-    out = []
-    for t in range(len(depth)):
-        cloud = depth_to_cloud(depth[t], camera, T_base_cam=None if extrinsics is None else extrinsics[t],
-                               rgb=None if rgb is None else rgb[t], warn=False)
-        if cloud.num_cropped == 0:
-            raise EmptyCropError(
-                f"{where}, frame {t}: no point inside the crop box {camera.crop.to_list() if camera.crop else None} "
-                f"({cloud.num_valid} valid depth pixels): check the crop and T_base_cam")
-        out.append(cloud.points)
-    return np.stack(out)
+    return np.stack([frame_cloud(camera, depth[t], None if extrinsics is None else extrinsics[t],
+                                 None if rgb is None else rgb[t], f"{where}, frame {t}") for t in range(len(depth))])
 
 
 def episode_columns(ep: Mapping[str, np.ndarray], camera: CameraConfig, i: int, use_rgb: bool
@@ -125,84 +138,575 @@ def write_dataset(out: str | os.PathLike, episodes: Sequence[Mapping[str, np.nda
     if not keep_depth:
         data.pop("depth")
     ends = np.cumsum([len(e["depth"]) for e in episodes])
-    meta = {
-        "format": FORMAT, "frame": "base", "num_points": camera.num_points,
-        "point_cloud_channels": "xyzrgb" if use_rgb else "xyz", "fps": camera.fps,
-        "crop_box": camera.crop.to_list() if camera.crop is not None else None,
-        **camera.attrs(), "episode_lengths": [int(len(e["depth"])) for e in episodes], **dict(attrs or {}),
-    }
+    meta = dataset_meta(camera, use_rgb, [int(len(e["depth"])) for e in episodes], attrs)
     return write_zarr(target, data, ends, meta, overwrite=overwrite)
 
 
-class Recorder:
-    """Records demonstrations step by step: ``add(depth, state, action, timestamp[, rgb])`` per control
-    step, ``end_episode()`` after each demo (``discard_episode()`` drops a failed one).
+def dataset_meta(camera: CameraConfig, use_rgb: bool, lengths: Sequence[int],
+                 attrs: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The attributes of a recorded dataset: one place, so a recording and an import describe data alike."""
+    return {
+        "format": FORMAT, "frame": "base", "num_points": camera.num_points,
+        "point_cloud_channels": "xyzrgb" if use_rgb else "xyz", "fps": camera.fps,
+        "crop_box": camera.crop.to_list() if camera.crop is not None else None,
+        **camera.attrs(), "episode_lengths": [int(n) for n in lengths], **dict(attrs or {}),
+    }
 
-    The first ``end_episode()`` writes the dataset atomically; each later one appends its episode in place
-    (:func:`append_episode`), so a crash loses at most the episode in progress, and neither memory nor the
-    time of a write grows with the number of episodes: only the episode in progress is held (about 0.8 MB
-    per 848x480 frame). ``resume=True`` adds episodes to an existing recording made with the same camera.
+
+class RecorderError(RealDataError):
+    """The Recorder's background writer could not save an episode (raised on the control thread's next call)."""
+
+
+class RecorderFullError(RecorderError):
+    """``add`` found the writer's queue full for longer than ``block_timeout``: the frame was not recorded."""
+
+
+_CHUNK_BYTES = 1 << 20  # a recording's chunks hold at most ~1 MiB of one array: one 848x480 depth frame each
+_ENDS_CHUNK = 1024  # episode ends share one chunk file, so the commit rewrites one small file
+_GROW_STEPS = 256  # how far ahead of the written steps a write handle reaches (the metadata on disk does not)
+
+
+def _chunk_steps(step_shape: tuple[int, ...], dtype: np.dtype) -> int:
+    """Steps per chunk: the writer holds one chunk of each array, so a frame-sized array gets one step."""
+    from ..data.replay_buffer import CHUNK_STEPS
+
+    step_bytes = max(1, int(np.prod(step_shape, dtype=np.int64)) * np.dtype(dtype).itemsize)
+    return int(min(CHUNK_STEPS, max(1, _CHUNK_BYTES // step_bytes)))
+
+
+def _write_handle(arr: Any, steps: int) -> Any:
+    """The same array on disk as seen with `steps` steps, without writing its metadata: chunks past the
+    stored shape are written through it and stay invisible to readers until a resize commits them."""
+    import zarr
+    from zarr.core.array import AsyncArray
+
+    meta = dataclasses.replace(arr.metadata, shape=(steps, *arr.shape[1:]))
+    return zarr.Array(AsyncArray(meta, arr.store_path, dataclasses.replace(arr.config, write_empty_chunks=True)))
+
+
+class _Column:
+    """One ``data/`` array being extended: it buffers one chunk (chunk-sized writes never read back a
+    chunk) and writes through a handle longer than the array, so nothing shows until the commit."""
+
+    def __init__(self, arr: Any) -> None:
+        self.arr, self.chunk = arr, int(arr.chunks[0])
+        self.buf: np.ndarray | None = None
+        self.buf_start = self.count = 0
+        self._handle: Any = None
+
+    def _writer(self, end: int) -> Any:
+        if self._handle is None or self._handle.shape[0] < end:
+            reach = -(-(end + _GROW_STEPS) // self.chunk) * self.chunk
+            self._handle = _write_handle(self.arr, reach)
+        return self._handle
+
+    def put(self, index: int, value: np.ndarray) -> None:
+        if self.chunk == 1:  # a frame: written from the queued array itself, no copy
+            self._writer(index + 1)[index:index + 1] = value[None]
+            return
+        if self.count and index != self.buf_start + self.count:
+            self.flush()
+        if not self.count:
+            if self.buf is None:
+                self.buf = np.empty((self.chunk, *self.arr.shape[1:]), self.arr.dtype)
+            self.buf_start = index
+        self.buf[self.count] = value
+        self.count += 1
+        if (index + 1) % self.chunk == 0:
+            self.flush()
+
+    def flush(self) -> None:
+        if self.count:
+            start, end = self.buf_start, self.buf_start + self.count
+            self._writer(end)[start:end] = self.buf[:self.count]
+        self.count = 0
+
+    def drop(self) -> None:
+        self.count = 0
+
+    def commit(self, steps: int) -> None:
+        """Make the array `steps` long: one metadata write (chunks past it, if it shrinks, are deleted)."""
+        self.flush()
+        if self.arr.shape[0] != steps:
+            self.arr.resize((steps, *self.arr.shape[1:]))
+        self._handle = None
+
+
+@dataclasses.dataclass
+class _Item:
+    kind: str  # "frame", "end", "discard" or "stop"
+    token: int = -1  # which episode attempt (the control thread's count)
+    frame: int = -1
+    step: dict[str, Any] | None = None
+    dropped: int = 0
+
+
+class _Channel:
+    """A FIFO where only frames count against the bound (an end or discard marker never waits), and a
+    frame counts until the writer is done with it: `held` is the number of frames in memory."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.items: collections.deque[_Item] = collections.deque()
+        self.cond = threading.Condition()
+        self.held = self.peak = self.unfinished = 0
+
+    def put(self, item: _Item, timeout: float | None = None) -> bool:
+        with self.cond:
+            if item.kind == "frame":
+                if self.held >= self.capacity and (timeout == 0 or not self.cond.wait_for(
+                        lambda: self.held < self.capacity, timeout)):
+                    return False
+                self.held += 1
+                self.peak = max(self.peak, self.held)
+            self.items.append(item)
+            self.unfinished += 1
+            self.cond.notify_all()
+            return True
+
+    def get(self, timeout: float) -> _Item | None:
+        with self.cond:
+            if not self.cond.wait_for(lambda: self.items, timeout):
+                return None
+            return self.items.popleft()
+
+    def done(self, item: _Item) -> None:
+        with self.cond:
+            self.unfinished -= 1
+            self.held -= item.kind == "frame"
+            self.cond.notify_all()
+
+    def join(self, timeout: float | None) -> bool:
+        with self.cond:
+            return self.cond.wait_for(lambda: self.unfinished == 0, timeout)
+
+
+class _Writer:
+    """The Recorder's background half: clouds, chunk writes and commits, one item at a time. It holds no
+    reference to the Recorder, so a recorder dropped without ``close()`` is collected (and then joined)."""
+
+    def __init__(self, out: Path, camera: CameraConfig, attrs: dict[str, Any], overwrite: bool, resume: bool,
+                 channel: _Channel) -> None:
+        self.out, self.camera, self.attrs, self.overwrite, self.channel = out, camera, attrs, overwrite, channel
+        self.on_disk = resume and out.exists()  # episodes are appended to `out` (else the first creates it)
+        self.lock = threading.Lock()
+        self.errors: list[tuple[int, RecorderError]] = []  # (token, error) until the control thread takes them
+        self.saved = 0  # episodes committed on disk
+        self.steps = 0  # steps committed on disk
+        self.lengths: list[int] = []
+        self.dropped: list[int] = []
+        self.root: Any = None
+        self.tmp: Path | None = None  # the first episode's directory, renamed into place at its commit
+        self.cols: dict[str, _Column] = {}
+        self.ends: _Column | None = None
+        self.token: int | None = None  # the episode being written
+        self.count = 0
+        self.failed: set[int] = set()
+        if self.on_disk:
+            self._open()
+
+    # -- the loop ----------------------------------------------------------------------------------------
+    def run(self) -> None:
+        main = threading.main_thread()
+        while True:
+            item = self.channel.get(timeout=0.2)
+            if item is None:
+                if not main.is_alive():  # the program is ending: everything queued has been written
+                    break
+                continue
+            try:
+                if item.kind == "stop":
+                    break
+                self._handle(item)
+            except BaseException as err:  # noqa: BLE001 - every failure goes to the control thread
+                self._fail(item, err)
+            finally:
+                self.channel.done(item)
+                item = None  # no frame stays referenced while waiting
+        self._release()
+        with self.lock:
+            left = [e for _, e in self.errors]
+        for err in left:  # nobody will call again: say it rather than lose it
+            print(f"mamba_policy.real.Recorder: {err}", file=sys.stderr)
+
+    def _handle(self, item: _Item) -> None:
+        if item.token in self.failed:
+            if item.kind != "frame":
+                self.failed.discard(item.token)
+            return
+        if item.kind == "frame":
+            self._frame(item)
+        elif item.kind == "end":
+            self._commit(item)
+        elif item.kind == "discard" and item.token == self.token:
+            self._abandon()
+
+    def _frame(self, item: _Item) -> None:
+        step = item.step
+        if item.token != self.token:
+            self.token, self.count = item.token, 0
+        where = f"{self.out}: episode {self.saved}, frame {item.frame}"
+        ext = self.camera.extrinsics if step["extrinsics"] is None else step["extrinsics"]
+        cols = {"point_cloud": frame_cloud(self.camera, step["depth"], ext, step.get("rgb"), where),
+                "extrinsics": ext, **{k: v for k, v in step.items() if k != "extrinsics"}}
+        if self.root is None:
+            self._open(cols)
+        if sorted(cols) != sorted(self.cols):
+            raise RealDataError(f"{where}: the dataset stores {', '.join(sorted(self.cols))}; the frame has "
+                                f"{', '.join(sorted(cols))}")
+        index = self.steps + self.count
+        for name, col in self.cols.items():
+            col.put(index, np.asarray(cols[name]))
+        self.count += 1
+
+    def _commit(self, item: _Item) -> None:
+        if item.token != self.token or not self.count:
+            return
+        n = self.steps + self.count
+        for col in self.cols.values():
+            col.commit(n)  # the data first: a kill here leaves a tail that readers skip
+        lengths, dropped = [*self.lengths, self.count], [*self.dropped, item.dropped]
+        self.ends.put(self.saved, np.int64(n))
+        self.ends.commit(self.saved + 1)  # the commit: one metadata write
+        from ..data.replay_buffer import _jsonable
+
+        if self.tmp is not None:
+            self.root.attrs.update(_jsonable(dataset_meta(self.camera, "rgb" in self.cols, lengths, {
+                **self.attrs, "dropped_frames": dropped})))
+            from ..data.replay_buffer import check_replaceable
+            from ..fileio import replace_dir
+
+            try:
+                check_replaceable(self.out, self.overwrite)  # something may have appeared there since
+            except ValueError as err:  # keep the episode where the user can find it
+                kept = self.out.with_name(f"{self.out.name}.unsaved-{os.getpid()}-{time.time_ns() % 10**9}")
+                os.replace(self.tmp, kept)
+                self.tmp, self.root, self.cols, self.ends = None, None, {}, None
+                raise RealDataError(f"{self.out}: episode 0 was not put in place: {err}; it is kept, complete, "
+                                    f"at {kept}") from err
+            replace_dir(self.tmp, self.out)
+            self.tmp, self.root, self.cols, self.ends = None, None, {}, None  # reopened at the target
+            self.on_disk = True
+        else:
+            self.root.attrs.update({"episode_lengths": lengths, "dropped_frames": dropped})
+        with self.lock:
+            self.saved, self.steps = self.saved + 1, n
+        self.lengths, self.dropped, self.token, self.count = lengths, dropped, None, 0
+
+    def _abandon(self) -> None:
+        """Forget the episode being written: its chunks past the committed end are never shown."""
+        for col in self.cols.values():
+            col.drop()
+        if self.tmp is not None:
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            self.tmp, self.root, self.cols, self.ends = None, None, {}, None
+        self.token, self.count = None, 0
+
+    def _fail(self, item: _Item, err: BaseException) -> None:
+        index = self.saved
+        if item.kind != "end":
+            self.failed.add(item.token)
+        what = f"frame {item.frame}" if item.kind == "frame" else item.kind
+        try:
+            self._abandon()
+            self.root, self.cols, self.ends = None, {}, None  # reopened from what the disk says
+        except BaseException:  # noqa: BLE001 - the first error is the one to report
+            pass
+        message = str(err) if isinstance(err, RealDataError) and str(self.out) in str(err) else (
+            f"{self.out}: episode {index}, {what}: {type(err).__name__}: {err}")
+        error = RecorderError(f"{message}; episode {index} was not saved (the {index} before it are intact)")
+        error.__cause__ = err
+        with self.lock:
+            self.errors.append((item.token, error))
+
+    # -- the dataset ---------------------------------------------------------------------------------------
+    def _open(self, first: Mapping[str, Any] | None = None) -> None:
+        """Open the dataset at `out`, or start the first episode's temporary one from its first step."""
+        import zarr
+
+        if self.on_disk:
+            root = zarr.open_group(str(self.out), mode="r+")
+            ends = np.asarray(root["meta/episode_ends"][...], np.int64)
+            with self.lock:
+                self.saved, self.steps = len(ends), int(ends[-1]) if len(ends) else 0
+            self.lengths = [int(x) for x in np.diff(np.concatenate([[0], ends]))]
+            old = root.attrs.get("dropped_frames")
+            self.dropped = list(old) if isinstance(old, list) and len(old) == len(ends) else [0] * len(ends)
+            self.cols = {name: _Column(arr) for name, arr in root["data"].arrays()}
+            self.ends, self.root = _Column(root["meta/episode_ends"]), root
+            return
+        from zarr.codecs import BloscCodec
+
+        from ..fileio import recover_leftovers, temp_dir_beside
+
+        recover_leftovers(self.out)
+        self.tmp = temp_dir_beside(self.out)
+        root = zarr.open_group(str(self.tmp), mode="w", zarr_format=3)
+        codec = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")  # as write_zarr
+        data = root.create_group("data")
+        for name, value in first.items():
+            value = np.asarray(value)
+            data.create_array(name, shape=(0, *value.shape), dtype=value.dtype,
+                              chunks=(_chunk_steps(value.shape, value.dtype), *value.shape),
+                              compressors=codec, config={"write_empty_chunks": True})
+        ends = root.create_group("meta").create_array("episode_ends", shape=(0,), dtype=np.int64,
+                                                      chunks=(_ENDS_CHUNK,), compressors=codec,
+                                                      config={"write_empty_chunks": True})
+        self.cols = {name: _Column(arr) for name, arr in data.arrays()}
+        self.ends, self.root = _Column(ends), root
+        self.lengths, self.dropped = [], []
+
+    def _release(self) -> None:
+        if self.tmp is not None:  # a first episode never ended: nothing of it was ever a dataset
+            shutil.rmtree(self.tmp, ignore_errors=True)
+            self.tmp = None
+
+
+def _stop(channel: _Channel, thread: threading.Thread) -> None:
+    """A Recorder collected without close(): finish what was queued, as a file object does."""
+    channel.put(_Item("stop"))
+    if thread is not threading.current_thread():
+        thread.join()
+
+
+class Recorder:
+    """Records demonstrations step by step: ``add(depth, state, action, timestamp[, rgb, T_base_cam])``
+    per control step, ``end_episode()`` after each demo (``discard_episode()`` drops a failed one),
+    ``close()`` (or a ``with`` block) at the end.
+
+    The control thread only checks and copies each frame (once) into a bounded queue; a background
+    writer makes its cloud and writes it into the dataset as it comes, so ``end_episode()`` returns at
+    once and neither memory nor any call's time grows with the episode or the number of episodes. What
+    is in memory is the frames queued (``queue_size`` at most) plus one chunk of each array and one
+    cloud's working memory in the writer. ``flush()`` waits until everything queued is on disk.
+
+    On disk nothing changes shape until an episode's commit (one metadata write): the first episode is
+    written in a temporary directory renamed into place, later ones past the last episode end, so a
+    crash loses at most the episode in progress and the dataset stays readable. ``resume=True`` adds
+    episodes to an existing recording made with the same camera.
+
+    A full queue (a disk or a machine that cannot keep up) is handled as ``on_full`` says: ``"block"``
+    (the default) waits up to ``block_timeout`` seconds, then raises :class:`RecorderFullError`
+    with the frame not recorded; ``"drop"`` drops the frame and counts it (``dropped``, and per episode
+    in the dataset's ``dropped_frames`` attribute). The default never drops a frame silently: a gap in an
+    episode misaligns it with what the robot did, a late control tick shows in the loop's own timing.
+
+    An error in the writer (a frame whose crop is empty, a full disk) loses that episode only, and is
+    raised by the next call on the control thread, naming the episode and frame: that call did nothing
+    else (call it again), except ``flush()`` and ``close()``, which finish first.
     """
 
     def __init__(self, out: str | os.PathLike, camera: CameraConfig, attrs: Mapping[str, Any] | None = None,
-                 *, overwrite: bool = False, resume: bool = False) -> None:
+                 *, overwrite: bool = False, resume: bool = False, queue_size: int = 60,
+                 on_full: str = "block", block_timeout: float | None = 0.5) -> None:
         self.out = Path(out)
         if overwrite and resume:
             raise ValueError("overwrite=True replaces a recording and resume=True adds to it: choose one")
-        self.camera = camera
-        self.attrs = dict(attrs or {})
+        if on_full not in ("block", "drop"):
+            raise ValueError(f"on_full must be 'block' or 'drop', got {on_full!r}")
+        if not (isinstance(queue_size, int) and queue_size >= 1):
+            raise ValueError(f"queue_size must be a positive number of frames, got {queue_size!r}")
+        if block_timeout is not None and not block_timeout >= 0:
+            raise ValueError(f"block_timeout must be >= 0 seconds or None (wait forever), got {block_timeout}")
+        self.camera, self.attrs = camera, dict(attrs or {})
+        self.on_full, self.block_timeout = on_full, block_timeout
         self.n_episodes = 0
-        self._written = False
+        self.dropped = 0
+        self._schema: dict[str, tuple[tuple[int, ...], bool]] | None = None  # state/action sizes, rgb or not
         if self.out.exists():
             if resume:
-                from ..data.replay_buffer import ReplayBuffer
-
-                buf = ReplayBuffer.load(self.out, keys=["state"])
-                check_same_camera(self.out, buf.attrs, camera)
-                self.n_episodes, self._written = buf.n_episodes, True
+                self._schema = self._resume_schema()
             elif not overwrite:
                 raise ValueError(f"{self.out} already exists; pass overwrite=True to replace it or resume=True "
                                  f"to add episodes to it")
-        self._steps: list[dict[str, Any]] = []
+            else:
+                from ..data.replay_buffer import check_replaceable
 
+                check_replaceable(self.out, overwrite)
+        self._channel = _Channel(queue_size)
+        self._writer = _Writer(self.out, camera, self.attrs, overwrite, resume, self._channel)
+        self.n_episodes = self._writer.saved
+        self._ended: set[int] = set()  # episodes ended and not yet known saved: an error takes one back
+        self._thread = threading.Thread(target=self._writer.run, name=f"Recorder writer {self.out.name}")
+        self._thread.start()
+        self._closed = False
+        self._stopper = weakref.finalize(self, _stop, self._channel, self._thread)
+        self._token = 0
+        self._steps = 0
+        self._last_time: float | None = None
+        self._episode_dropped = 0
+
+    def _resume_schema(self) -> dict[str, tuple[tuple[int, ...], bool]]:
+        from ..data.replay_buffer import ReplayBuffer
+
+        buf = ReplayBuffer.load(self.out, keys=["state", "action"])
+        check_same_camera(self.out, buf.attrs, self.camera)
+        import zarr
+
+        names = sorted(name for name, _ in zarr.open_group(str(self.out), mode="r")["data"].arrays())
+        want = sorted(["point_cloud", "state", "action", "timestamp", "depth", "extrinsics"]
+                      + (["rgb"] if "rgb" in names else []))
+        if names != want:
+            raise RealDataError(f"{self.out} stores {', '.join(names)}; a recording adds {', '.join(want)}")
+        return {"state": (buf.data["state"].shape[1:], False), "action": (buf.data["action"].shape[1:], False),
+                "rgb": ((), "rgb" in names)}
+
+    # -- the control thread ------------------------------------------------------------------------------
     def add(self, depth: np.ndarray, state: np.ndarray, action: np.ndarray, timestamp: float,
-            rgb: np.ndarray | None = None, T_base_cam: np.ndarray | None = None) -> None:
+            rgb: np.ndarray | None = None, T_base_cam: np.ndarray | None = None) -> bool:
+        """Queue one step; False when ``on_full="drop"`` dropped it (counted). Checks everything it can
+        here, so a bad frame is refused at once, naming the episode, frame and field."""
+        self._check()
+        where = f"{self.out}: episode {self.n_episodes}, frame {self._steps}"
         depth = np.asarray(depth)
-        if depth.dtype != np.uint16:
-            raise WrongEncodingError(f"the recorder stores raw uint16 depth, got {depth.dtype}")
-        self.camera.intrinsics.check_frame(depth.shape)
-        if self._steps and timestamp <= self._steps[-1]["timestamp"]:
-            raise RealDataError(f"timestamps must increase: {timestamp} after {self._steps[-1]['timestamp']}")
-        step = {"depth": depth.copy(), "state": np.asarray(state, np.float32).copy(),
-                "action": np.asarray(action, np.float32).copy(), "timestamp": float(timestamp),
-                "extrinsics": self.camera.extrinsics if T_base_cam is None else np.asarray(T_base_cam, np.float64)}
+        if depth.dtype != np.uint16 or depth.ndim != 2:
+            raise WrongEncodingError(f"{where}: the recorder stores raw (H, W) uint16 depth, got {depth.dtype} "
+                                     f"{depth.shape}")
+        self.camera.intrinsics.check_frame(depth.shape, f"{where}: depth")
+        timestamp = float(timestamp)
+        if not math.isfinite(timestamp):
+            raise RealDataError(f"{where}: timestamp is {timestamp}")
+        if self._last_time is not None and timestamp <= self._last_time:
+            raise RealDataError(f"{where}: timestamps must increase: {timestamp} after {self._last_time}")
+        step: dict[str, Any] = {"depth": depth.copy(), "timestamp": np.float64(timestamp), "extrinsics": None}
+        for name, value in (("state", state), ("action", action)):
+            arr = np.array(value, np.float32)  # a copy
+            if arr.ndim != 1 or not np.isfinite(arr).all():
+                raise RealDataError(f"{where}: {name} must be a finite 1-D vector, got {arr.shape} {arr.tolist()}"
+                                    if arr.size <= 32 else f"{where}: {name} must be a finite 1-D vector")
+            if self._schema is not None and arr.shape != self._schema[name][0]:
+                raise RealDataError(f"{where}: {name} has {arr.size} values, the recording's have "
+                                    f"{self._schema[name][0][0]}")
+            step[name] = arr
+        if T_base_cam is not None:
+            T = np.array(T_base_cam, np.float64)
+            if T.shape != (4, 4) or not np.isfinite(T).all():
+                raise RealDataError(f"{where}: T_base_cam must be a finite 4x4 matrix, got shape {T.shape}")
+            step["extrinsics"] = T
         if rgb is not None:
-            step["rgb"] = np.asarray(rgb, np.uint8).copy()
-        self._steps.append(step)
+            colour = np.asarray(rgb)
+            if colour.dtype != np.uint8 or colour.shape != (*depth.shape, 3):
+                raise WrongEncodingError(f"{where}: rgb must be (H, W, 3) uint8 like the depth {depth.shape}, "
+                                         f"got {colour.dtype} {colour.shape}")
+            step["rgb"] = colour.copy()
+        if self._schema is not None and self._schema["rgb"][1] != (rgb is not None):
+            has = self._schema["rgb"][1]
+            raise RealDataError(f"{where}: the recording {'stores' if has else 'has no'} rgb and this frame "
+                                f"{'has none' if has else 'has it'}: every episode needs rgb, or none")
+        ok = self._channel.put(_Item("frame", self._token, self._steps, step),
+                               0 if self.on_full == "drop" else self.block_timeout)
+        if not ok:
+            if self.on_full == "drop":
+                self.dropped += 1
+                self._episode_dropped += 1
+                self._last_time = timestamp
+                return False
+            raise RecorderFullError(
+                f"{where}: not recorded: the writer is {self._channel.held} frames behind (queue_size) and made "
+                f"no room in {self.block_timeout} s; the disk or the cloud computation cannot keep up. Use a "
+                f"larger queue_size, a faster disk, or on_full='drop' to drop and count frames")
+        if self._schema is None:
+            self._schema = {"state": (step["state"].shape, False), "action": (step["action"].shape, False),
+                            "rgb": ((), rgb is not None)}
+        self._steps += 1
+        self._last_time = timestamp
+        return True
 
     @property
     def steps_in_episode(self) -> int:
-        return len(self._steps)
+        return self._steps
+
+    @property
+    def pending(self) -> int:
+        """Frames in memory that the writer has not finished (at most ``queue_size``)."""
+        return self._channel.held
+
+    @property
+    def peak_pending(self) -> int:
+        return self._channel.peak
+
+    @property
+    def saved_episodes(self) -> int:
+        """Episodes committed on disk so far (``n_episodes`` counts those still being written too)."""
+        return self._writer.saved
 
     def discard_episode(self) -> None:
-        self._steps = []
+        self._check()
+        if self._steps:
+            self._channel.put(_Item("discard", self._token))
+        self._next_episode()
 
     def end_episode(self) -> Path | None:
-        """Close the episode and add it to the dataset on disk; an empty episode is ignored."""
+        """Close the episode; the writer commits it in the background (``flush()`` waits). An empty
+        episode is ignored. Returns where the dataset is (or will be, for the first episode)."""
+        self._check()
         if not self._steps:
+            self._next_episode()
             return None
-        keys = self._steps[0].keys()
-        episode = {k: np.stack([np.asarray(s[k]) for s in self._steps]) for k in keys}
-        episode["point_cloud"] = episode_clouds(self.camera, episode["depth"], episode["extrinsics"],
-                                                episode.get("rgb"), f"episode {self.n_episodes}")
-        if self._written:
-            append_episode(self.out, episode, self.camera)
-        else:
-            write_dataset(self.out, [episode], self.camera, self.attrs, overwrite=True)
-            self._written = True
+        self._channel.put(_Item("end", self._token, dropped=self._episode_dropped))
         self.n_episodes += 1
-        self._steps = []
+        self._ended.add(self._token)
+        self._next_episode()
         return self.out
+
+    def flush(self, timeout: float | None = None) -> None:
+        """Wait until everything queued is written and every ended episode committed; raises the
+        writer's errors. An episode in progress stays open."""
+        if self._closed:
+            return self._raise_errors()
+        if not self._channel.join(timeout):
+            raise TimeoutError(f"{self.out}: the recorder's writer still had {self._channel.held} frames to write "
+                               f"after {timeout} s")
+        self._raise_errors()
+
+    def close(self, timeout: float | None = None) -> None:
+        """Finish writing and stop the writer. Steps of an episode not ended are not saved (a warning)."""
+        if self._closed:
+            return
+        if self._steps:
+            warnings.warn(f"{self.out}: closing with {self._steps} steps of episode {self.n_episodes} not ended: "
+                          f"they are not saved (call end_episode() first)", stacklevel=2)
+            self._channel.put(_Item("discard", self._token))
+            self._next_episode()
+        self._channel.put(_Item("stop"))
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            raise TimeoutError(f"{self.out}: the recorder's writer did not finish in {timeout} s")
+        self._closed = True
+        self._stopper.detach()
+        self._raise_errors()
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def _next_episode(self) -> None:
+        self._token += 1
+        self._steps, self._last_time, self._episode_dropped = 0, None, 0
+
+    def _check(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"{self.out}: the recorder is closed")
+        self._raise_errors()
+
+    def _raise_errors(self) -> None:
+        with self._writer.lock:
+            errors, self._writer.errors = self._writer.errors, []
+        if not errors:
+            return
+        for token, _ in errors:
+            if token == self._token:  # the episode in progress is lost: the next add starts a new one
+                self._next_episode()
+            elif token in self._ended:
+                self.n_episodes -= 1
+                self._ended.discard(token)
+        first = errors[0][1]
+        if len(errors) == 1:
+            raise first
+        raise RecorderError(f"{first} (and {len(errors) - 1} more: "
+                            f"{'; '.join(str(e) for _, e in errors[1:])})") from first.__cause__
 
 
 def rebuild_clouds(path: str | os.PathLike, out: str | os.PathLike | None = None, *, crop=None,
@@ -240,5 +744,5 @@ def rebuild_clouds(path: str | os.PathLike, out: str | os.PathLike | None = None
     return write_dataset(target, episodes, camera, keep, overwrite=overwrite)
 
 
-__all__ = ["FORMAT", "Recorder", "append_episode", "episode_clouds", "episode_columns", "rebuild_clouds",
-           "write_dataset"]
+__all__ = ["FORMAT", "Recorder", "RecorderError", "RecorderFullError", "append_episode", "dataset_meta",
+           "episode_clouds", "episode_columns", "frame_cloud", "rebuild_clouds", "write_dataset"]
