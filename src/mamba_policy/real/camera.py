@@ -19,6 +19,7 @@ from .cloud import CropBox, FpsMethod
 from .errors import IntrinsicsMismatchError, RealDataError
 
 TooFew = Literal["error", "pad"]
+CloudFrame = Literal["base", "camera"]
 
 
 @dataclass(frozen=True)
@@ -101,6 +102,9 @@ class CameraConfig:
     too_few: TooFew = "pad"
     aligned_to: str = "depth"  # the stream the depth is registered to ("depth" or "color")
     name: str = "camera"
+    # the frame clouds (and the crop box) are in: "base" (T_base_cam, the default) or "camera" (egocentric,
+    # as iDP3's wrist/head camera mode: the camera's own OpenCV axes, whatever its pose)
+    frame: CloudFrame = "base"
 
     def __post_init__(self) -> None:
         T = np.asarray(self.T_base_cam, dtype=np.float64)
@@ -120,6 +124,8 @@ class CameraConfig:
             raise RealDataError(f"too_few must be 'error' or 'pad', got {self.too_few!r}")
         if not (isinstance(self.min_neighbours, int) and 0 <= self.min_neighbours <= 8):
             raise RealDataError(f"min_neighbours must be an integer in 0..8, got {self.min_neighbours!r}")
+        if self.frame not in ("base", "camera"):
+            raise RealDataError(f"frame must be 'base' or 'camera', got {self.frame!r}")
         if self.voxel is not None and not self.voxel > 0:
             raise RealDataError(f"voxel must be positive or None, got {self.voxel}")
 
@@ -138,6 +144,8 @@ class CameraConfig:
         d["crop"] = self.crop.to_list() if self.crop is not None else None
         if not self.min_neighbours:  # off: the config (and its hash) reads as it did before the filter existed
             del d["min_neighbours"]
+        if self.frame == "base":  # the default: configs from before the option hash as they did
+            del d["frame"]
         return d
 
     @classmethod

@@ -136,9 +136,7 @@ def pixel_rays_cv(intrinsics: "Intrinsics") -> np.ndarray:
     return _rays(int(i.width), int(i.height), float(i.fx), float(i.fy), float(i.cx), float(i.cy))
 
 
-def depth_in_metres(depth: np.ndarray, intrinsics: "Intrinsics") -> np.ndarray:
-    """uint16 (times ``depth_scale``) or float metres -> metres, checked against the intrinsics' size."""
-    depth = np.asarray(depth)
+def _check_shape(depth: np.ndarray, intrinsics: "Intrinsics") -> None:
     if depth.ndim != 2:
         raise WrongEncodingError(f"a depth image must be (H, W), got shape {depth.shape}")
     if depth.shape != (intrinsics.height, intrinsics.width):
@@ -146,6 +144,12 @@ def depth_in_metres(depth: np.ndarray, intrinsics: "Intrinsics") -> np.ndarray:
             f"depth frame is {depth.shape[1]}x{depth.shape[0]} but the intrinsics are for "
             f"{intrinsics.width}x{intrinsics.height}"
         )
+
+
+def depth_in_metres(depth: np.ndarray, intrinsics: "Intrinsics") -> np.ndarray:
+    """uint16 (times ``depth_scale``) or float metres -> metres, checked against the intrinsics' size."""
+    depth = np.asarray(depth)
+    _check_shape(depth, intrinsics)
     if depth.dtype == np.uint16:
         return depth * float(intrinsics.depth_scale)
     if np.issubdtype(depth.dtype, np.floating):
@@ -162,47 +166,96 @@ def unproject(depth_m: np.ndarray, intrinsics: "Intrinsics", T_base_cam: np.ndar
     return cam @ T[:3, :3].T + T[:3, 3].reshape(1, 3)
 
 
-@lru_cache(maxsize=4)
-def _base_rays(intr: tuple, T: tuple) -> tuple[np.ndarray, np.ndarray]:
-    rays = _rays(*intr) @ np.asarray(T)[:3, :3].T
-    rays = rays.astype(np.float32)
-    t = np.asarray(T)[:3, 3].astype(np.float32)
-    rays.setflags(write=False)
-    return rays, t
-
-
 def unproject_sensor(depth_m: np.ndarray, intrinsics: "Intrinsics", T_base_cam: np.ndarray,
                      pixels: np.ndarray) -> np.ndarray:
-    """The float32 path for sensor (uint16) frames: rays turned into the base frame once per camera pose,
-    then one gather, one product and one sum per point (a 848x480 frame in about 2 ms)."""
-    i = intrinsics
-    key = (int(i.width), int(i.height), float(i.fx), float(i.fy), float(i.cx), float(i.cy))
-    rays, t = _base_rays(key, tuple(map(tuple, np.asarray(T_base_cam, dtype=np.float64))))
-    d = depth_m.reshape(-1)[pixels].astype(np.float32)
-    return np.take(rays, pixels, axis=0) * d[:, None] + t
+    """Base-frame points (M, 3) float64 of the flat pixel indices `pixels` only: a gather of the cached
+    camera-frame rays, one product and one rotation per point. Nothing here depends on the pose beyond
+    that rotation, so a camera that moves every frame costs what a fixed one does."""
+    T = np.asarray(T_base_cam, dtype=np.float64)
+    d = np.asarray(depth_m).reshape(-1)[pixels].astype(np.float64)
+    return (np.take(pixel_rays_cv(intrinsics), pixels, axis=0) * d[:, None]) @ T[:3, :3].T + T[:3, 3]
 
 
-@lru_cache(maxsize=4)
-def _crop_depths(intr: tuple, T: tuple, low: tuple, high: tuple) -> tuple[np.ndarray, np.ndarray]:
-    """Per pixel, the depths between which its ray is inside the box (slab test), slightly widened: a
-    superset of the pixels that pass the crop, so only those are unprojected (the crop still decides)."""
-    T_ = np.asarray(T)
-    rays = _rays(*intr) @ T_[:3, :3].T
-    o = T_[:3, 3]
-    lo_d = np.full(len(rays), -np.inf)
-    hi_d = np.full(len(rays), np.inf)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for k in range(3):
-            a, b = (low[k] - o[k]) / rays[:, k], (high[k] - o[k]) / rays[:, k]
-            flat = rays[:, k] == 0
-            inside = low[k] < o[k] < high[k]
-            lo_d = np.maximum(lo_d, np.where(flat, -np.inf if inside else np.inf, np.minimum(a, b)))
-            hi_d = np.minimum(hi_d, np.where(flat, np.inf if inside else -np.inf, np.maximum(a, b)))
-    margin = 1e-4 + 1e-4 * np.abs(lo_d)
-    lo_d, hi_d = lo_d - margin, hi_d + 1e-4 + 1e-4 * np.abs(hi_d)
-    lo_d.setflags(write=False)
-    hi_d.setflags(write=False)
-    return lo_d, hi_d
+@lru_cache(maxsize=16)
+def _unit_range(depth_scale: float, near: float, far: float) -> tuple[int, int]:
+    """The uint16 codes u with ``near < u * depth_scale < far``, exactly as the float test decides."""
+    lo = max(int(np.floor(near / depth_scale)) - 2, 0)
+    while lo <= 65535 and not lo * depth_scale > near:
+        lo += 1
+    hi = min(int(np.ceil(far / depth_scale)) + 2, 65535)
+    while hi >= 0 and not hi * depth_scale < far:
+        hi -= 1
+    return lo, hi
+
+
+@lru_cache(maxsize=8)
+def _image_coords(width: int, height: int, fx: float, fy: float, cx: float, cy: float) -> tuple[np.ndarray, np.ndarray]:
+    """(u - cx) / fx per column and (v - cy) / fy per row: a pixel's ray is (u', v', 1), separable."""
+    u = ((np.arange(width) - cx) / fx).astype(np.float32)
+    v = ((np.arange(height) - cy) / fy).astype(np.float32)
+    u.setflags(write=False)
+    v.setflags(write=False)
+    return u, v
+
+
+def _crop_window(intr: "Intrinsics", T: np.ndarray, crop: CropBox) -> tuple[int, int, int, int, float, float] | None:
+    """Image rows/columns and camera depths (z) a point inside the crop box can have: the box's 8 corners
+    seen from the camera (a point of the box projects inside their hull, its depth between theirs).
+    None when a corner is behind the camera."""
+    T = np.asarray(T, dtype=np.float64)
+    cam = (crop.corners() - T[:3, 3]) @ T[:3, :3]  # R^T (p - t) for each corner
+    z = cam[:, 2]
+    if not np.all(z > 1e-6):
+        return None
+    u = intr.fx * cam[:, 0] / z + intr.cx
+    v = intr.fy * cam[:, 1] / z + intr.cy
+    c0, c1 = int(np.clip(np.floor(u.min()) - 1, 0, intr.width)), int(np.clip(np.floor(u.max()) + 2, 0, intr.width))
+    r0, r1 = int(np.clip(np.floor(v.min()) - 1, 0, intr.height)), int(np.clip(np.floor(v.max()) + 2, 0, intr.height))
+    return r0, r1, c0, c1, float(z.min()), float(z.max())
+
+
+_MARGIN = 1e-4  # metres: the float32 pre-test keeps points this close outside the box (the float64 test decides)
+
+
+def _crop_candidates(depth: np.ndarray, intr: "Intrinsics", T: np.ndarray, crop: CropBox, lo: int, hi: int
+                     ) -> np.ndarray:
+    """Flat indices of a superset of the pixels with a valid depth inside the crop box, for any pose.
+
+    Nothing is cached per pose: the crop's corners give a window of the image and a depth band; inside it,
+    one base-frame coordinate, ``z * (a[row] + b[col]) + t``, is tested against the box in float32 for
+    the axis that rejects most (judged on every 8th pixel). About 2 ms for a 848x480 frame.
+    """
+    window = _crop_window(intr, T, crop)
+    r0, r1, c0, c1 = 0, intr.height, 0, intr.width
+    if window is not None:
+        r0, r1, c0, c1, z0, z1 = window
+        lo = max(lo, int(np.floor(z0 / intr.depth_scale)) - 1)
+        hi = min(hi, int(np.ceil(z1 / intr.depth_scale)) + 1)
+    sub = depth[r0:r1, c0:c1]
+    keep = (sub >= lo) & (sub <= hi)
+    if keep.size == 0:
+        return np.zeros(0, dtype=np.int64)
+    R, t = np.asarray(T, np.float64)[:3, :3], np.asarray(T, np.float64)[:3, 3]
+    u, v = _image_coords(intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy)
+    u, v = u[c0:c1], v[r0:r1]
+    z = sub.astype(np.float32)
+    z *= np.float32(intr.depth_scale)
+    rows = [((R[k, 1] * v + R[k, 2]).astype(np.float32), (R[k, 0] * u).astype(np.float32)) for k in range(3)]
+
+    def inside(k: int, zz: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        x = a[:, None] + b[None, :]
+        x *= zz
+        x += np.float32(t[k])
+        m = x > np.float32(crop.low[k] - _MARGIN)
+        m &= x < np.float32(crop.high[k] + _MARGIN)
+        return m
+
+    sample = keep[::8, ::8]
+    left = [int(np.count_nonzero(inside(k, z[::8, ::8], a[::8], b[::8]) & sample)) for k, (a, b) in enumerate(rows)]
+    k = int(np.argmin(left))
+    keep &= inside(k, z, *rows[k])
+    rr, cc = np.nonzero(keep)
+    return (rr + r0) * intr.width + (cc + c0)
 
 
 def voxel_downsample(points: np.ndarray, voxel: float, crop: CropBox | None = None) -> np.ndarray:
@@ -294,23 +347,33 @@ def depth_to_cloud(
     zero-padded with a :class:`PointCloudPaddingWarning`.
     """
     intr = camera.intrinsics
-    d = depth_in_metres(depth, intr)
-    T = camera.T_base_cam if T_base_cam is None else T_base_cam
-    flat = d.reshape(-1)
-    valid = (flat > camera.near) & (flat < camera.far)
-    num_valid = int(np.count_nonzero(valid))
+    depth = np.asarray(depth)
+    if camera.frame == "camera":  # egocentric clouds: the crop box is in the camera's own frame
+        T = np.eye(4)
+    else:
+        T = camera.T_base_cam if T_base_cam is None else T_base_cam
     # Float depth (simulators) keeps float64 and the unprojection the sim cameras always had, so their clouds
-    # stay bit for bit the same; uint16 sensor depth (1 mm or coarser) takes the float32 path, which first
-    # drops the pixels whose depth cannot be inside the crop box (a per-pixel depth range, cached per pose).
-    sensor = np.asarray(depth).dtype == np.uint16
-    if sensor and camera.crop is not None:
-        i = intr
-        lo_d, hi_d = _crop_depths((i.width, i.height, i.fx, i.fy, i.cx, i.cy),
-                                  tuple(map(tuple, np.asarray(T, dtype=np.float64))), camera.crop.low, camera.crop.high)
-        valid &= flat > lo_d
-        valid &= flat < hi_d
-    pix = np.flatnonzero(valid)
-    pts = unproject_sensor(d, intr, T, pix) if sensor else unproject(d, intr, T, pix)
+    # stay bit for bit the same. uint16 sensor depth is tested in its own units, and only the pixels that can
+    # lie inside the crop box (rows, columns and depths from its 8 corners, per pose) are unprojected; the box
+    # still decides for those, so the result is that of unprojecting every pixel.
+    if depth.dtype == np.uint16:
+        _check_shape(depth, intr)
+        lo, hi = _unit_range(intr.depth_scale, float(camera.near), float(camera.far))
+        num_valid = int(np.count_nonzero((depth >= lo) & (depth <= hi)))
+        if camera.crop is None:
+            pix = np.flatnonzero((depth >= lo) & (depth <= hi))
+        else:
+            pix = _crop_candidates(depth, intr, T, camera.crop, lo, hi)
+        flat = depth.reshape(-1)
+        pts = (np.take(pixel_rays_cv(intr), pix, axis=0) * (flat[pix] * float(intr.depth_scale))[:, None]) \
+            @ np.asarray(T, np.float64)[:3, :3].T + np.asarray(T, np.float64)[:3, 3]
+    else:
+        d = depth_in_metres(depth, intr)
+        flat = d.reshape(-1)
+        valid = (flat > camera.near) & (flat < camera.far)
+        num_valid = int(np.count_nonzero(valid))
+        pix = np.flatnonzero(valid)
+        pts = unproject(d, intr, T, pix)
     if camera.crop is not None:
         keep = camera.crop.contains(pts)
         pts, pix = pts[keep], pix[keep]
