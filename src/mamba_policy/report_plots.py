@@ -1,5 +1,6 @@
 """The report's plots: success during training (against epochs, or against training minutes when the cells
-ran under a time budget) and the per-task bars of the paper's metric against the final checkpoint."""
+ran under a time budget) and the per-task bars of the paper's metric against the final checkpoint; for a
+run on recorded data, its held-out actions predicted against recorded and their error by chunk position."""
 
 from __future__ import annotations
 
@@ -132,6 +133,68 @@ def draw_bars(groups, stats: dict, tasks, methods, labels, metric: str, path: Pa
     fig.tight_layout()
     _save(fig, path)
     plt.close(fig)
+
+
+def draw_offline_actions(arrays: dict, path: Path, title: str = "", max_dims: int = 12) -> Path:
+    """Predicted against recorded actions over one held-out episode, a panel per action dimension: the
+    recorded actions, the first action of each predicted chunk, and each chunk's last action at the step it
+    is for (how far the plan drifts within a chunk)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    episode = int(arrays["episode"][0])
+    rows = np.flatnonzero(arrays["episode"] == episode)
+    steps, pred, target, mask = (arrays[k][rows] for k in ("step", "pred", "target", "mask"))
+    dims = min(pred.shape[-1], max_dims)
+    cols = min(4, dims)
+    nrows = math.ceil(dims / cols)
+    fig, axes = plt.subplots(nrows, cols, figsize=(3.2 * cols, 2.3 * nrows), squeeze=False)
+    last = pred.shape[1] - 1
+    for d in range(dims):
+        ax = axes[d // cols][d % cols]
+        ax.plot(steps, target[:, 0, d], color="black", lw=1.4, label="recorded")
+        ax.plot(steps, pred[:, 0, d], color="tab:blue", lw=1.0, marker=".", ms=3, label="predicted, chunk start")
+        ok = mask[:, last]
+        if ok.any() and last > 0:
+            ax.plot(steps[ok] + last, pred[ok, last, d], color="tab:orange", lw=0.8, ls="--",
+                    label=f"predicted, chunk position {last}")
+        ax.set_title(f"action {d}", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for d in range(dims, nrows * cols):
+        axes[d // cols][d % cols].axis("off")
+    axes[0][0].legend(fontsize=6, loc="best")
+    fig.suptitle(f"{title + ': ' if title else ''}held-out episode {episode}, predicted against recorded actions "
+                 f"(x: step)", fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return path
+
+
+def draw_offline_errors(metrics: dict, path: Path, title: str = "") -> Path:
+    """MSE and MAE of the held-out chunks by position in the chunk (action units)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = np.arange(len(metrics["mse_by_position"]))
+    fig, ax = plt.subplots(1, 2, figsize=(8, 3))
+    for a, key, name in ((ax[0], "mse_by_position", "MSE"), (ax[1], "mae_by_position", "MAE")):
+        a.bar(k, metrics[key], color=["tab:blue" if i < metrics["n_action_steps"] else "tab:gray" for i in k])
+        a.set_xticks(k)
+        a.set_xlabel("position in the chunk (blue: executed)", fontsize=8)
+        a.set_ylabel(f"{name} (action units)", fontsize=8)
+        a.tick_params(labelsize=7)
+    fig.suptitle(f"{title + ': ' if title else ''}held-out action error by chunk position "
+                 f"({metrics['windows']} chunks)", fontsize=9)
+    fig.tight_layout()
+    _save(fig, path)
+    plt.close(fig)
+    return path
+
 
 
 def _save(fig, path: Path) -> None:

@@ -1,4 +1,5 @@
-"""`mamba-policy train` on the command line: a new run from presets, or ``--resume RUN_DIR``."""
+"""`mamba-policy train` on the command line: a new run from presets (on a simulator task, or with no
+``--task`` on a recorded dataset), or ``--resume RUN_DIR``."""
 
 from __future__ import annotations
 
@@ -12,11 +13,11 @@ from ..layout import RunLayout
 
 
 def _run(args: argparse.Namespace) -> int:
-    from .config import load_run_config, run_config_from_dict
+    from .config import load_recorded_run_config, load_run_config, run_config_from_dict
     from .loop import train
 
     if args.resume:
-        given = [f"--{n.replace('_', '-')}" for n in ("task", "policy", "train_preset", "data", "out")
+        given = [f"--{n.replace('_', '-')}" for n in ("task", "policy", "train_preset", "data", "out", "control_hz")
                  if getattr(args, n) is not None] + list(args.overrides)
         if given:
             raise ValueError(f"--resume continues the run exactly as it was configured (its run.json); "
@@ -36,11 +37,20 @@ def _run(args: argparse.Namespace) -> int:
         else:
             summary = train(run, run_dir, resume=True)
     else:
-        if not args.task:
-            raise ValueError("--task is required (or --resume RUN_DIR)")
-        run = load_run_config(args.task, args.policy or "mamba_policy", args.train_preset or "paper",
-                              args.overrides, args.data, args.out)
-        run_dir = Path(args.out) if args.out else Path("runs") / f"{run.task.replace('/', '_')}_{run.preset}_seed{run.train.seed}"
+        policy, preset = args.policy or "mamba_policy", args.train_preset or "paper"
+        if args.task:
+            if args.control_hz is not None:
+                raise ValueError("--control-hz is for a recorded dataset trained without --task; a simulator "
+                                 "task has its own rate")
+            run = load_run_config(args.task, policy, preset, args.overrides, args.data, args.out)
+            name = run.task.replace("/", "_")
+        elif args.data:
+            run = load_recorded_run_config(args.data, policy, preset, args.overrides, args.out, args.control_hz)
+            name = Path(args.data).name.removesuffix(".zarr") or "recorded"
+        else:
+            raise ValueError("pass --task TASK (a simulator's demonstrations), --data DATASET.zarr (a recorded "
+                             "robot's, no simulator) or --resume RUN_DIR")
+        run_dir = Path(args.out) if args.out else Path("runs") / f"{name}_{run.preset}_seed{run.train.seed}"
         if RunLayout(run_dir).run_spec.exists():
             raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
         summary = train(run, run_dir)
@@ -52,16 +62,23 @@ def add_cli(sub) -> None:
     from ..config import list_presets
 
     p = sub.add_parser(
-        "train", help="train a policy on a task's demonstrations",
+        "train", help="train a policy on a task's demonstrations or on a recorded robot's data",
         description="Train a policy preset on a task. Missing MetaWorld and Adroit demonstrations are collected first. "
+        "Without --task, --data names a recorded dataset (mamba-policy import, or the Recorder): its state and "
+        "action sizes, control rate, action range and camera config make the run, and the policy is evaluated "
+        "offline on held-out episodes (train.val_ratio) instead of in a simulator. "
         "Overrides address the policy (policy.down_dims=[64,128,256]) or the training loop (train.lr=3e-4, "
         "train.epochs=100, train.max_steps=2000, train.batch_size=64, train.eval_every=50).",
     )
     p.add_argument("--policy", help=f"policy preset (default mamba_policy): {', '.join(list_presets())}")
-    p.add_argument("--task", help="task id, e.g. metaworld/assembly or adroit/door")
+    p.add_argument("--task", help="task id, e.g. metaworld/assembly or adroit/door; leave it out to train on a "
+                   "recorded dataset (--data)")
     p.add_argument("--train-preset", help="training preset: paper (3000 epochs, the default), cpu, quickstart")
-    p.add_argument("--data", help="demonstrations (zarr); default data/<suite>_<task>_<P>pts.zarr")
-    p.add_argument("--out", help="run directory (default runs/<task>_<policy>_seed<seed>)")
+    p.add_argument("--data", help="demonstrations (zarr); default data/<suite>_<task>_<P>pts.zarr; without --task "
+                   "a recorded dataset")
+    p.add_argument("--control-hz", type=float, help="without --task: the control rate of a dataset that records "
+                   "neither control_hz nor timestamps")
+    p.add_argument("--out", help="run directory (default runs/<task or dataset>_<policy>_seed<seed>)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue a killed run from its last checkpoint")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="policy.* / train.* overrides")
     p.set_defaults(func=_run)

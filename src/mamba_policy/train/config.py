@@ -54,12 +54,14 @@ class TrainConfig:
 
 @dataclass
 class RunConfig:
-    task: str = "metaworld/assembly"
+    task: Optional[str] = "metaworld/assembly"  # None: recorded data, no simulator (train/recorded.py)
     preset: str = "mamba_policy"
     data: Optional[str] = None
     out: Optional[str] = None
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    # recorded data: what the dataset said about the robot (RecordedSpec) and the episode split
+    recorded: Optional[dict] = None
 
 
 LR_SCHEDULERS = ("linear", "cosine", "cosine_with_restarts", "polynomial", "constant", "constant_with_warmup")
@@ -121,23 +123,52 @@ def default_data_path(task: str, num_points: int) -> Path:
     return Path(os.environ.get("MAMBA_POLICY_DATA", "data")) / f"{suite}_{name}_{num_points}pts.zarr"
 
 
-def load_run_config(task: str, preset: str, train_preset: str = "paper", overrides: list[str] = (),
-                    data: str | None = None, out: str | None = None) -> RunConfig:
-    """Policy preset + training preset (names or YAML paths), then ``policy.x=...`` / ``train.x=...`` overrides."""
+def _split_overrides(overrides, fixed: tuple[str, ...], source: str) -> tuple[list[str], list[str]]:
+    """``policy.*`` and ``train.*`` overrides, without their prefixes; the ``fixed`` policy keys are refused."""
     pol_over = [o.split(".", 1)[1] for o in overrides if o.startswith("policy.")]
     train_over = [o.split(".", 1)[1] for o in overrides if o.startswith("train.")]
     bad = [o for o in overrides if not o.startswith(("policy.", "train."))]
     if bad:
         raise ValueError(f"overrides must start with policy. or train., e.g. train.lr=3e-4; got {bad}")
-    ignored = [o for o in pol_over if o.split("=", 1)[0].strip() in TASK_SET]
+    ignored = [o for o in pol_over if o.split("=", 1)[0].strip() in fixed]
     if ignored:
-        raise ValueError(f"policy.{ignored[0]} cannot be overridden: {', '.join(TASK_SET)} come from --task")
+        raise ValueError(f"policy.{ignored[0]} cannot be overridden: {', '.join(fixed)} come from {source}")
+    return pol_over, train_over
+
+
+def load_run_config(task: str, preset: str, train_preset: str = "paper", overrides: list[str] = (),
+                    data: str | None = None, out: str | None = None) -> RunConfig:
+    """Policy preset + training preset (names or YAML paths), then ``policy.x=...`` / ``train.x=...`` overrides."""
+    pol_over, train_over = _split_overrides(overrides, TASK_SET, "--task")
     policy = load_policy_config(preset, pol_over, task=task)
     train: TrainConfig = load_preset("train", train_preset, train_over)
     return RunConfig(task=task, preset=preset, data=data, out=out, policy=policy, train=train)
 
 
+# set from a recorded dataset when there is no --task
+DATA_SET = ("task", "state_dim", "action_dim", "num_points")
+
+
+def load_recorded_run_config(data: str, preset: str, train_preset: str = "paper", overrides: list[str] = (),
+                             out: str | None = None, control_hz: float | None = None) -> RunConfig:
+    """A run on a recorded dataset, no simulator: the presets and overrides as with a task, the sizes, the
+    cloud size, the control rate, the action range and the camera from the dataset (train/recorded.py)."""
+    from .recorded import read_recorded_spec
+
+    pol_over, train_over = _split_overrides(overrides, DATA_SET, f"the dataset {data}")
+    spec = read_recorded_spec(data, control_hz)
+    policy = load_policy_config(preset, pol_over)
+    policy.task, policy.state_dim, policy.action_dim = None, spec.state_dim, spec.action_dim
+    policy.num_points = spec.num_points
+    if policy.use_pc_color and spec.point_cloud_channels != 6:
+        raise ValueError(f"{data}: policy.use_pc_color needs coloured clouds, but data/point_cloud holds xyz only")
+    train: TrainConfig = load_preset("train", train_preset, train_over)
+    return RunConfig(task=None, preset=preset, data=str(data), out=out, policy=policy, train=train,
+                     recorded={"spec": spec.to_dict()})
+
+
 def run_config_from_dict(d: dict) -> RunConfig:
     return RunConfig(task=d["task"], preset=d["preset"], data=d.get("data"), out=d.get("out"),
                      policy=PolicyConfig.from_dict(d["policy"]),
-                     train=OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TrainConfig), d["train"])))
+                     train=OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(TrainConfig), d["train"])),
+                     recorded=d.get("recorded"))

@@ -157,10 +157,21 @@ def record_eval(progress: Progress, logger, say, epoch: int, res) -> bool:
     return better
 
 
+def data_path_of(run: RunConfig) -> Path:
+    """The run's demonstrations: ``data``, else (a simulator task) the task's default file."""
+    if run.data:
+        return Path(run.data)
+    if run.task is None:
+        raise ValueError("a run without --task trains on a recorded dataset: pass --data DATASET.zarr")
+    return default_data_path(run.task, run.policy.num_points)
+
+
 def ensure_demos(run: RunConfig, log=print) -> Path:
-    path = Path(run.data) if run.data else default_data_path(run.task, run.policy.num_points)
+    path = data_path_of(run)
     if path.exists():
         return path
+    if run.task is None:
+        raise FileNotFoundError(f"no dataset at {path}")
     if not run.task.startswith(("metaworld/", "adroit/")):
         raise FileNotFoundError(f"no demonstrations at {path}; collect them first with "
                                 f"`mamba-policy collect {run.task} --episodes 10 --out {path}`")
@@ -184,7 +195,7 @@ def check_demos_match(train_set, run: RunConfig, data_path: Path) -> None:
     """The demonstrations must be of the run's task (when the file says which) and of its sizes."""
     pc, shapes = run.policy, train_set.shapes
     stored = train_set.buffer.attrs.get("task_id")
-    if stored is not None and stored != run.task:
+    if stored is not None and run.task is not None and stored != run.task:
         raise ValueError(f"{data_path} holds demonstrations of {stored}, not of --task {run.task}")
     if shapes["agent_pos"] != (pc.state_dim,) or shapes["action"] != (pc.action_dim,):
         raise ValueError(f"{data_path}: state/action sizes {shapes['agent_pos']}/{shapes['action']} do not match "
@@ -193,6 +204,69 @@ def check_demos_match(train_set, run: RunConfig, data_path: Path) -> None:
     if points != pc.num_points:
         raise ValueError(f"{data_path}: clouds have {points} points but policy.num_points is {pc.num_points}; "
                          f"collect with --points {pc.num_points} or set policy.num_points={points}")
+
+
+def recorded_setup(run: RunConfig, data_path: Path, train_eps: list[int], held_out: list[int], resume: bool
+                   ) -> dict:
+    """Check a recorded run's dataset against what run.json says (a resumed run must find the same data),
+    record the episode split in ``run.recorded``; returns what each checkpoint's config.json adds."""
+    from ..data.split import SPLIT_SEED
+    from .recorded import RecordedSpec, check_same_dataset, read_recorded_spec
+
+    info = run.recorded or {}
+    if "spec" not in info:
+        raise ValueError("a run without a task needs the recorded dataset's description (run.recorded.spec); "
+                         "build it with load_recorded_run_config")
+    spec = RecordedSpec.from_dict(info["spec"])
+    now = read_recorded_spec(data_path, spec.control_hz if spec.control_hz_from == "--control-hz" else None)
+    check_same_dataset(spec, now)
+    split = {"train_episodes": train_eps, "held_out_episodes": held_out, "val_ratio": run.train.val_ratio,
+             "max_train_episodes": run.train.max_train_episodes, "seed": SPLIT_SEED}
+    if resume and info.get("split") not in (None, split):
+        raise ValueError(f"{data_path}: the episode split differs from the one the run started with "
+                         f"(held out {info['split']['held_out_episodes']}, now {held_out})")
+    run.recorded = {**info, "split": split}
+    return spec.checkpoint_config()
+
+
+def record_offline_eval(progress: Progress, logger, say, epoch: int, policy, buffer, held_out: list[int],
+                        seed: int) -> bool:
+    """An offline evaluation during training, in the history and the log; True when its held-out MSE is the
+    lowest so far."""
+    from .recorded import offline_eval
+
+    if not held_out:
+        return False
+    res = offline_eval(policy, buffer, held_out, seed=seed)
+    before = [h["action_mse"] for h in progress.eval_history if h.get("action_mse") is not None]
+    progress.eval_history.append({"epoch": epoch, "step": progress.step, "action_mse": res["mse"],
+                                  "action_mae": res["mae"], "action_mse_executed": res["mse_executed"],
+                                  "windows": res["windows"], "eval_seconds": res["seconds"],
+                                  "train_seconds": progress.train_seconds,
+                                  "train_cpu_seconds": progress.train_cpu_seconds})
+    logger.log(progress.step, epoch=epoch, heldout_action_mse=res["mse"], heldout_action_mae=res["mae"])
+    say(f"epoch {epoch} step {progress.step}: held-out action MSE {res['mse']:.4g}, MAE {res['mae']:.4g}")
+    return not before or res["mse"] < min(before)
+
+
+OFFLINE_EVAL = "offline_eval"  # inside a run directory: the final offline evaluation's metrics and plots
+
+
+def final_offline_eval(run: RunConfig, layout: RunLayout, policy, buffer, held_out: list[int], say) -> dict:
+    """The saved weights on the held-out episodes: ``offline_eval/`` (metrics, plots, report.md) and the
+    summary's ``offline_eval``, ``held_out_episodes``, ``train_episodes`` and ``control_hz``."""
+    from .recorded import offline_eval, write_offline_report
+
+    split = run.recorded["split"]
+    res = offline_eval(policy, buffer, held_out, seed=run.train.eval_seed)
+    metrics = write_offline_report(res, layout.root / OFFLINE_EVAL, Path(str(run.data)).name)
+    if metrics.get("mse") is not None:
+        say(f"held-out episodes {held_out}: action MSE {metrics['mse']:.4g}, MAE {metrics['mae']:.4g} "
+            f"({metrics['windows']} chunks; {layout.root / OFFLINE_EVAL / 'report.md'})")
+    else:
+        say(f"no offline evaluation: {metrics['note']}")
+    return {"offline_eval": metrics, "held_out_episodes": split["held_out_episodes"],
+            "train_episodes": split["train_episodes"], "control_hz": run.recorded["spec"]["control_hz"]}
 
 
 class _Logger:
@@ -246,7 +320,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     for ckpt in (RunLayout(run_dir).last, RunLayout(run_dir).best):
         recover_leftovers(ckpt)  # a kill between the two renames of a checkpoint swap
     if resume:
-        data = Path(run.data) if run.data else default_data_path(run.task, run.policy.num_points)
+        data = data_path_of(run)
         if not data.exists():
             raise FileNotFoundError(f"the run's demonstrations {data} are gone (moved or deleted); resuming "
                                     f"needs the same data: put them back or edit 'data' in {RunLayout(run_dir).run_spec}")
@@ -264,12 +338,17 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
 
     data_path = ensure_demos(run, say) if main else None
     acc.wait_for_everyone()
-    data_path = data_path or (Path(run.data) if run.data else default_data_path(run.task, run.policy.num_points))
+    data_path = data_path or data_path_of(run)
     camera = dataset_camera(data_path)  # real data: the checkpoint records the camera its clouds came from
     pc = run.policy
-    train_set, _ = make_datasets(data_path, WindowSpec(pc.horizon, pc.n_obs_steps, pc.n_action_steps),
-                                 cfg.val_ratio, cfg.max_train_episodes, pc.use_pc_color)
+    train_set, val_set = make_datasets(data_path, WindowSpec(pc.horizon, pc.n_obs_steps, pc.n_action_steps),
+                                       cfg.val_ratio, cfg.max_train_episodes, pc.use_pc_color)
     check_demos_match(train_set, run, data_path)
+    recorded = run.task is None  # no simulator: evaluated offline on held-out episodes
+    held_out: list[int] = []
+    if recorded:
+        held_out = [] if val_set is None else [int(e) for e in val_set.episodes]
+        camera = recorded_setup(run, data_path, [int(e) for e in train_set.episodes], held_out, resume)
     normalizer_data = train_set.normalizer_data()  # refuses outliers, before anything is written
     if main:  # only now: a refused run leaves no directory behind
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -334,9 +413,12 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
                             extra_config=camera)
 
     def evaluate_now(epoch: int) -> bool:
+        sync_ema()
+        if recorded:
+            return record_offline_eval(progress, logger, say, epoch, ema_policy or policy, train_set.buffer,
+                                       held_out, cfg.eval_seed)
         from ..evaluate import DiffusionChunkPolicy, rollout
 
-        sync_ema()
         res, _ = rollout(DiffusionChunkPolicy(ema_policy or policy), run.task, cfg.eval_episodes,
                          envs=cfg.eval_envs, seed=cfg.eval_seed, num_points=pc.num_points, progress=False)
         return record_eval(progress, logger, say, epoch, res)
@@ -346,7 +428,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     budget = clock.budget
     budget.fit_schedule(scheduler, total_steps)  # under a time budget the schedule spans the minutes
     bar = tqdm(total=None if budget.active else total_steps, initial=progress.step,
-               desc=f"train {run.preset} on {run.task}", disable=not (main and cfg.progress), dynamic_ncols=True)
+               desc=f"train {run.preset} on {run.task or data_path.name}", disable=not (main and cfg.progress), dynamic_ncols=True)
     done = progress.step >= total_steps or budget.exhausted()
     while not done and progress.epoch < cfg.epochs:
         epoch = progress.epoch
@@ -397,12 +479,15 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     per_rank = acc.gather(checksum.to(acc.device)).cpu().tolist() if world > 1 else checksum.tolist()
     summary = {"run_dir": str(run_dir), "steps": progress.step, "epochs": progress.epoch,
                "eval_history": progress.eval_history,
-               **{f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)},
+               **({} if recorded else {f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)}),
                "train_seconds": progress.train_seconds, "train_cpu_seconds": progress.train_cpu_seconds,
                **({"max_minutes": cfg.max_minutes, "budget_clock": cfg.budget_clock} if budget.active else {}),
                "wall_seconds": time.perf_counter() - t_start,
                "world_size": world, "param_checksum_per_rank": per_rank,
                "checkpoint": str(last_dir)}
+    if main and recorded:
+        sync_ema()
+        summary.update(final_offline_eval(run, layout, ema_policy or policy, train_set.buffer, held_out, say))
     if main:
         from ..bench_measure import machine_facts
 
