@@ -240,3 +240,243 @@ def test_four_sessions_under_sustained_load_without_errors_or_growth(served):
     health = service.health()
     assert health["sessions"] == 0 and health["pending"] == 0
     assert rss[-1] - rss[0] < 50, rss
+
+
+# ------------------------------------------------------------------ sessions belong to their connection
+
+
+def _steps(client, obs, n, seed=7):
+    client.wait_for(client.reset(seed=seed))
+    return [client.infer_blocking({k: v[i:i + 1] for k, v in obs.items()}, i)["actions"] for i in range(n)]
+
+
+def test_a_hello_naming_another_connections_session_does_not_touch_it(served):
+    service, url, _ = served
+    obs = observation(seed=3)
+    reference = PolicyClient(url)
+    reference.connect()
+    expected = _steps(reference, obs, 2)
+    reference.close()
+    victim = PolicyClient(url)
+    victim.connect()
+    first = _steps(victim, obs, 1)
+    with raw(url) as ws:
+        sid = victim.session_id
+        for rid, body in enumerate(({}, {"resume_token": "guess"}, {"resume_token": victim.resume_token[:-1] + "x"})):
+            reply = roundtrip(ws, P.pack(P.message("hello", sid, rid + 1, **body)))
+            assert reply["type"] == "error" and reply["code"] == "bad_resume", reply
+        # no session on this connection: the victim's id opens nothing
+        assert roundtrip(ws, P.pack(P.message("reset", sid, 50, seed=99)))["code"] == "hello_required"
+        assert roundtrip(ws, P.pack(infer_msg(observation(seed=9), sid, rid=51, step=1)))["code"] == "hello_required"
+        hello(ws, rid=52)  # a session of its own; closing this connection must not remove the victim's
+    second = victim.infer_blocking({k: v[1:2] for k, v in obs.items()}, 1)["actions"]
+    np.testing.assert_array_equal(first[0], expected[0])
+    np.testing.assert_array_equal(second, expected[1])  # same history, same noise stream: untouched
+    victim.close()
+
+
+def _cut(client):
+    """Lose the link without a closing handshake, as a cable pulled out does."""
+    import socket
+
+    client._ws.socket.shutdown(socket.SHUT_RDWR)
+    deadline = time.monotonic() + 10
+    while client.connected and time.monotonic() < deadline:
+        time.sleep(0.01)
+
+
+def test_a_session_resumes_after_a_lost_link_only_with_its_token(served):
+    service, url, _ = served
+    obs = observation(seed=4)
+    reference = PolicyClient(url)
+    reference.connect()
+    expected = _steps(reference, obs, 2)
+    reference.close()
+    client = PolicyClient(url)
+    client.connect()
+    sid, token = client.session_id, client.resume_token
+    assert _steps(client, obs, 1)[0].tolist() == expected[0].tolist()
+    resumed = service.counts["resumed"]
+    _cut(client)
+    deadline = time.monotonic() + 10
+    while service.sessions.get(sid) is None or service.sessions[sid].owner is not None:
+        assert time.monotonic() < deadline, "the server did not notice the lost link"
+        time.sleep(0.01)
+    assert client.connect()["session_id"] == sid and service.counts["resumed"] == resumed + 1
+    again = client.infer_blocking({k: v[1:2] for k, v in obs.items()}, 1)["actions"]
+    np.testing.assert_array_equal(again, expected[1])  # the history and noise stream came along
+    # a second client with the token takes the session over; the first one loses it
+    other = PolicyClient(url, session_id=sid, resume_token=token)
+    assert other.connect()["session_id"] == sid
+    with pytest.raises(Exception, match="hello_required"):
+        client.infer_blocking(obs, 2)
+    # a clean close ends the session: its token resumes nothing, the client starts a new one
+    other.close()
+    deadline = time.monotonic() + 10
+    while sid in service.sessions:  # the server's handler ends just after the closing handshake
+        assert time.monotonic() < deadline, "a cleanly closed session was kept"
+        time.sleep(0.01)
+    late = PolicyClient(url, session_id=sid, resume_token=token)
+    assert late.connect()["session_id"] != sid
+    late.close()
+    client.close()
+
+
+def test_request_ids_must_be_integers_and_increase(served):
+    _, url, _ = served
+    with raw(url) as ws:
+        sid = hello(ws, rid=5)
+        for rid in ("7", -1, 2**64 - 1, 1.5, None):
+            reply = roundtrip(ws, P.pack(P.message("health", sid, 0) | {"request_id": rid}))
+            assert reply["code"] == "bad_envelope", (rid, reply)
+        ws.send(P.pack(infer_msg(observation(), sid, rid=5)))  # not above the hello's: a duplicate
+        ws.send(P.pack(infer_msg(observation(), sid, rid=3)))  # overtaken
+        assert roundtrip(ws, P.pack(P.message("health", sid, 6)))["type"] == "health"  # the first answer
+        ok = roundtrip(ws, P.pack(infer_msg(observation(), sid, rid=7)))
+        assert ok["type"] == "result" and ok["request_id"] == 7
+        ws.send(P.pack(infer_msg(observation(), sid, rid=7)))  # the same request again: ignored
+        assert roundtrip(ws, P.pack(P.message("health", sid, 8)))["request_id"] == 8
+
+
+# ------------------------------------------------------------------ observations and results
+
+
+def test_observations_far_outside_the_training_range_are_refused(served):
+    service, url, _ = served
+    lo = service.policy.normalizer.stats("agent_pos")["min"].numpy()
+    hi = service.policy.normalizer.stats("agent_pos")["max"].numpy()
+    client = PolicyClient(url)
+    client.connect()
+    obs = observation()
+    inside = {**obs, "agent_pos": np.stack([hi + 0.9 * (hi - lo)] * 2).astype(np.float32)}  # within the margin
+    assert np.isfinite(client.infer_blocking(inside, 0)["actions"]).all()
+    for key, value in (("agent_pos", 3e38), ("agent_pos", -1e6), ("point_cloud", 1e30)):
+        bad = {k: v.copy() for k, v in obs.items()}
+        bad[key][1, 0, ...] = value if key == "agent_pos" else np.float32(value)
+        with pytest.raises(Exception, match="out_of_range") as err:
+            client.infer_blocking(bad, 1)
+        assert key in str(err.value)
+    beyond = {**obs, "agent_pos": np.stack([hi + 1.1 * (hi - lo)] * 2).astype(np.float32)}
+    with pytest.raises(Exception, match="out_of_range"):
+        client.infer_blocking(beyond, 2)
+    client.close()
+
+
+def test_a_non_finite_result_becomes_an_internal_error():
+    service = PolicyService(tiny_policy(steps=1))
+    try:
+        client = InProcessClient(service)
+        client.connect()
+        assert np.isfinite(client.infer_blocking(observation(), 0)["actions"]).all()
+        with torch.no_grad():  # a broken model: its output overflows
+            for p in service.policy.model.parameters():
+                p.fill_(3e38)
+        with pytest.raises(Exception, match="internal"):
+            client.infer_blocking(observation(), 1)
+        assert service.counts["results"] == 1
+    finally:
+        service.close()
+
+
+# ------------------------------------------------------------------ health, TLS, the command line
+
+
+def test_health_details_need_the_token(tmp_path):
+    service = PolicyService(tiny_policy(steps=1), token="s3cret")
+    server = PolicyServer(service)
+    url = server.start_in_thread()
+    http = url.replace("ws://", "http://") + "/healthz"
+    try:
+        for headers in ({}, {"Authorization": "Bearer nope"}, {"Authorization": "s3cret"}):
+            with urllib.request.urlopen(urllib.request.Request(http, headers=headers), timeout=10) as r:
+                assert json.loads(r.read()) == {"status": "ok"}, headers
+        with urllib.request.urlopen(urllib.request.Request(http, headers={"Authorization": "Bearer s3cret"}),
+                                    timeout=10) as r:
+            body = json.loads(r.read())
+            assert body["status"] == "ok" and "counts" in body and "sessions" in body
+        with raw(url) as ws:
+            before = roundtrip(ws, P.pack(P.message("health", None, 1)))
+            assert {k: v for k, v in before.items() if k not in ("proto", "version", "type", "session_id",
+                                                                 "request_id")} == {"status": "ok"}
+            assert roundtrip(ws, P.pack(P.message("hello", None, 2, token="nope")))["code"] == "unauthorized"
+            sid = hello(ws, rid=3, token="s3cret")
+            assert "counts" in roundtrip(ws, P.pack(P.message("health", sid, 4)))
+    finally:
+        server.stop()
+        service.close()
+    # no token and reachable beyond this machine: liveness only
+    assert not PolicyServer(service, host="0.0.0.0").service.details_without_token
+
+
+def _self_signed(tmp_path):
+    import shutil
+    import subprocess
+
+    if not shutil.which("openssl"):
+        pytest.skip("needs the openssl command to make a certificate")
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", str(key), "-out",
+                    str(cert), "-days", "1", "-subj", "/CN=localhost", "-addext",
+                    "subjectAltName=IP:127.0.0.1,DNS:localhost"], check=True, capture_output=True, timeout=60)
+    return cert, key
+
+
+def test_tls_serves_wss_and_the_client_verifies_the_certificate(tmp_path):
+    from mamba_policy.deploy.serve import _tls
+
+    cert, key = _self_signed(tmp_path)
+    service = PolicyService(tiny_policy(steps=1))
+    server = PolicyServer(service, ssl_context=_tls(str(cert), str(key)))
+    url = server.start_in_thread()
+    assert url.startswith("wss://127.0.0.1:")
+    try:
+        client = PolicyClient(url, ca_file=str(cert))
+        client.connect()
+        assert client.infer_blocking(observation(), 0)["actions"].shape == (15, 4)
+        client.close()
+        with pytest.raises(ConnectionError, match="certificate"):  # not signed by a CA it trusts
+            PolicyClient(url).connect(timeout=5)
+        with pytest.raises(ConnectionError):  # plain websocket on a TLS port
+            PolicyClient(url.replace("wss://", "ws://")).connect(timeout=5)
+        with pytest.raises(ValueError, match="wss"):
+            PolicyClient(url.replace("wss://", "ws://"), ca_file=str(cert))
+    finally:
+        server.stop()
+        service.close()
+
+
+def test_browser_origins_are_refused_unless_allowed(served):
+    from websockets.sync.client import connect
+
+    _, url, _ = served
+    with pytest.raises(Exception, match="403"):
+        connect(url, origin="http://evil.example", proxy=None, open_timeout=5)
+    service = PolicyService(tiny_policy(steps=1))
+    server = PolicyServer(service, allow_origins=["https://lab.example"])
+    url2 = server.start_in_thread()
+    try:
+        with connect(url2, origin="https://lab.example", proxy=None, open_timeout=5) as ws:
+            hello(ws)
+        with pytest.raises(Exception, match="403"):
+            connect(url2, origin="http://evil.example", proxy=None, open_timeout=5)
+    finally:
+        server.stop()
+        service.close()
+
+
+@pytest.mark.slow
+def test_serve_on_a_busy_port_says_so_and_exits(served):
+    import socket
+    import subprocess
+    import sys
+
+    _, _, ckpt = served
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        run = subprocess.run([sys.executable, "-m", "mamba_policy.cli", "serve", str(ckpt), "--port", str(port)],
+                             capture_output=True, text=True, timeout=120)
+    assert run.returncode == 2, (run.returncode, run.stderr[-2000:])
+    lines = run.stderr.strip().splitlines()
+    assert len(lines) == 1 and "cannot listen on 127.0.0.1" in lines[0] and "in use" in lines[0], run.stderr
