@@ -14,7 +14,8 @@ from mamba_policy.real.rosbag import import_rosbag
 
 from real_writers import write_bag, write_frames, write_lerobot_v3
 
-TOPICS = {"depth_topic": "/depth", "state_topic": "/joint_states", "action_topic": "/command"}
+TOPICS = {"depth_topic": "/depth", "state_topic": "/joint_states", "action_topic": "/command",
+          "log_time_topics": ["/command"]}
 
 
 def _nothing_written(tmp_path, name="out.zarr"):

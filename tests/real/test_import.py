@@ -50,11 +50,12 @@ def check_against_simulator(path, sim):
 
 def test_ros2_bag_imports_to_the_simulators_clouds(sim_episodes, tmp_path):
     bags = [write_bag(tmp_path / f"ep{i}", ep, sim_episodes.camera) for i, ep in enumerate(sim_episodes.episodes)]
-    # the camera file's intrinsics are off: CameraInfo in the bag replaces them
+    # the camera file's intrinsics are off: asked to, the bag's CameraInfo replaces them
     wrong = sim_episodes.camera.replace(intrinsics=sim_episodes.camera.intrinsics.__class__(
         **{**sim_episodes.camera.intrinsics.__dict__, "fx": 100.0, "fy": 100.0}))
     out = import_rosbag(bags, tmp_path / "bag.zarr", wrong, depth_topic="/depth", state_topic="/joint_states",
-                        action_topic="/command", camera_info_topic="/camera_info")
+                        action_topic="/command", camera_info_topic="/camera_info", intrinsics_from="camera_info",
+                        log_time_topics=["/command"])
     buf = check_against_simulator(out, sim_episodes)
     assert buf.attrs["source"] == "ros2 bag"
 
@@ -63,7 +64,7 @@ def test_ros2_bag_with_float_depth(sim_episodes, tmp_path):
     bags = [write_bag(tmp_path / f"ep{i}", ep, sim_episodes.camera, encoding="32FC1")
             for i, ep in enumerate(sim_episodes.episodes)]
     out = import_rosbag(bags, tmp_path / "f.zarr", sim_episodes.camera, depth_topic="/depth",
-                        state_topic="/joint_states", action_topic="/command")
+                        state_topic="/joint_states", action_topic="/command", log_time_topics=["/command"])
     check_against_simulator(out, sim_episodes)
 
 
@@ -104,7 +105,7 @@ def test_import_and_rebuild_clouds_commands(sim_episodes, tmp_path, capsys):
     yaml = sim_episodes.camera.save(tmp_path / "camera.yaml")
     bag = write_bag(tmp_path / "ep0", sim_episodes.episodes[0], sim_episodes.camera)
     args = ["import", "rosbag", str(bag), "--out", str(tmp_path / "b.zarr"), "--camera", str(yaml),
-            "--depth-topic", "/depth", "--state-topic", "/joint_states"]
+            "--depth-topic", "/depth", "--state-topic", "/joint_states", "--log-time-topic", "/command"]
     assert main([*args, "--action-topic", "/nope"]) == 2
     assert "no topic /nope" in capsys.readouterr().err and not (tmp_path / "b.zarr").exists()
     assert main([*args, "--action-topic", "/command"]) == 0
@@ -146,7 +147,8 @@ def test_one_bag_cut_into_episodes_by_a_marker_topic(sim_episodes, tmp_path):
                                                                                           "timestamp")}
     bag = write_bag(tmp_path / "all", both, sim_episodes.camera, markers=(a["timestamp"][-1] + 0.05, 20.0))
     out = import_rosbag([bag], tmp_path / "m.zarr", sim_episodes.camera, depth_topic="/depth",
-                        state_topic="/joint_states", action_topic="/command", marker_topic="/episode_end")
+                        state_topic="/joint_states", action_topic="/command", marker_topic="/episode_end",
+                        time="log")
     buf = ReplayBuffer.load(out)
     assert buf.episode_lengths.tolist() == [len(a["depth"]), len(b["depth"])]
     assert np.array_equal(buf.episode(1)["action"], b["action"])

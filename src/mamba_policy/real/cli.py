@@ -21,16 +21,38 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output dataset (zarr directory)")
     p.add_argument("--camera", help="camera file (YAML/JSON: intrinsics, T_base_cam, near, far, crop, voxel, "
                    "num_points, fps, too_few); not for dp3")
-    p.add_argument("--depth-topic", help="rosbag: depth Image topic (16UC1 or 32FC1)")
+    p.add_argument("--depth-topic", help="rosbag: depth Image (16UC1, 32FC1) or CompressedImage (compressedDepth "
+                   "png/rvl, 16-bit png) topic")
     p.add_argument("--state-topic", help="rosbag: JointState / array / pose topic")
     p.add_argument("--action-topic", help="rosbag: command topic")
-    p.add_argument("--camera-info-topic", help="rosbag: CameraInfo topic (its intrinsics are used)")
+    p.add_argument("--rgb-topic", help="rosbag: colour Image or JPEG/PNG CompressedImage registered to the depth "
+                   "(coloured clouds)")
+    p.add_argument("--camera-info-topic", help="rosbag: CameraInfo topic, checked against the camera file")
+    p.add_argument("--intrinsics-from", choices=("camera", "camera_info"), default="camera",
+                   help="rosbag: use the camera file's intrinsics (default; a CameraInfo that disagrees is an "
+                   "error) or the CameraInfo topic's")
     p.add_argument("--marker-topic", help="rosbag: every message ends an episode (one bag, many episodes)")
+    p.add_argument("--time", choices=("header", "log"), default="header",
+                   help="rosbag: align on each message's capture stamp (header.stamp, default) or on log time")
+    p.add_argument("--log-time-topic", action="append", default=[], metavar="TOPIC",
+                   help="rosbag: align this topic (e.g. a Float64MultiArray command, which has no header) on its "
+                   "log time; repeatable")
+    p.add_argument("--tf-base", metavar="FRAME", help="rosbag: a moving camera: its pose per frame from /tf and "
+                   "/tf_static, FRAME -> the depth frame_id (or --camera-frame), at each frame's stamp")
+    p.add_argument("--camera-frame", help="rosbag: the camera's tf frame (default: the depth header's frame_id)")
+    p.add_argument("--pose-topic", help="rosbag: a moving camera: its pose per frame from a PoseStamped / "
+                   "TransformStamped / Odometry topic, times --camera-mount")
+    p.add_argument("--camera-mount", type=float, nargs=7, metavar=("X", "Y", "Z", "QX", "QY", "QZ", "QW"),
+                   help="rosbag: the camera in the --pose-topic's frame (default: identity)")
     p.add_argument("--rate", type=float, help="rosbag: control rate in Hz (default: the depth frames' times)")
     p.add_argument("--tolerance", type=float, default=0.02, help="rosbag: largest time offset, s (default 0.02)")
     p.add_argument("--depth-key", help="lerobot: depth feature (video or image)")
     p.add_argument("--state-key", default="observation.state", help="lerobot: state column")
     p.add_argument("--action-key", default="action", help="lerobot: action column")
+    p.add_argument("--state-prefix", default="state.", help="frames: state columns are PREFIX0, PREFIX1, ...")
+    p.add_argument("--action-prefix", default="action.", help="frames: action columns are PREFIX0, PREFIX1, ...")
+    p.add_argument("--skip-bad-frames", action="store_true", help="leave out frames that cannot be read or leave "
+                   "too few points in the crop (the summary lists them) instead of stopping")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     p.set_defaults(func=_run_import)
 
@@ -60,10 +82,13 @@ def _camera(args: argparse.Namespace):  # noqa: ANN202 - a CameraConfig
 
 
 def _run_import(args: argparse.Namespace) -> int:
+    from .importing import ImportSummary
+
     if args.format != "rosbag" and len(args.src) != 1:
         raise ValueError(f"import {args.format} takes one SRC, got {len(args.src)}")
+    summary = ImportSummary()
     if args.format == "rosbag":
-        from .rosbag import import_rosbag
+        from .rosbag import import_rosbag, mount_matrix
 
         for name in ("depth_topic", "state_topic", "action_topic"):
             if not getattr(args, name):
@@ -71,23 +96,34 @@ def _run_import(args: argparse.Namespace) -> int:
         out = import_rosbag(args.src, args.out, _camera(args), depth_topic=args.depth_topic,
                             state_topic=args.state_topic, action_topic=args.action_topic,
                             camera_info_topic=args.camera_info_topic, marker_topic=args.marker_topic,
-                            rate=args.rate, tolerance=args.tolerance, overwrite=args.overwrite)
+                            rate=args.rate, tolerance=args.tolerance, time=args.time,
+                            log_time_topics=args.log_time_topic, rgb_topic=args.rgb_topic, tf_base=args.tf_base,
+                            camera_frame=args.camera_frame, pose_topic=args.pose_topic,
+                            camera_mount=mount_matrix(args.camera_mount) if args.camera_mount else None,
+                            intrinsics_from=args.intrinsics_from, skip_bad_frames=args.skip_bad_frames,
+                            summary=summary, overwrite=args.overwrite)
     elif args.format == "lerobot":
         from .lerobot import import_lerobot
 
         if not args.depth_key:
             raise ValueError("import lerobot needs --depth-key (e.g. observation.images.depth)")
         out = import_lerobot(args.src[0], args.out, _camera(args), depth_key=args.depth_key,
-                             state_key=args.state_key, action_key=args.action_key, overwrite=args.overwrite)
+                             state_key=args.state_key, action_key=args.action_key,
+                             skip_bad_frames=args.skip_bad_frames, summary=summary, overwrite=args.overwrite)
     elif args.format == "frames":
         from .frames import import_frames
 
-        out = import_frames(args.src[0], args.out, _camera(args), overwrite=args.overwrite)
+        out = import_frames(args.src[0], args.out, _camera(args), state_prefix=args.state_prefix,
+                            action_prefix=args.action_prefix, skip_bad_frames=args.skip_bad_frames,
+                            summary=summary, overwrite=args.overwrite)
     else:
         from .frames import import_dp3
 
         out = import_dp3(args.src[0], args.out, overwrite=args.overwrite)
+        summary = None
     print(f"wrote {out}")
+    for line in summary.lines() if summary is not None else []:
+        print(line)
     return 0
 
 

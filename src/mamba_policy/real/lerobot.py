@@ -17,7 +17,10 @@ from typing import Any
 import numpy as np
 
 from .camera import CameraConfig
-from .errors import MissingTopicError, RealDataError, TruncatedRecordingError, WrongEncodingError
+from .errors import (
+    MissingTopicError, RealDataError, TruncatedRecordingError, UnalignedTimestampsError, WrongEncodingError,
+)
+from .importing import ImportSummary, check_increasing, dataset_attrs, episode_frames
 from .recorder import write_dataset
 
 DEPTH_PIX_FMTS = ("gray12le", "gray16le", "gray16be", "gray12be", "gray")
@@ -79,11 +82,16 @@ def _episodes(root: Path, info: dict) -> list[dict[str, Any]]:
 
 def decode_depth_video(path: Path, start: float, count: int, fps: float) -> np.ndarray:
     """`count` frames from `start` seconds of a lossless grey video, as uint16 (L, H, W)."""
+    return _decode_video(path, start, count, fps)[0]
+
+
+def _decode_video(path: Path, start: float, count: int, fps: float) -> tuple[np.ndarray, np.ndarray]:
+    """The frames (L, H, W) uint16 and their presentation times (L,) s, from `start` on."""
     import av
 
     if not path.exists():
         raise TruncatedRecordingError(f"missing video {path}")
-    frames = []
+    frames, times = [], []
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
@@ -96,6 +104,7 @@ def decode_depth_video(path: Path, start: float, count: int, fps: float) -> np.n
                 if t < start - 0.5 / fps:
                     continue
                 frames.append(frame.to_ndarray().astype(np.uint16))
+                times.append(t)
                 if len(frames) == count:
                     break
     except RealDataError:
@@ -104,7 +113,22 @@ def decode_depth_video(path: Path, start: float, count: int, fps: float) -> np.n
         raise TruncatedRecordingError(f"{path}: cannot decode ({type(err).__name__}: {err})") from err
     if len(frames) < count:
         raise TruncatedRecordingError(f"{path}: {len(frames)} frames from t={start:.3f} s, {count} expected")
-    return np.stack(frames)
+    return np.stack(frames), np.asarray(times)
+
+
+def _vectors(part, key: str, shape: list | None, where: str) -> np.ndarray:
+    """A list column as (L, D) float32; rows of another length than the feature's are refused by row."""
+    values = part.column(key).to_pylist()
+    sizes = [None if v is None else (len(v) if isinstance(v, (list, tuple)) else 1) for v in values]
+    want = int(np.prod(shape)) if shape else sizes[0]
+    for t, n in enumerate(sizes):
+        if n != want:
+            raise RealDataError(f"{where}, frame {t}: column {key!r} holds {n} values; the feature's shape is "
+                                f"{shape if shape else [want]}")
+    try:
+        return np.asarray(values, np.float32).reshape(len(values), -1)
+    except (TypeError, ValueError) as err:
+        raise RealDataError(f"{where}: column {key!r} is not numeric ({err})") from None
 
 
 def _image(value: Any, what: str) -> np.ndarray:
@@ -113,16 +137,25 @@ def _image(value: Any, what: str) -> np.ndarray:
     data = value.get("bytes") if isinstance(value, dict) else value
     if not data:
         raise MissingTopicError(f"{what}: image cell holds no bytes")
-    img = np.asarray(Image.open(io.BytesIO(data)))
+    try:
+        with Image.open(io.BytesIO(data)) as f:
+            img = np.asarray(f)
+    except Exception as err:  # noqa: BLE001 - PIL raises several types for a broken image
+        raise TruncatedRecordingError(f"{what}: cannot decode the image ({type(err).__name__}: {err})") from err
     if img.dtype != np.uint16 or img.ndim != 2:
         raise WrongEncodingError(f"{what}: depth image is {img.dtype} {img.shape}; expected 16-bit grey")
     return img
 
 
 def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, camera: CameraConfig, *, depth_key: str,
-                   state_key: str = "observation.state", action_key: str = "action", attrs: dict | None = None,
-                   overwrite: bool = False) -> Path:
-    """Import every episode of a LeRobot dataset at `src` into a dataset at `out`."""
+                   state_key: str = "observation.state", action_key: str = "action", skip_bad_frames: bool = False,
+                   summary: ImportSummary | None = None, attrs: dict | None = None, overwrite: bool = False) -> Path:
+    """Import every episode of a LeRobot dataset at `src` into a dataset at `out`.
+
+    Rows must be in time order within an episode (timestamps increasing, ``frame_index`` 0, 1, ...), and a
+    video frame is matched to its row by its presentation time: a reversed or shuffled episode is refused,
+    never imported with each depth frame beside another step's state.
+    """
     root = Path(src)
     info = _info(root)
     features = info.get("features", {})
@@ -131,32 +164,59 @@ def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, camera: Camer
             raise MissingTopicError(f"{root}: no feature {key!r} (it has: {', '.join(features)})")
     fps = float(info["fps"])
     is_video = features[depth_key].get("dtype") == "video"
+    summary = summary if summary is not None else ImportSummary()
+    summary.time = "the timestamp column (video frames matched on their presentation time)"
+    summary.intrinsics = "the camera file"
     episodes = []
     tables: dict[Path, Any] = {}
     for ep in _episodes(root, info):
         if ep["data"] not in tables:
             tables[ep["data"]] = _table(ep["data"])
         table = tables[ep["data"]]
+        where = f"{ep['data']}, episode {ep['index']}"
+        for col in ("episode_index", "timestamp"):
+            if col not in table.column_names:
+                raise MissingTopicError(f"{ep['data']}: no column {col!r} (it has: {', '.join(table.column_names)})")
         idx = np.asarray(table.column("episode_index").to_numpy())
         rows = np.flatnonzero(idx == ep["index"])
         if len(rows) != ep["length"]:
-            raise TruncatedRecordingError(f"{ep['data']}: episode {ep['index']} has {len(rows)} rows, "
-                                          f"{ep['length']} in its metadata")
+            raise TruncatedRecordingError(f"{where}: {len(rows)} rows, {ep['length']} in its metadata")
         part = table.take(rows)
-        state = np.asarray(part.column(state_key).to_pylist(), np.float32)
-        action = np.asarray(part.column(action_key).to_pylist(), np.float32)
         stamps = np.asarray(part.column("timestamp").to_numpy(), np.float64)
+        check_increasing(stamps, where)
+        if "frame_index" in part.column_names:
+            fi = np.asarray(part.column("frame_index").to_numpy())
+            if not np.array_equal(fi, np.arange(len(fi))):
+                k = int(np.flatnonzero(fi != np.arange(len(fi)))[0])
+                raise UnalignedTimestampsError(f"{where}: frame_index of row {k} is {fi[k]}, not {k}: the rows are "
+                                               f"not in frame order")
+        state = _vectors(part, state_key, features[state_key].get("shape"), where)
+        action = _vectors(part, action_key, features[action_key].get("shape"), where)
         if is_video:
             path, start = ep["video"](depth_key)
-            depth = decode_depth_video(path, start + float(stamps[0]), ep["length"], fps)
+            video, pts = _decode_video(path, start + float(stamps[0]), ep["length"], fps)
+            off = np.abs(pts - (start + stamps))
+            if np.any(off > 0.5 / fps):
+                k = int(np.argmax(off))
+                raise UnalignedTimestampsError(
+                    f"{where}, frame {k}: the video frame at {pts[k]:.3f} s in {path.name} is {off[k] * 1e3:.0f} ms "
+                    f"from the row's timestamp ({start + stamps[k]:.3f} s)")
+
+            def load(t: int, here: str, video=video) -> np.ndarray:
+                return video[t]
         else:
-            depth = np.stack([_image(v, f"{depth_key}, episode {ep['index']}")
-                              for v in part.column(depth_key).to_pylist()])
-        camera.intrinsics.check_frame(depth.shape[1:], f"{depth_key} frames")
-        episodes.append({"depth": depth, "state": state, "action": action, "timestamp": stamps})
+            cells = part.column(depth_key).to_pylist()
+
+            def load(t: int, here: str, cells=cells) -> np.ndarray:
+                return _image(cells[t], f"{here} ({depth_key})")
+        got = episode_frames(where, ep["length"], load, camera, skip_bad_frames=skip_bad_frames, summary=summary)
+        keep = got.pop("keep")
+        episodes.append({**got, "state": state[keep], "action": action[keep], "timestamp": stamps[keep]})
+    summary.episodes = len(episodes)
+    summary.frames = int(sum(len(e["depth"]) for e in episodes))
     meta = {"source": f"lerobot {info['codebase_version']}", "source_paths": [str(root)],
             "columns": {"depth": depth_key, "state": state_key, "action": action_key}, **(attrs or {})}
-    return write_dataset(out, episodes, camera, meta, overwrite=overwrite)
+    return write_dataset(out, episodes, camera, dataset_attrs(camera, summary, meta), overwrite=overwrite)
 
 
 __all__ = ["decode_depth_video", "import_lerobot"]
