@@ -214,7 +214,8 @@ def _stamp(ts, t: float):
 def write_capture_bag(path: Path, camera, frames, *, depth_format: str = "16UC1; compressedDepth png",
                       log_delay: float = 0.04, state=None, command=None, command_type: str = "JointState",
                       camera_info: bool = True, rgb=None, tf=None, pose=None, markers=(), frame_id: str = "camera",
-                      depth_topic: str = "/camera/depth/image_rect_raw/compressedDepth") -> Path:
+                      depth_topic: str = "/camera/depth/image_rect_raw/compressedDepth", bad_frames=(),
+                      intrinsics=None) -> Path:
     """A bag as a robot logs it: each depth frame's `header.stamp` is its capture time and it is logged
     `log_delay` s later; states and commands are logged when stamped.
 
@@ -223,7 +224,9 @@ def write_capture_bag(path: Path, camera, frames, *, depth_format: str = "16UC1;
     /command (JointState, or Float64MultiArray with command_type="array": no header); rgb: (L, H, W, 3)
     uint8 sent as JPEG on /camera/color/image_raw/compressed with the depth's stamps; tf: (times, T (N, 4, 4))
     of "base" -> "wrist" on /tf with a static "wrist" -> `frame_id` identity on /tf_static, or None;
-    pose: (times, T (N, 4, 4)) on /camera_pose (PoseStamped); markers: log times of /episode_end messages.
+    pose: (times, T (N, 4, 4)) on /camera_pose (PoseStamped); markers: log times of /episode_end messages;
+    bad_frames: indices of frames whose payload is cut to half; intrinsics: what CameraInfo says (default:
+    the camera's).
     """
     import io
 
@@ -242,7 +245,7 @@ def write_capture_bag(path: Path, camera, frames, *, depth_format: str = "16UC1;
     def add(topic, kind, t_log, msg):
         msgs.append((int(round(t_log * 1e9)), topic, kind, msg))
 
-    for t, d in zip(times, depth):
+    for i, (t, d) in enumerate(zip(times, depth)):
         hdr = Header(stamp=_stamp(ts, t), frame_id=frame_id)
         if raw:
             payload = (d.astype(np.float64) * intr.depth_scale).astype("<f4") if depth_format == "32FC1" else d.astype("<u2")
@@ -252,6 +255,8 @@ def write_capture_bag(path: Path, camera, frames, *, depth_format: str = "16UC1;
             add(depth_topic, "sensor_msgs/msg/Image", t + log_delay, msg)
         else:
             data = compressed_depth(d, depth_format, intr.depth_scale)
+            if i in bad_frames:
+                data = data[: len(data) // 2]
             msg = T["sensor_msgs/msg/CompressedImage"](header=hdr, format=depth_format,
                                                        data=np.frombuffer(data, np.uint8))
             add(depth_topic, "sensor_msgs/msg/CompressedImage", t + log_delay, msg)
@@ -264,6 +269,7 @@ def write_capture_bag(path: Path, camera, frames, *, depth_format: str = "16UC1;
                                                        data=np.frombuffer(out.getvalue(), np.uint8))
             add("/camera/color/image_raw/compressed", "sensor_msgs/msg/CompressedImage", t + log_delay, msg)
     if camera_info:
+        intr = intrinsics or intr
         k = np.array([intr.fx, 0, intr.cx, 0, intr.fy, intr.cy, 0, 0, 1], np.float64)
         info = T["sensor_msgs/msg/CameraInfo"](
             header=Header(stamp=_stamp(ts, times[0]), frame_id=frame_id), height=intr.height, width=intr.width,
@@ -335,3 +341,21 @@ def _quaternion(R: np.ndarray) -> np.ndarray:
         q[j] = (R[j, k] + R[k, j]) / s
     q = np.asarray(q)
     return q / np.linalg.norm(q)
+
+
+def tabletop_depth(intr, T_base_cam: np.ndarray, box=((-0.1, -0.1, 0.0), (0.1, 0.1, 0.15))) -> np.ndarray:
+    """uint16 depth (intr.depth_scale units) of a floor at z = 0 and a box on it, ray-cast exactly from a
+    camera at `T_base_cam` (OpenCV axes); 0 where a ray meets neither."""
+    from mamba_policy.real.cloud import pixel_rays_cv
+
+    rays = pixel_rays_cv(intr)
+    R, o = T_base_cam[:3, :3], T_base_cam[:3, 3]
+    dirs = rays @ R.T  # base-frame direction per unit camera depth
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(dirs[:, 2] < 0, -o[2] / dirs[:, 2], np.inf)
+        lo, hi = np.asarray(box[0]), np.asarray(box[1])
+        t1, t2 = (lo - o) / dirs, (hi - o) / dirs
+        tn, tf = np.nanmax(np.minimum(t1, t2), 1), np.nanmin(np.maximum(t1, t2), 1)
+        t = np.where((tn < tf) & (tn > 0) & (tn < t), tn, t)
+    units = np.where(np.isfinite(t), np.rint(t / intr.depth_scale), 0)
+    return np.clip(units, 0, 65535).astype(np.uint16).reshape(intr.height, intr.width)
