@@ -239,6 +239,7 @@ class _Item:
     frame: int = -1
     step: dict[str, Any] | None = None
     dropped: int = 0
+    report: bool = False  # a stop with nobody left to raise errors to: the writer prints them
 
 
 class _Channel:
@@ -307,15 +308,17 @@ class _Writer:
 
     # -- the loop ----------------------------------------------------------------------------------------
     def run(self) -> None:
-        main = threading.main_thread()
+        main, report = threading.main_thread(), False
         while True:
             item = self.channel.get(timeout=0.2)
             if item is None:
                 if not main.is_alive():  # the program is ending: everything queued has been written
+                    report = True
                     break
                 continue
             try:
                 if item.kind == "stop":
+                    report = item.report
                     break
                 self._handle(item)
             except BaseException as err:  # noqa: BLE001 - every failure goes to the control thread
@@ -324,8 +327,9 @@ class _Writer:
                 self.channel.done(item)
                 item = None  # no frame stays referenced while waiting
         self._release()
+        _RUNNING.pop(id(threading.current_thread()), None)
         with self.lock:
-            left = [e for _, e in self.errors]
+            left = [e for _, e in self.errors] if report else []
         for err in left:  # nobody will call again: say it rather than lose it
             print(f"mamba_policy.real.Recorder: {err}", file=sys.stderr)
 
@@ -382,7 +386,7 @@ class _Writer:
                 kept = self.out.with_name(f"{self.out.name}.unsaved-{os.getpid()}-{time.time_ns() % 10**9}")
                 os.replace(self.tmp, kept)
                 self.tmp, self.root, self.cols, self.ends = None, None, {}, None
-                raise RealDataError(f"{self.out}: episode 0 was not put in place: {err}; it is kept, complete, "
+                raise RecorderError(f"{self.out}: episode 0 was not put in place: {err}; it is kept, complete, "
                                     f"at {kept}") from err
             replace_dir(self.tmp, self.out)
             self.tmp, self.root, self.cols, self.ends = None, None, {}, None  # reopened at the target
@@ -412,10 +416,14 @@ class _Writer:
             self.root, self.cols, self.ends = None, {}, None  # reopened from what the disk says
         except BaseException:  # noqa: BLE001 - the first error is the one to report
             pass
-        message = str(err) if isinstance(err, RealDataError) and str(self.out) in str(err) else (
-            f"{self.out}: episode {index}, {what}: {type(err).__name__}: {err}")
-        error = RecorderError(f"{message}; episode {index} was not saved (the {index} before it are intact)")
-        error.__cause__ = err
+        if isinstance(err, RecorderError):  # already says what became of the episode
+            error = err
+        else:
+            message = str(err) if isinstance(err, RealDataError) and str(self.out) in str(err) else (
+                f"{self.out}: episode {index}, {what}: {type(err).__name__}: {err}")
+            intact = f" (the {index} before it are intact)" if index else ""
+            error = RecorderError(f"{message}; episode {index} was not saved{intact}")
+            error.__cause__ = err
         with self.lock:
             self.errors.append((item.token, error))
 
@@ -463,10 +471,32 @@ class _Writer:
 
 
 def _stop(channel: _Channel, thread: threading.Thread) -> None:
-    """A Recorder collected without close(): finish what was queued, as a file object does."""
-    channel.put(_Item("stop"))
+    """A Recorder collected without close(), or a program ending: finish what was queued, as a file does."""
+    if thread.is_alive():
+        channel.put(_Item("stop", report=True))
     if thread is not threading.current_thread():
         thread.join()
+
+
+_RUNNING: dict[int, tuple[_Channel, threading.Thread]] = {}  # writers not yet stopped
+_HOOKED: list[bool] = []
+
+
+def _finish_all() -> None:
+    for channel, thread in list(_RUNNING.values()):
+        _stop(channel, thread)
+
+
+def _hook_exit() -> None:
+    """At exit, the thread pools zarr writes through refuse work before non-daemon threads are joined:
+    the writers finish first (threading's exit hooks run newest first, so ours is registered after theirs)."""
+    if not _HOOKED:
+        import concurrent.futures.thread  # noqa: F401 - registers its own hook first
+
+        register = getattr(threading, "_register_atexit", None)
+        if register is not None:
+            register(_finish_all)
+        _HOOKED.append(True)
 
 
 class Recorder:
@@ -528,6 +558,8 @@ class Recorder:
         self.n_episodes = self._writer.saved
         self._ended: set[int] = set()  # episodes ended and not yet known saved: an error takes one back
         self._thread = threading.Thread(target=self._writer.run, name=f"Recorder writer {self.out.name}")
+        _hook_exit()
+        _RUNNING[id(self._thread)] = (self._channel, self._thread)
         self._thread.start()
         self._closed = False
         self._stopper = weakref.finalize(self, _stop, self._channel, self._thread)
