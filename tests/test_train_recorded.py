@@ -57,7 +57,8 @@ def recorded(tmp_path_factory) -> Path:
     camera = top_camera()
     bags = [write_bag(root / f"ep{e}", episode(e, n), camera) for e, n in enumerate((14, 12, 13))]
     return import_rosbag(bags, root / "robot.zarr", camera, depth_topic="/depth", state_topic="/joint_states",
-                         action_topic="/command", camera_info_topic="/camera_info")
+                         action_topic="/command", camera_info_topic="/camera_info",
+                         log_time_topics=("/command",))  # a Float64MultiArray has no header
 
 
 def _env():
@@ -118,6 +119,11 @@ def test_train_without_task_takes_the_robot_from_the_dataset(recorded, tmp_path)
     for png in ("actions.png", "error_by_position.png"):
         assert (ev / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         assert f"({png})" in (ev / "report.md").read_text()
+
+    from mamba_policy.evaluate import evaluate_checkpoint
+
+    with pytest.raises(ValueError, match=r"trained on the recorded dataset .*robot.zarr with no simulator"):
+        evaluate_checkpoint(out / "checkpoints" / "last", episodes=1, out=tmp_path / "eval")
 
     # what serve announces comes from the same checkpoint
     from mamba_policy.deploy.server import PolicyService

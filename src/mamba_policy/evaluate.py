@@ -312,6 +312,11 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
     policy = DiffusionPolicy.from_pretrained(checkpoint).set_sampling(steps, spacing)
     task = task or policy.config.task
     if task is None:
+        recorded = _recorded_data(checkpoint)
+        if recorded:
+            raise ValueError(f"{checkpoint} was trained on the recorded dataset {recorded} with no simulator: its "
+                             f"offline evaluation on held-out episodes is in the run directory's offline_eval/ "
+                             f"(report.md); to roll it out in a simulator pass --task")
         raise ValueError(f"{checkpoint} does not say which task it was trained on; pass --task")
     result, frames = rollout(DiffusionChunkPolicy(policy, inference, precision), task, episodes, envs=envs, seed=seed,
                              num_points=num_points or policy.config.num_points,
@@ -326,6 +331,15 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
     atomic_write_text(out_dir / "eval_info.json", json.dumps(info, indent=2))
     info["path"] = str(out_dir / "eval_info.json")
     return info
+
+
+def _recorded_data(checkpoint: str | os.PathLike) -> str | None:
+    """The dataset a checkpoint trained without a simulator names in its config.json (None otherwise)."""
+    try:
+        meta = json.loads((Path(checkpoint) / "config.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return (meta.get("recorded_data") or {}).get("data") if isinstance(meta, dict) else None
 
 
 def _run(args: argparse.Namespace) -> int:
