@@ -274,7 +274,10 @@ def _episode(where: str, bag: Path, msgs, types, stamps, camera: CameraConfig, l
     extrinsics = None
     if tree is not None:
         target = camera_frame or str(frames[pick[0]].header.frame_id)
-        extrinsics = tree.lookup(tf_base, target, at, tol)
+        try:
+            extrinsics = tree.lookup(tf_base, target, at, tol)
+        except RealDataError as err:
+            raise type(err)(f"{where}: {err}") from None
     elif pose_topic:
         series, t = _part(msgs[pose_topic], stamps[pose_topic], lo, hi)
         if not series:
