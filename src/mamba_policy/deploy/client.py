@@ -103,7 +103,10 @@ class ClientBase:
         body = {"token": self.token}
         if resume:
             body["resume_token"] = self.resume_token
-        rid = self._send("hello", **body)
+        try:
+            rid = self._send("hello", **body)
+        except ConnectionError:  # closed at once: a refusal (too_many_connections) may be waiting
+            rid = None
         while (left := deadline - time.monotonic()) > 0:
             try:
                 replies = self.poll(timeout=left)
@@ -111,7 +114,8 @@ class ClientBase:
                 raise ConnectionError("the policy server closed the connection during the hello") from None
             for i, reply in enumerate(replies):
                 # an error without a request id answers the connection (e.g. too_many_connections)
-                if reply.get("request_id") == rid or (reply["type"] == "error" and reply.get("request_id") is None):
+                if (rid is not None and reply.get("request_id") == rid) or (
+                        reply["type"] == "error" and reply.get("request_id") is None):
                     self._stash = replies[i + 1:] + self._stash
                     return reply
         self.close()

@@ -98,9 +98,11 @@ def decode_array(obj: Any, name: str, max_bytes: int = MAX_MESSAGE_BYTES) -> np.
     if not isinstance(data, bytes):
         raise ProtocolError("bad_array", f"{name}: data must be bytes (msgpack bin)")
     np_dtype = np.dtype(DTYPES[dtype])
+    # zero-sized dimensions count as 1 here, so (0, 2**70) is refused before numpy sees it
+    if any(s > max_bytes for s in shape) or math.prod(max(s, 1) for s in shape) * np_dtype.itemsize > max_bytes:
+        raise ProtocolError("too_large", f"{name}: shape {str(shape)[:80]} of {dtype} is over the cap of "
+                                         f"{max_bytes} bytes")
     expected = math.prod(shape) * np_dtype.itemsize
-    if expected > max_bytes:
-        raise ProtocolError("too_large", f"{name}: {expected} bytes is over the cap of {max_bytes}")
     if len(data) != expected:
         raise ProtocolError("bad_length", f"{name}: {len(data)} data bytes, dtype {dtype} × shape {shape} "
                                           f"needs {expected}")

@@ -146,21 +146,26 @@ class Connection:
         self.messages = 0
         self.rate, self.burst = float(rate), max(1, int(burst))
         self._tokens, self._t = float(self.burst), time.monotonic()
-        self.limited_in_row = 0
+        self._refused = 0.0  # refused messages, forgiven at ``rate`` a second
 
     def allow(self) -> bool:
         """Take one message from the bucket (``rate`` a second, at most ``burst`` saved up)."""
         if math.isinf(self.rate):
             return True
         now = time.monotonic()
-        self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate)
-        self._t = now
+        dt, self._t = now - self._t, now
+        self._tokens = min(self.burst, self._tokens + dt * self.rate)
+        self._refused = max(0.0, self._refused - dt * self.rate)
         if self._tokens >= 1:
             self._tokens -= 1
-            self.limited_in_row = 0
             return True
-        self.limited_in_row += 1
+        self._refused += 1
         return False
+
+    @property
+    def flooding(self) -> bool:
+        """Refused faster than they are forgiven, ``burst`` times over: more than twice the rate."""
+        return self._refused > self.burst
 
 
 @dataclass
@@ -243,7 +248,7 @@ class PolicyService:
         try:
             conn.messages += 1
             if not conn.allow():
-                if conn.limited_in_row > conn.burst:  # it ignores the errors: stop reading it
+                if conn.flooding:  # it ignores the errors: stop reading it
                     self.counts["closed_flooding"] += 1
                     conn.close(CLOSE_POLICY, "rate limit exceeded")
                 raise P.ProtocolError("rate_limited", f"over {self.rate_limit:g} messages a second "
@@ -638,6 +643,9 @@ class PolicyServer(BackgroundServer):
                 self.service.handle(data, conn)
                 if conn.authorized and not authorized:  # after the hello the full message size is allowed
                     ws.protocol.max_message_size = 2 * self.service.max_bytes
+                # let the writer hand the reply to the socket before the next message is taken: the queue
+                # then holds only what the client has not read, not what arrived in one burst
+                await asyncio.sleep(0)
         except Exception as err:  # a client that vanished mid-message
             log.info("connection ended: %s", err)
         finally:
