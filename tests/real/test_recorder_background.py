@@ -224,7 +224,7 @@ _CHILD = textwrap.dedent("""
     rng = np.random.default_rng(0)
     def frame(t):
         return rng.integers(900, 1100, (48, 64)).astype(np.uint16), [t, 0, 1], [t, 1], 0.1 * t
-    rec = Recorder(path, _cam())
+    rec = Recorder(path, _cam(), block_timeout=None)  # the machine may be busy: wait, never refuse
     if how != "kill-first":
         for t in range(7):
             rec.add(*frame(t))
@@ -275,3 +275,55 @@ def test_a_kill_mid_episode_leaves_the_dataset_readable_and_an_exit_without_clos
     assert again.attrs["episode_lengths"] == buf.attrs["episode_lengths"] + [5]
     assert np.array_equal(again.data["depth"][-5:], ep["depth"]) and np.array_equal(
         again.data["depth"][:buf.n_steps], buf.data["depth"])
+
+
+def test_add_refuses_a_bad_frame_at_once_naming_episode_frame_and_field(tmp_path):
+    cam = _cam()
+    ep = _episode(2, 0)
+    with Recorder(tmp_path / "rec.zarr", cam) as rec:
+        d, s, a = ep["depth"][0], ep["state"][0], ep["action"][0]
+        cases = [
+            (dict(depth=d.astype(np.float32)), "episode 0, frame 0: the recorder stores raw \\(H, W\\) uint16 depth"),
+            (dict(depth=d[:, :32]), "episode 0, frame 0: depth is 32x48 but the intrinsics are for 64x48"),
+            (dict(state=[1.0, np.nan, 0.0]), "episode 0, frame 0: state must be a finite 1-D vector"),
+            (dict(action=np.zeros((2, 1))), "episode 0, frame 0: action must be a finite 1-D vector"),
+            (dict(timestamp=float("inf")), "episode 0, frame 0: timestamp is inf"),
+            (dict(T_base_cam=np.eye(3)), "episode 0, frame 0: T_base_cam must be a finite 4x4 matrix"),
+            (dict(rgb=np.zeros((48, 64, 3), np.float32)), "episode 0, frame 0: rgb must be \\(H, W, 3\\) uint8"),
+        ]
+        for bad, message in cases:
+            args = dict(depth=d, state=s, action=a, timestamp=1.0) | bad
+            with pytest.raises(RealDataError, match=message):
+                rec.add(**args)
+        assert rec.steps_in_episode == 0 and rec.pending == 0
+        rec.add(d, s, a, 1.0)
+        with pytest.raises(RealDataError, match="episode 0, frame 1: timestamps must increase: 1.0 after 1.0"):
+            rec.add(d, s, a, 1.0)
+        with pytest.raises(RealDataError, match="episode 0, frame 1: action has 3 values, the recording's have 2"):
+            rec.add(d, s, [0, 0, 0], 2.0)
+        rec.end_episode()
+    assert ReplayBuffer.load(tmp_path / "rec.zarr").n_steps == 1
+    with pytest.raises(RuntimeError, match="the recorder is closed"):
+        rec.add(d, s, a, 3.0)
+    with pytest.raises(ValueError, match="on_full must be 'block' or 'drop'"):
+        Recorder(tmp_path / "other.zarr", cam, on_full="wait")
+
+
+def test_closing_mid_episode_says_what_is_not_saved_and_a_dropped_recorder_finishes_its_episodes(tmp_path):
+    cam = _cam()
+    eps = [_episode(4, 0), _episode(3, 1)]
+    rec = Recorder(tmp_path / "rec.zarr", cam)
+    _add_all(rec, eps[0])
+    rec.end_episode()
+    _add_all(rec, eps[1])
+    with pytest.warns(UserWarning, match="closing with 3 steps of episode 1 not ended: they are not saved"):
+        rec.close()
+    rec.close()  # twice is fine
+    _assert_same(tmp_path / "rec.zarr", eps[:1], cam, tmp_path)
+
+    rec = Recorder(tmp_path / "dropped.zarr", cam)
+    for ep in eps:
+        _add_all(rec, ep)
+        rec.end_episode()
+    del rec  # collected without close(): the writer finishes what was queued before it goes
+    _assert_same(tmp_path / "dropped.zarr", eps, cam, tmp_path)

@@ -538,6 +538,9 @@ class Recorder:
             raise ValueError(f"queue_size must be a positive number of frames, got {queue_size!r}")
         if block_timeout is not None and not block_timeout >= 0:
             raise ValueError(f"block_timeout must be >= 0 seconds or None (wait forever), got {block_timeout}")
+        import zarr.codecs  # noqa: F401 - imported here, not by the writer on the first frame (which waits)
+        import zarr.core.array  # noqa: F401
+
         self.camera, self.attrs = camera, dict(attrs or {})
         self.on_full, self.block_timeout = on_full, block_timeout
         self.n_episodes = 0
