@@ -114,6 +114,9 @@ def test_train_without_task_takes_the_robot_from_the_dataset(recorded, tmp_path)
     assert np.all(np.isfinite(values)) and all(v > 0 for v in values)
     # past an episode's end there is nothing recorded to compare with: the last positions count fewer chunks
     assert m["windows_by_position"] == [m["windows"] - len(held) * k for k in range(chunk)]
+    # the baseline: holding the command in force drifts further from the recording the further ahead it is
+    assert np.isfinite(m["hold_mse"]) and len(m["hold_mse_by_position"]) == chunk
+    assert m["hold_mse_by_position"][-1] > m["hold_mse_by_position"][0]
     ev = out / "offline_eval"
     assert json.loads((ev / "metrics.json").read_text())["mse"] == m["mse"]
     for png in ("actions.png", "error_by_position.png"):
@@ -214,3 +217,24 @@ def test_the_command_line_names_what_is_missing(tmp_path):
     res = subprocess.run([sys.executable, "-m", "mamba_policy.cli", "train", "--data", str(tmp_path / "none.zarr")],
                          env=_env(), capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and f"no dataset at {tmp_path / 'none.zarr'}" in res.stderr
+
+
+def test_the_documented_commands_parse():
+    """Every command of the docs' "Train on your robot's data" parses, and its runner snippet compiles."""
+    import re
+    import shlex
+
+    from mamba_policy.cli import build_parser
+
+    text = (ROOT / "docs" / "real-data.md").read_text().split("## Train on your robot's data", 1)[1]
+    blocks = re.findall(r"^    (mamba-policy (?:.*\\\n)*.*)$", text, re.M)
+    commands = [shlex.split(c.replace("\\\n", " ")) for c in blocks]
+    assert [c[1] for c in commands] == ["import", "train", "serve"]
+    parser = build_parser()
+    for c in commands:
+        assert parser.parse_args(c[1:]).func is not None
+    train_args = parser.parse_args(commands[1][1:])
+    assert train_args.task is None and train_args.data == "data/franka.zarr"
+    snippet = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    compile(snippet, "real-data.md", "exec")
+    assert "SafetyConfig(low=" in snippet and "current_action" in snippet

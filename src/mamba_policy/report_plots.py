@@ -184,6 +184,10 @@ def draw_offline_errors(metrics: dict, path: Path, title: str = "") -> Path:
     fig, ax = plt.subplots(1, 2, figsize=(8, 3))
     for a, key, name in ((ax[0], "mse_by_position", "MSE"), (ax[1], "mae_by_position", "MAE")):
         a.bar(k, metrics[key], color=["tab:blue" if i < metrics["n_action_steps"] else "tab:gray" for i in k])
+        if key == "mse_by_position" and metrics.get("hold_mse_by_position"):
+            a.plot(k, metrics["hold_mse_by_position"], color="black", marker="_", ls=":",
+                   label="holding the command in force")
+            a.legend(fontsize=7)
         a.set_xticks(k)
         a.set_xlabel("position in the chunk (blue: executed)", fontsize=8)
         a.set_ylabel(f"{name} (action units)", fontsize=8)

@@ -428,7 +428,8 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     budget = clock.budget
     budget.fit_schedule(scheduler, total_steps)  # under a time budget the schedule spans the minutes
     bar = tqdm(total=None if budget.active else total_steps, initial=progress.step,
-               desc=f"train {run.preset} on {run.task or data_path.name}", disable=not (main and cfg.progress), dynamic_ncols=True)
+               desc=f"train {run.preset} on {run.task or data_path.name}", disable=not (main and cfg.progress),
+               dynamic_ncols=True)
     done = progress.step >= total_steps or budget.exhausted()
     while not done and progress.epoch < cfg.epochs:
         epoch = progress.epoch

@@ -177,7 +177,7 @@ def offline_windows(buffer, episodes, n_obs_steps: int, chunk_length: int, max_w
     if len(picks) > max_windows:
         picks = [picks[i] for i in np.unique(np.linspace(0, len(picks) - 1, max_windows).round().astype(int))]
     pc_all, pos_all, act_all = buffer.data["point_cloud"], buffer.data["state"], buffer.data["action"]
-    pcs, poss, targets, masks = [], [], [], []
+    pcs, poss, targets, masks, held = [], [], [], [], []
     for e, t in picks:
         s = buffer.episode_slice(e)
         start, length = s.start, s.stop - s.start
@@ -188,9 +188,11 @@ def offline_windows(buffer, episodes, n_obs_steps: int, chunk_length: int, max_w
         poss.append(pos_all[obs_idx])
         targets.append(act_all[start + np.minimum(act_idx, length - 1)])
         masks.append(mask)
+        held.append(act_all[start + max(t - 1, 0)])  # the command in force when the chunk is asked for
     return {"episode": np.array([e for e, _ in picks]), "step": np.array([t for _, t in picks]),
             "point_cloud": np.stack(pcs).astype(np.float32), "agent_pos": np.stack(poss).astype(np.float32),
-            "target": np.stack(targets).astype(np.float64), "mask": np.stack(masks)}
+            "target": np.stack(targets).astype(np.float64), "mask": np.stack(masks),
+            "hold": np.stack(held).astype(np.float64)}
 
 
 def offline_eval(policy, buffer, episodes, *, seed: int = 0, max_windows: int = MAX_WINDOWS, batch: int = 64
@@ -227,6 +229,8 @@ def offline_eval(policy, buffer, episodes, *, seed: int = 0, max_windows: int = 
     mse_pos = ((err ** 2) * mask).mean(-1).sum(0) / per_pos_count
     mae_pos = (np.abs(err) * mask).mean(-1).sum(0) / per_pos_count
     total = mask.sum() * err.shape[-1]
+    # the baseline beside the policy: keep commanding what was in force (a robot that holds still)
+    hold_err = w["hold"][:, None, :] - w["target"]
     ex = slice(0, c.n_action_steps)  # the positions the runner executes when replies come in time
     ex_count = max(float(w["mask"][:, ex].sum()) * err.shape[-1], 1.0)
     result.update({
@@ -235,7 +239,10 @@ def offline_eval(policy, buffer, episodes, *, seed: int = 0, max_windows: int = 
         "mae_executed": float((np.abs(err[:, ex]) * mask[:, ex]).sum() / ex_count),
         "mse_by_position": mse_pos.tolist(), "mae_by_position": mae_pos.tolist(),
         "mae_by_dimension": ((np.abs(err) * mask).sum((0, 1)) / mask.sum((0, 1))).tolist(),
-        "windows_by_position": w["mask"].sum(0).astype(int).tolist(), "seed": int(seed),
+        "windows_by_position": w["mask"].sum(0).astype(int).tolist(),
+        "hold_mse": float(((hold_err ** 2) * mask).sum() / total),
+        "hold_mse_by_position": (((hold_err ** 2) * mask).mean(-1).sum(0) / per_pos_count).tolist(),
+        "seed": int(seed),
         "seconds": time.perf_counter() - t0})
     result["_arrays"] = {"episode": w["episode"], "step": w["step"], "pred": pred, "target": w["target"],
                          "mask": w["mask"]}
@@ -272,10 +279,12 @@ def _report_md(m: dict[str, Any], title: str) -> str:
               f"(noise seed {m['seed']}).", "",
               f"- MSE {m['mse']:.4g}, MAE {m['mae']:.4g} (action units, all positions)",
               f"- over the {m['n_action_steps']} executed positions: MSE {m['mse_executed']:.4g}, "
-              f"MAE {m['mae_executed']:.4g}", "",
-              "| position | MSE | MAE | chunks |", "|---|---|---|---|"]
-    for k, (a, b, n) in enumerate(zip(m["mse_by_position"], m["mae_by_position"], m["windows_by_position"])):
-        lines.append(f"| {k} | {a:.4g} | {b:.4g} | {n} |")
+              f"MAE {m['mae_executed']:.4g}",
+              f"- holding the command in force instead (the baseline): MSE {m['hold_mse']:.4g}", "",
+              "| position | MSE | MAE | hold MSE | chunks |", "|---|---|---|---|---|"]
+    for k, (a, b, h, n) in enumerate(zip(m["mse_by_position"], m["mae_by_position"], m["hold_mse_by_position"],
+                                          m["windows_by_position"])):
+        lines.append(f"| {k} | {a:.4g} | {b:.4g} | {h:.4g} | {n} |")
     lines += ["", "| dimension | MAE |", "|---|---|"]
     lines += [f"| {d} | {v:.4g} |" for d, v in enumerate(m["mae_by_dimension"])]
     lines += [""] + [f"![{k}]({v})" for k, v in m.get("files", {}).items()] + [""]
