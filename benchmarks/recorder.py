@@ -66,8 +66,8 @@ def baseline(frames: list[np.ndarray], hz: float, seconds: float) -> dict[str, f
         t0 = time.perf_counter()
         frames[k % len(frames)].copy()
         copy_ms.append((time.perf_counter() - t0) * 1e3)
-    return {"seconds": seconds, "copy_ms_p50": float(np.median(copy_ms)), "copy_ms_p99": float(np.percentile(copy_ms, 99)),
-            "copy_ms_max": float(np.max(copy_ms)), "late_ticks_over_5ms": int(np.sum(np.array(late_ms) > 5.0)),
+    return {"seconds": seconds, "copy_ms_p50": float(np.median(copy_ms)),
+            "copy_ms_p99": float(np.percentile(copy_ms, 99)), "copy_ms_max": float(np.max(copy_ms)), "late_ticks_over_5ms": int(np.sum(np.array(late_ms) > 5.0)),
             "ticks": len(late_ms), "late_max_ms": float(np.max(late_ms))}
 
 
@@ -164,8 +164,8 @@ def main() -> None:
         "disk_mb": disk / 1e6, "load_average": os.getloadavg()[0], "cpus": os.cpu_count(), "baseline": base,
     }
     if base:
-        print(f"without a recorder ({base['seconds']:g} s, a frame copy a tick): copy p50 {base['copy_ms_p50']:.2f} ms, "
-              f"p99 {base['copy_ms_p99']:.2f} ms, max {base['copy_ms_max']:.2f} ms; ticks late by over 5 ms: "
+        print(f"without a recorder ({base['seconds']:g} s, a frame copy a tick): copy p50 "
+              f"{base['copy_ms_p50']:.2f} ms, p99 {base['copy_ms_p99']:.2f} ms, max {base['copy_ms_max']:.2f} ms; ticks late by over 5 ms: "
               f"{base['late_ticks_over_5ms']} of {base['ticks']} (max {base['late_max_ms']:.1f} ms)")
     print(f"{ticks} ticks at {args.hz:g} Hz ({args.seconds:g} s, {buf.n_episodes} episodes), 848x480 depth: "
           f"{len(recorded)} recorded, {rec.dropped} dropped, {refused} refused (on_full={args.on_full}, "

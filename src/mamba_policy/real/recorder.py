@@ -320,7 +320,7 @@ class _Writer:
                 if item.kind == "stop":
                     report = item.report
                     break
-                self._handle(item)
+                self._process(item)
             except BaseException as err:  # noqa: BLE001 - every failure goes to the control thread
                 self._fail(item, err)
             finally:
@@ -333,7 +333,7 @@ class _Writer:
         for err in left:  # nobody will call again: say it rather than lose it
             print(f"mamba_policy.real.Recorder: {err}", file=sys.stderr)
 
-    def _handle(self, item: _Item) -> None:
+    def _process(self, item: _Item) -> None:
         if item.token in self.failed:
             if item.kind != "frame":
                 self.failed.discard(item.token)
@@ -348,6 +348,8 @@ class _Writer:
     def _frame(self, item: _Item) -> None:
         step = item.step
         if item.token != self.token:
+            if self.count:  # an episode neither ended nor discarded: never shown, as a discard
+                self._abandon()
             self.token, self.count = item.token, 0
         where = f"{self.out}: episode {self.saved}, frame {item.frame}"
         ext = self.camera.extrinsics if step["extrinsics"] is None else step["extrinsics"]
@@ -689,9 +691,12 @@ class Recorder:
         writer's errors. An episode in progress stays open."""
         if self._closed:
             return self._raise_errors()
-        if not self._channel.join(timeout):
-            raise TimeoutError(f"{self.out}: the recorder's writer still had {self._channel.held} frames to write "
-                               f"after {timeout} s")
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._channel.join(0.2 if deadline is None else max(0.0, min(0.2, deadline - time.monotonic()))):
+            self._check_writer()
+            if deadline is not None and time.monotonic() >= deadline:
+                raise TimeoutError(f"{self.out}: the recorder's writer still had {self._channel.held} frames to "
+                                   f"write after {timeout} s")
         self._raise_errors()
 
     def close(self, timeout: float | None = None) -> None:
@@ -725,6 +730,13 @@ class Recorder:
         if self._closed:
             raise RuntimeError(f"{self.out}: the recorder is closed")
         self._raise_errors()
+        self._check_writer()
+
+    def _check_writer(self) -> None:
+        if not self._thread.is_alive():
+            self._raise_errors()
+            raise RecorderError(f"{self.out}: the recorder's writer has stopped (the program is ending?): "
+                                f"{self._channel.held} queued frames were not written")
 
     def _raise_errors(self) -> None:
         with self._writer.lock:
