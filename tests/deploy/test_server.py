@@ -362,6 +362,20 @@ def test_observations_far_outside_the_training_range_are_refused(served):
     client.close()
 
 
+def test_the_range_check_can_be_turned_off_for_synthetic_robots():
+    service = PolicyService(tiny_policy(steps=1), range_margin=None)
+    try:
+        client = InProcessClient(service)
+        assert client.connect()["range_margin"] is None
+        obs = observation()
+        obs["agent_pos"][:] = 1e3
+        assert np.isfinite(client.infer_blocking(obs, 0)["actions"]).all()
+    finally:
+        service.close()
+    with pytest.raises(ValueError, match="range_margin"):
+        PolicyService(tiny_policy(steps=1), range_margin=float("inf"), warmup=False)
+
+
 def test_a_non_finite_result_becomes_an_internal_error():
     service = PolicyService(tiny_policy(steps=1))
     try:

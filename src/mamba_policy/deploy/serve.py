@@ -67,7 +67,7 @@ def _run(args: argparse.Namespace) -> int:
     # the sampler is built and one chunk run here (the warm-up), before the socket accepts anyone
     service = PolicyService(policy, backend=args.inference, precision=args.precision, threads=args.threads,
                             checkpoint=args.checkpoint, token=token, control_hz=control_hz,
-                            rate_limit=args.rate_limit, burst=args.burst)
+                            rate_limit=args.rate_limit, burst=args.burst, range_margin=args.range_margin)
     server = PolicyServer(service, args.host, args.port, max_connections=args.max_connections,
                           ssl_context=ssl_context, allow_origins=args.allow_origin, sock=sock)
 
@@ -114,6 +114,9 @@ def add_cli(sub) -> None:
     p.add_argument("--rate-limit", type=float, default=500.0, metavar="PER_S",
                    help="messages a second per connection; more are answered rate_limited (default 500)")
     p.add_argument("--burst", type=int, default=500, help="messages a connection may save up (default 500)")
+    p.add_argument("--range-margin", type=float, default=1.0, metavar="RANGES",
+                   help="refuse observations more than this many training ranges outside the training range "
+                        "(out_of_range; default 1)")
     p.add_argument("--tls-cert", metavar="PEM", help="serve wss:// with this certificate (chain) ...")
     p.add_argument("--tls-key", metavar="PEM", help="... and its private key")
     p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",

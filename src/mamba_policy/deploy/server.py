@@ -186,12 +186,15 @@ class PolicyService:
 
     ``rate_limit`` (messages a second, ``burst`` saved up) applies to every connection; a session whose
     connection was lost is kept ``resume_s`` seconds for a hello with its resume token. ``warmup`` runs one
-    full chunk on a dummy observation here, so a lazily compiled backend is ready before any client."""
+    full chunk on a dummy observation here, so a lazily compiled backend is ready before any client.
+    ``range_margin``: observations more than this many training ranges outside the range are refused
+    (``out_of_range``); None turns the check off (synthetic robots in tests)."""
 
     def __init__(self, policy, backend: str = "torch", precision: str = "fp32", threads: int | None = None,
                  checkpoint: str | Path | None = None, token: str | None = None, control_hz: float | None = None,
                  crop: Any = None, max_bytes: int = P.MAX_MESSAGE_BYTES, rate_limit: float = 500.0,
-                 burst: int = 500, resume_s: float = 60.0, max_detached: int = 64, warmup: bool = True) -> None:
+                 burst: int = 500, resume_s: float = 60.0, max_detached: int = 64, warmup: bool = True,
+                 range_margin: float | None = RANGE_MARGIN) -> None:
         from .fast import make_sampler
 
         self.policy = policy.eval()
@@ -199,6 +202,9 @@ class PolicyService:
         c = policy.config
         self.config, self.token, self.max_bytes = c, token, max_bytes
         self.rate_limit, self.burst, self.resume_s, self.max_detached = rate_limit, burst, resume_s, max_detached
+        if range_margin is not None and not (math.isfinite(range_margin) and range_margin >= 0):
+            raise ValueError(f"range_margin must be a finite number >= 0 or None, got {range_margin!r}")
+        self.range_margin = range_margin
         # health details without a token: only where no token is set and nothing beyond this machine can ask
         # (PolicyServer sets this from its address; an in-process service is this machine)
         self.details_without_token = True
@@ -221,6 +227,8 @@ class PolicyService:
             # infer may carry the actions the robot has committed to; they are inpainted into the chunk
             "inpainting": True,
             "warmup_ms": None,
+            # observations more than this many training ranges outside the range are refused (null: not checked)
+            "range_margin": range_margin,
         }
         self.sessions: dict[str, Session] = {}
         self.counts = {"requests": 0, "results": 0, "ignored_old_requests": 0, "inpainted": 0, "resumed": 0,
@@ -383,7 +391,9 @@ class PolicyService:
     def _check_range(self, obs: dict[str, np.ndarray]) -> None:
         """Refuse values far outside what the policy was trained on: their actions are meaningless (and
         extreme ones overflow to NaN)."""
-        limit = 1.0 + 2.0 * RANGE_MARGIN
+        if self.range_margin is None:
+            return
+        limit = 1.0 + 2.0 * self.range_margin
         for key, (scale, offset, lo, hi) in self._ranges.items():
             z = np.abs(obs[key].astype(np.float64) * scale + offset)
             if (z > limit).any():
@@ -391,7 +401,7 @@ class PolicyService:
                 d = idx[-1]
                 raise P.ProtocolError("out_of_range", f"{key}{list(map(int, idx))} = {float(obs[key][idx]):.4g} is "
                                                       f"far outside the training range [{lo[d]:.4g}, {hi[d]:.4g}] "
-                                                      f"(more than {RANGE_MARGIN:g} range beyond it)")
+                                                      f"(more than {self.range_margin:g} range beyond it)")
 
     def _check_prefix(self, prefix: Any) -> tuple[int, np.ndarray] | None:
         """``{"start_step": tick, "actions": (k, Da) float32}`` → (tick, actions), checked; None if absent."""
@@ -410,8 +420,8 @@ class PolicyService:
                                                f"{c.horizon}, got {actions.dtype.name} {actions.shape}")
         a = self.policy.normalizer.stats("action")
         lo, hi = a["min"].double().numpy(), a["max"].double().numpy()
-        span = np.maximum(hi - lo, 1.0)
-        if ((actions < lo - RANGE_MARGIN * span) | (actions > hi + RANGE_MARGIN * span)).any():
+        span, m = np.maximum(hi - lo, 1.0), self.range_margin
+        if m is not None and ((actions < lo - m * span) | (actions > hi + m * span)).any():
             raise P.ProtocolError("out_of_range", "prefix actions lie far outside the demonstrations' action range")
         return start, actions  # decode_array refused NaN and inf
 
