@@ -180,6 +180,20 @@ def test_what_a_dataset_lacks_is_named(recorded, tmp_path):
     assert (spec.state_dim, spec.action_dim, spec.num_points, spec.episodes) == (9, 8, 32, 3)
     assert spec.control_hz == pytest.approx(HZ) and spec.control_hz_from == "data/timestamp"
 
+    # another robot: a 14-D state and a 7-D action from a folder of frames
+    from real_writers import write_frames
+
+    from mamba_policy.real.frames import import_frames
+
+    other = [{**episode(e, 6), "state": np.random.default_rng(e).normal(size=(6, 14)).astype(np.float32),
+              "action": np.random.default_rng(9 + e).normal(size=(6, 7)).astype(np.float32)} for e in range(2)]
+    frames = import_frames(write_frames(tmp_path / "frames", other), tmp_path / "other.zarr", top_camera(16))
+    spec = read_recorded_spec(frames)
+    assert (spec.state_dim, spec.action_dim, spec.num_points, spec.episodes) == (14, 7, 16, 2)
+    assert spec.control_hz == pytest.approx(HZ)
+    run = load_recorded_run_config(str(frames), "mamba_policy_small", "cpu")
+    assert (run.policy.state_dim, run.policy.action_dim, run.policy.num_points) == (14, 7, 16)
+
     buf = ReplayBuffer.load(recorded)
     plain = write_zarr(tmp_path / "dp3.zarr", {k: buf.data[k] for k in ("point_cloud", "state", "action")},
                        buf.episode_ends, {"source": "dp3 zarr"})
@@ -238,3 +252,29 @@ def test_the_documented_commands_parse():
     snippet = re.search(r"```python\n(.*?)```", text, re.S).group(1)
     compile(snippet, "real-data.md", "exec")
     assert "SafetyConfig(low=" in snippet and "current_action" in snippet
+
+
+def test_a_recorded_run_resumes_only_on_its_own_data(recorded, tmp_path):
+    """run.json keeps the dataset's description and the split: a resumed run checks both."""
+    import shutil
+
+    from mamba_policy.train import run_config_from_dict, train
+    from mamba_policy.train.config import load_recorded_run_config
+
+    data = tmp_path / "robot.zarr"
+    shutil.copytree(recorded, data)
+    over = [*TINY, "train.epochs=3", "train.batch_size=8", "train.warmup_steps=1", "train.eval_every=0",
+            "train.checkpoint_every=1", "train.progress=false", "train.threads=1"]
+    out = tmp_path / "run"
+    train(load_recorded_run_config(str(data), "mamba_policy_small", "cpu", over), out, stop_after_epochs=1)
+    spec = json.loads((out / "run.json").read_text())
+    assert spec["task"] is None and spec["recorded"]["spec"]["action_dim"] == 8
+    summary = train(run_config_from_dict(spec), out, resume=True)
+    assert summary["epochs"] == 3 and np.isfinite(summary["offline_eval"]["mse"])
+
+    buf = ReplayBuffer.load(data)  # the same file with one episode fewer
+    keep = int(buf.episode_ends[1])
+    shutil.rmtree(data)
+    write_zarr(data, {k: v[:keep] for k, v in buf.data.items()}, buf.episode_ends[:2], buf.attrs)
+    with pytest.raises(ValueError, match=r"robot.zarr changed since the run started \(episodes: 3 then, 2 now\)"):
+        train(run_config_from_dict(spec), out, resume=True)

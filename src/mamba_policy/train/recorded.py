@@ -156,8 +156,8 @@ def check_same_dataset(spec: RecordedSpec, now: RecordedSpec) -> None:
     """A resumed run must find the dataset it started on (same sizes, camera, episodes, rate)."""
     for name in ("state_dim", "action_dim", "num_points", "camera_config_hash", "episodes", "steps", "control_hz"):
         if getattr(spec, name) != getattr(now, name):
-            raise ValueError(f"{now.data} changed since the run started: its {name} was {getattr(spec, name)!r} and "
-                             f"is now {getattr(now, name)!r}; resume on the same data or start a new run")
+            raise ValueError(f"{now.data} changed since the run started ({name}: {getattr(spec, name)!r} then, "
+                             f"{getattr(now, name)!r} now); resume on the same data or start a new run")
 
 
 # ------------------------------------------------------------------------------------ offline evaluation
