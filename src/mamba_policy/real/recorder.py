@@ -452,7 +452,9 @@ class _Writer:
         recover_leftovers(self.out)
         self.tmp = temp_dir_beside(self.out)
         root = zarr.open_group(str(self.tmp), mode="w", zarr_format=3)
-        codec = BloscCodec(cname="zstd", clevel=3, shuffle="bitshuffle")  # as write_zarr
+        # write_zarr's codec at level 1: the writer compresses in real time, and level 3 takes much more CPU
+        # for slightly smaller depth
+        codec = BloscCodec(cname="zstd", clevel=1, shuffle="bitshuffle")
         data = root.create_group("data")
         for name, value in first.items():
             value = np.asarray(value)
