@@ -494,3 +494,18 @@ def test_serve_on_a_busy_port_says_so_and_exits(served):
     assert run.returncode == 2, (run.returncode, run.stderr[-2000:])
     lines = run.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot listen on 127.0.0.1" in lines[0] and "in use" in lines[0], run.stderr
+
+
+@pytest.mark.slow
+def test_openvino_is_compiled_in_the_warm_up_not_in_the_first_request():
+    pytest.importorskip("openvino")
+    service = PolicyService(tiny_policy(steps=2), backend="openvino", threads=1)
+    try:
+        client = InProcessClient(service)
+        hello = client.connect()
+        times = [client.infer_blocking(observation(), i)["timings"]["infer_ms"] for i in range(4)]
+        # without the warm-up the first chunk compiles the model (seconds); now it is like the others
+        assert times[0] <= max(3 * float(np.median(times[1:])), 500.0), times
+        assert hello["warmup_ms"] > times[0], (hello["warmup_ms"], times)
+    finally:
+        service.close()
