@@ -401,6 +401,9 @@ def test_the_connection_cap_refuses_with_a_named_code(target):
 
 def test_a_browser_origin_is_refused_before_the_websocket_opens(target):
     service, server, good = target
-    ws = RawWS(server.port, origin="http://evil.example")
-    assert ws.status == 403
-    ws.close()
+    baseline = Good.median_rtt(good)
+    for _ in range(20):
+        ws = RawWS(server.port, origin="http://evil.example")
+        assert ws.status == 403
+        ws.close()
+    Good.check(good, baseline)

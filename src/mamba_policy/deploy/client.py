@@ -113,9 +113,9 @@ class ClientBase:
             except ConnectionError:
                 raise ConnectionError("the policy server closed the connection during the hello") from None
             for i, reply in enumerate(replies):
-                # an error without a request id answers the connection (e.g. too_many_connections)
+                # the server refusing the connection itself answers no request
                 if (rid is not None and reply.get("request_id") == rid) or (
-                        reply["type"] == "error" and reply.get("request_id") is None):
+                        reply["type"] == "error" and reply.get("code") == "too_many_connections"):
                     self._stash = replies[i + 1:] + self._stash
                     return reply
         self.close()
