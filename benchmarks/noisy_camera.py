@@ -37,7 +37,7 @@ def record(out: Path, demos: int, points: int, seed: int) -> tuple[Path, int]:
                    overwrite=True)
     attempts = 0
     try:
-        while len(rec.episodes) < demos:
+        while rec.n_episodes < demos:
             obs, _ = env.reset(seed=episode_seed(seed, attempts))
             attempts += 1
             successes = 0
@@ -53,6 +53,7 @@ def record(out: Path, demos: int, points: int, seed: int) -> tuple[Path, int]:
             else:
                 rec.discard_episode()
     finally:
+        rec.close()
         env.close()
     return out, attempts
 

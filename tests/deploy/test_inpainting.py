@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 from test_runner import FakeRobot, limits
-from test_server import infer_msg, observation, raw, roundtrip, tiny_policy
+from test_server import hello, infer_msg, observation, raw, roundtrip, tiny_policy
 
 from mamba_policy.deploy import protocol as P
 from mamba_policy.deploy.fast import make_sampler
@@ -67,10 +67,10 @@ def test_a_bad_prefix_gets_a_named_error(service, prefix, code):
     url = server.start_in_thread()
     try:
         with raw(url) as ws:
-            roundtrip(ws, P.pack(P.message("hello", "p", 1)))
-            reply = roundtrip(ws, P.pack(infer_msg(observation(), sid="p", prefix=prefix)))
+            sid = hello(ws)
+            reply = roundtrip(ws, P.pack(infer_msg(observation(), sid=sid, prefix=prefix)))
             assert reply["type"] == "error" and reply["code"] == code, reply
-            assert roundtrip(ws, P.pack(infer_msg(observation(), sid="p", rid=3)))["type"] == "result"
+            assert roundtrip(ws, P.pack(infer_msg(observation(), sid=sid, rid=3)))["type"] == "result"
     finally:
         server.stop()
 

@@ -40,7 +40,8 @@ class FakeRobot:
 
     def get_observation(self):
         self.frame += 1
-        data = {"point_cloud": self.cloud, "agent_pos": np.full(9, 0.01 * self.frame, np.float32)}
+        # a state that changes every frame and stays inside the tiny policy's training range
+        data = {"point_cloud": self.cloud, "agent_pos": np.full(9, 0.01 * (self.frame % 100), np.float32)}
         return Observation(data, time.monotonic(), self.frame)
 
     def send_action(self, a):

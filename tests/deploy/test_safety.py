@@ -100,6 +100,16 @@ def test_the_first_command_after_each_arm_is_limited_from_the_robots_current_act
     np.testing.assert_allclose(sent(robot)[-1], [-0.8, -0.3, 0.2, -1.8], atol=1e-6)
 
 
+def test_a_robot_outside_the_limits_is_brought_in_at_the_rate_limit_never_in_a_jump():
+    safety, robot, clock = layer(max_delta=0.25)
+    robot.pose = np.array([1.6, 0.0, 0.5, 0.0])  # moved by hand past the high limit of 1.0 in dimension 0
+    safety.arm()
+    for _ in range(4):
+        clock.t += 0.1
+        safety.command([1.0, 0.0, 0.5, 0.0])
+    np.testing.assert_allclose(sent(robot)[:, 0], [1.35, 1.1, 1.0, 1.0], atol=1e-6)
+
+
 def test_a_valid_action_inside_the_limits_passes_unchanged():
     safety, robot, clock = layer(max_delta=2.0)
     a = np.array([0.3, -0.2, 0.5, 1.0], np.float32)

@@ -26,6 +26,7 @@ def _train_on_recorded(tmp_path, cam):
             state = rng.normal(size=9)
             rec.add(rng.integers(400, 1000, (24, 32)).astype(np.uint16), state, state[:4], 0.1 * t)
         rec.end_episode()
+    rec.close()  # the episodes are written in the background: wait for them
     run = load_run_config("metaworld/reach", "mamba_policy_small", "cpu",
                           [*TINY, "train.epochs=1", "train.batch_size=8", "train.eval_every=0",
                            "train.checkpoint_every=1", "train.progress=false"], data=str(tmp_path / "demos.zarr"))

@@ -289,9 +289,12 @@ def write_zarr(
         for name, arr in data.items():
             arr = np.ascontiguousarray(arr)
             chunks = (min(CHUNK_STEPS, arr.shape[0]),) + arr.shape[1:]
-            group.create_array(name, data=arr, chunks=chunks, compressors=codec)
+            # zarr skips chunks that equal the fill value; every chunk is written so that load() can tell a
+            # missing (damaged) chunk from an all-zero one
+            group.create_array(name, data=arr, chunks=chunks, compressors=codec, config={"write_empty_chunks": True})
         meta = root.create_group("meta")
-        meta.create_array("episode_ends", data=ends, chunks=(len(ends),), compressors=codec)
+        meta.create_array("episode_ends", data=ends, chunks=(len(ends),), compressors=codec,
+                          config={"write_empty_chunks": True})
         root.attrs.update(_jsonable(dict(attrs or {})))
         replace_dir(tmp, target)
     finally:

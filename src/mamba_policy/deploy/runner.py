@@ -184,6 +184,7 @@ class Runner:
         self.history: deque[tuple[int, dict]] = deque(maxlen=self.n_obs_steps)
         self._outstanding: tuple[int, float, int] | None = None  # request id, sent at, its step
         self._chunk_start: int | None = None
+        self._chunk_at = -math.inf  # when the newest valid chunk arrived (the loop's clock)
         self._started = False  # a chunk has arrived since the last reset
         self._warmup_left = self.config.warmup_requests
 
@@ -205,18 +206,24 @@ class Runner:
     def _fresh_observation(self) -> dict[str, np.ndarray]:
         """A usable frame (fresh, new, finite, on this clock) for start(), waiting a little for one: a stale
         frame must never feed the chunk the robot starts with."""
+        wait = min(self.period, 0.05)
+        tries = max(1, math.ceil(self.config.start_frame_timeout / wait)) + 1  # bounded whatever the clock says
+        faults = self.safety.counts["clock_fault"]
         deadline = self.safety.now() + self.config.start_frame_timeout
-        while True:
+        for i in range(tries):
             seen = dict(self.safety.counts)
             obs, usable = self.safety.observe()
+            if self.safety.counts["clock_fault"] > faults:
+                raise StartError("the clock stepped backwards or read NaN while starting: the robot was not armed")
             if usable:
                 return {k: np.asarray(v, np.float32) for k, v in obs.data.items()}
-            if self.safety.now() >= deadline:
+            if self.safety.now() >= deadline or i == tries - 1:
                 why = [k for k, n in self.safety.counts.items() if n > seen.get(k, 0)]
                 raise StartError(f"no usable camera frame within {self.config.start_frame_timeout:.1f} s "
                                  f"({', '.join(why) or 'no frame'}; the safety log names each): the robot was "
                                  "not armed")
-            self.sleep(min(self.period, 0.05))
+            self.sleep(wait)
+        raise AssertionError("unreachable")
 
     def _first_chunk(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         try:
@@ -233,6 +240,7 @@ class Runner:
         """Reset the session, measure the round trip with the robot still, say whether a chunk covers it,
         and fetch the first chunk (for tick 0 of :meth:`run`) from a fresh frame; then arm."""
         c = self.config
+        faults = self.safety.counts["clock_fault"]
         self.client.reset(c.seed)
         stacked = {k: v[None] for k, v in self._fresh_observation().items()}
         for i in range(c.warmup_requests + c.probe_requests):
@@ -269,6 +277,8 @@ class Runner:
         actions = self._first_chunk(obs)
         self._warmup_left = 0
         self._merge(actions, 0, 0)
+        if self.safety.counts["clock_fault"] > faults:
+            raise StartError("the clock stepped backwards or read NaN while starting: the robot was not armed")
         self.safety.arm()
         return info
 
@@ -284,6 +294,10 @@ class Runner:
             self._maybe_request(tick, usable)
         for t in [t for t in self.queue if t < tick]:
             del self.queue[t]
+        if self.queue and self.safety.now() - self._chunk_at > self.config.max_open_loop:
+            self.stats["open_loop_expired"] += 1  # no valid chunk for too long: the plan is too old to follow
+            self.queue.clear()
+            self.predictions.clear()
         action = self.queue.pop(tick, None)
         if action is None:
             self.stats["empty_queue_ticks" if self._started else "waiting_ticks"] += 1
@@ -403,6 +417,7 @@ class Runner:
                 new[t] = (1 - w) * self.queue[t] + w * new[t]
             self.queue = new
         self._chunk_start = start
+        self._chunk_at = self.safety.now()
         self._started = True
         self.stats["chunks"] += 1
 
@@ -499,7 +514,8 @@ class Runner:
     def close(self) -> None:
         """Stop the robot, end the watchdog thread and close the connection."""
         try:
-            self.safety.stop("runner closed")
+            if self.safety.armed:  # a stopped robot was stopped through the layer already
+                self.safety.stop("runner closed", "run_end")
         finally:
             self.safety.close()
             self.client.close()

@@ -185,7 +185,10 @@ class SafetyLayer:
         with self._lock:
             t = self._now_unchecked()
             if not math.isfinite(t) or t < self._last_now:
-                self._event("clock_fault", f"the clock read {t!r} after {self._last_now!r}", logging.ERROR)
+                if self.armed or not self.counts["clock_fault"]:
+                    self._event("clock_fault", f"the clock read {t!r} after {self._last_now!r}", logging.ERROR)
+                else:  # already stopped for it: count, do not flood the log every read
+                    self.counts["clock_fault"] += 1
                 if self.armed:
                     self.stop("clock fault")
                 return self._last_now if math.isfinite(self._last_now) else 0.0
@@ -313,11 +316,11 @@ class SafetyLayer:
             clipped = np.clip(a, self.low, self.high)
             if not np.array_equal(clipped, a):
                 self._event("clipped", f"max excess {np.abs(clipped - a).max():.3g}")
-            limited = np.clip(clipped, ref - self.max_delta, ref + self.max_delta)
-            if not np.array_equal(limited, clipped):
-                self._event("rate_limited", f"max excess {np.abs(limited - clipped).max():.3g}")
-            # the reference may lie outside the range (the robot was moved by hand): clip again
-            out = np.clip(limited, self.low, self.high)
+            # the rate limit wins: a robot outside the range (moved by hand, or the hello narrowed the range
+            # past where it stands) is brought into it at max_delta a tick, never in one jump
+            out = np.clip(clipped, ref - self.max_delta, ref + self.max_delta)
+            if not np.array_equal(out, clipped):
+                self._event("rate_limited", f"max excess {np.abs(out - clipped).max():.3g}")
             self._robot.send_action(out.astype(np.float32))
             self._last_sent = self._ref = out
             self._last_valid_t, self._last_valid_os = now, time.monotonic()
