@@ -61,8 +61,15 @@ def main() -> None:
     url = server.start_in_thread()
     c = policy.config
     rng = np.random.default_rng(0)
-    obs = {"point_cloud": rng.normal(size=(c.n_obs_steps, c.num_points, 3)).astype(np.float32),
-           "agent_pos": rng.normal(size=(c.n_obs_steps, c.state_dim)).astype(np.float32)}
+
+    def inside(key: str, shape: tuple[int, ...]) -> np.ndarray:
+        """Values inside the training range (the server answers out_of_range otherwise)."""
+        stats = policy.normalizer.stats(key)
+        low, high = stats["min"].numpy(), stats["max"].numpy()
+        return (low + rng.uniform(size=shape) * (high - low)).astype(np.float32)
+
+    obs = {"point_cloud": inside("point_cloud", (c.n_obs_steps, c.num_points, 3)),
+           "agent_pos": inside("agent_pos", (c.n_obs_steps, c.state_dim))}
     rows: list[tuple[float, float]] = []
     errors: list[str] = []
     rss: list[float] = []
@@ -94,6 +101,8 @@ def main() -> None:
     rss.append(_rss_mb())
     server.stop()
     service.close()
+    if not rows:
+        raise SystemExit(f"no request succeeded: {errors[:3]}")
     rtt, infer, server_ms = np.array(rows).T
     pct = lambda a: {"p50": round(float(np.percentile(a, 50)), 3), "p95": round(float(np.percentile(a, 95)), 3)}  # noqa: E731
     print(json.dumps({"cpu_threads": torch.get_num_threads(), "sessions": args.sessions, "requests": len(rows), "errors": errors,

@@ -271,3 +271,18 @@ def test_limits_must_be_the_robots_own_and_finite():
                              ([5] * 4, [6] * 4, "outside")):
         with pytest.raises(ValueError, match=match):
             own.narrowed(low, high)
+
+
+def test_the_documented_robot_side_example_is_valid():
+    """docs/robot.md's runner example compiles, and its SafetyConfig (a Panda's limits) is accepted."""
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[2] / "docs" / "robot.md").read_text()
+    block = text.split("## On the robot computer", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
+    compile(block, "docs/robot.md", "exec")
+    limits = block.split("# the arm's own limits", 1)[1].split("client =", 1)[0]
+    scope = {"SafetyConfig": SafetyConfig}
+    exec(limits, scope)
+    safety = scope["safety"]
+    assert safety.dim == 8 and safety.action_mode == "absolute"
+    assert (safety.bounds()[0] < safety.bounds()[1]).all()
