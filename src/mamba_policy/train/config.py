@@ -77,7 +77,8 @@ def check_train_config(cfg: TrainConfig) -> None:
         if value is None and allow_none:
             return
         kind = int if integer else (int, float)
-        ok = isinstance(value, kind) and not isinstance(value, bool) and (value > low if strict else value >= low)
+        ok = (isinstance(value, kind) and not isinstance(value, bool) and value == value and abs(value) != float("inf")
+              and (value > low if strict else value >= low))
         if not ok:
             bound = f"> {low}" if strict else f"≥ {low}"
             raise ValueError(f"train.{name} must be {'an integer' if integer else 'a number'} {bound}, got {value!r}")
