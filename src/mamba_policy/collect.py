@@ -13,6 +13,7 @@ as ``--workers 1``.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from dataclasses import dataclass, field
@@ -29,6 +30,14 @@ ATTEMPTS_PER_DEMO = 3
 
 class CollectError(RuntimeError):
     """The expert could not produce enough successful episodes."""
+
+
+def dataset_target(out: str | Path) -> Path:
+    """Where a dataset given as `out` is written. A symbolic link is written through: its target is
+    replaced atomically and the link stays a link (replacing the link itself would leave the dataset it
+    pointed to behind, and a moved-aside link that nothing cleans up)."""
+    p = Path(out)
+    return Path(os.path.realpath(p)) if p.is_symlink() else p
 
 
 def episode_seed(base_seed: int, attempt: int) -> int:
@@ -282,7 +291,7 @@ def collect_demos(
         raise ValueError(f"--workers must be positive, got {workers}")
     if max_attempts is not None and max_attempts < episodes:
         raise ValueError(f"--max-attempts must be at least --episodes ({episodes}), got {max_attempts}")
-    target = Path(out)
+    target = dataset_target(out)
     check_writable(target)
     check_replaceable(target, overwrite)  # before an hour of collecting, not after
     with exclusive(target):
@@ -398,4 +407,4 @@ def _run_cli(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["CollectError", "CollectSummary", "Episode", "add_cli", "collect_demos", "episode_seed"]
+__all__ = ["CollectError", "CollectSummary", "Episode", "add_cli", "collect_demos", "dataset_target", "episode_seed"]

@@ -20,7 +20,8 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("src", nargs="+", help="bag(s) (one per episode), a LeRobot root, a frame folder or a DP3 zarr")
     p.add_argument("--out", required=True, help="output dataset (zarr directory)")
     p.add_argument("--camera", help="camera file (YAML/JSON: intrinsics, T_base_cam, near, far, crop, voxel, "
-                   "num_points, fps, too_few); not for dp3")
+                   "num_points, fps, too_few); refused for dp3: a DP3 zarr holds finished clouds and no "
+                   "intrinsics, so a camera file could not change them")
     p.add_argument("--depth-topic", help="rosbag: depth Image (16UC1, 32FC1) or CompressedImage (compressedDepth "
                    "png/rvl, 16-bit png) topic")
     p.add_argument("--state-topic", help="rosbag: JointState / array / pose topic")
@@ -55,6 +56,7 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
                    "too few points in the crop (the summary lists them) instead of stopping")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
     p.set_defaults(func=_run_import)
+    _DEFAULTS.update({dest: p.get_default(dest) for dest in _APPLIES})
 
     r = subparsers.add_parser(
         "rebuild-clouds", help="recompute a real dataset's clouds from its raw depth (another crop, count, voxel)",
@@ -73,6 +75,29 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     r.set_defaults(func=_run_rebuild)
 
 
+# the formats each option is read by: one given to another format would be silently ignored
+_BAG = ("rosbag",)
+_APPLIES = {
+    "camera": ("rosbag", "lerobot", "frames"), "skip_bad_frames": ("rosbag", "lerobot", "frames"),
+    **dict.fromkeys(("depth_topic", "state_topic", "action_topic", "rgb_topic", "camera_info_topic",
+                     "intrinsics_from", "marker_topic", "time", "log_time_topic", "tf_base", "camera_frame",
+                     "pose_topic", "camera_mount", "rate", "tolerance"), _BAG),
+    **dict.fromkeys(("depth_key", "state_key", "action_key"), ("lerobot",)),
+    **dict.fromkeys(("state_prefix", "action_prefix"), ("frames",)),
+}
+_DEFAULTS: dict = {}
+
+
+def _refuse_ignored(args: argparse.Namespace) -> None:
+    for dest, formats in _APPLIES.items():
+        value = getattr(args, dest, None)
+        if args.format not in formats and value != _DEFAULTS.get(dest):
+            option = "--" + dest.replace("_", "-")
+            why = (": a DP3 zarr holds finished clouds and no intrinsics, so a camera file could not change them"
+                   if dest == "camera" and args.format == "dp3" else f" (it is read by import {', '.join(formats)})")
+            raise ValueError(f"import {args.format} takes no {option}{why}")
+
+
 def _camera(args: argparse.Namespace):  # noqa: ANN202 - a CameraConfig
     from .camera import CameraConfig
 
@@ -86,6 +111,7 @@ def _run_import(args: argparse.Namespace) -> int:
 
     if args.format != "rosbag" and len(args.src) != 1:
         raise ValueError(f"import {args.format} takes one SRC, got {len(args.src)}")
+    _refuse_ignored(args)
     summary = ImportSummary()
     if args.format == "rosbag":
         from .rosbag import import_rosbag, mount_matrix

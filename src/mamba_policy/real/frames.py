@@ -9,7 +9,7 @@ indices from 0 or 1, none missing; in JSON, ``state`` and ``action`` may be list
 from __future__ import annotations
 
 import csv
-import json
+import math
 import os
 from pathlib import Path
 
@@ -17,7 +17,7 @@ import numpy as np
 
 from .camera import CameraConfig
 from .errors import MissingTopicError, RealDataError, TruncatedRecordingError, WrongEncodingError
-from .importing import ImportSummary, check_increasing, dataset_attrs, episode_frames
+from .importing import ImportSummary, check_increasing, dataset_attrs, episode_frames, locked_import, read_json
 from .recorder import write_dataset
 
 
@@ -46,30 +46,73 @@ def _columns(names: list[str], prefix: str, where: str) -> list[str]:
 
 
 def _number(value: object, where: str) -> float:
+    if value is None or value == "":
+        raise RealDataError(f"{where}: no value (an empty cell, or a row shorter than the header)")
+    if isinstance(value, (bool, list, dict)):
+        raise RealDataError(f"{where}: {value!r:.40} is not a number")
     try:
-        return float(value)  # type: ignore[arg-type]
+        v = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):
-        raise RealDataError(f"{where}: {value!r} is not a number") from None
+        raise RealDataError(f"{where}: {value!r:.40} is not a number") from None
+    if not math.isfinite(v):
+        raise RealDataError(f"{where}: {value!r} is not a finite number")
+    return v
+
+
+def _read_table(root: Path) -> tuple[list[dict], Path]:
+    """The rows of steps.csv or steps.json as they are, each an object; a broken file is named."""
+    if (root / "steps.csv").exists():
+        table = root / "steps.csv"
+        try:
+            with open(table, newline="", encoding="utf-8") as f:
+                reader = csv.DictReader(f)
+                rows = list(reader)
+        except UnicodeDecodeError as err:
+            raise RealDataError(f"{table}: not UTF-8 text (byte {err.start})") from None
+        except csv.Error as err:
+            raise RealDataError(f"{table}, line {reader.line_num}: {err}") from None
+        for i, r in enumerate(rows):
+            if None in r:  # DictReader keeps a row's extra cells under None
+                raise RealDataError(f"{table}, row {i}: {len(r) - 1 + len(r[None])} cells, the header names "
+                                    f"{len(r) - 1}")
+        return rows, table
+    if (root / "steps.json").exists():
+        table = root / "steps.json"
+        rows = read_json(table)
+        if not isinstance(rows, list):
+            raise RealDataError(f"{table}: must hold a list of rows (objects), got {type(rows).__name__}")
+        for i, r in enumerate(rows):
+            if not isinstance(r, dict):
+                raise RealDataError(f"{table}, row {i}: must be an object (episode, timestamp, depth, ...), "
+                                    f"got {type(r).__name__}")
+        return rows, table
+    raise MissingTopicError(f"{root}: no steps.csv or steps.json")
+
+
+def _vector_list(value: object, where: str) -> list[float]:
+    if not isinstance(value, list) or any(isinstance(v, (list, dict)) for v in value):
+        raise RealDataError(f"{where}: must be a list of numbers, got {type(value).__name__} {value!r:.40}")
+    return [_number(v, f"{where}[{k}]") for k, v in enumerate(value)]
 
 
 def _rows(root: Path, prefixes: dict[str, str]) -> tuple[list[dict], Path]:
-    if (root / "steps.csv").exists():
-        table = root / "steps.csv"
-        with open(table, newline="") as f:
-            rows = list(csv.DictReader(f))
-    elif (root / "steps.json").exists():
-        table = root / "steps.json"
-        rows = json.loads(table.read_text())
-        if not isinstance(rows, list) or not all(isinstance(r, dict) for r in rows):
-            raise RealDataError(f"{table}: must hold a list of rows (objects)")
-    else:
-        raise MissingTopicError(f"{root}: no steps.csv or steps.json")
+    rows, table = _read_table(root)
     if not rows:
         return rows, table
     for key, prefix in prefixes.items():
-        if isinstance(rows[0].get(key), list):
-            continue
         cols = _columns(list(rows[0]), prefix, str(table))
+        if isinstance(rows[0].get(key), list):  # JSON: the vector is a list
+            if cols:
+                raise RealDataError(f"{table}, row 0: {key!r} is a list and there are {prefix}* columns too "
+                                    f"({', '.join(cols[:3])}): keep one")
+            for i, r in enumerate(rows):
+                if key not in r:
+                    raise MissingTopicError(f"{table}, row {i}: no {key!r} (row 0 has one)")
+                r[key] = _vector_list(r[key], f"{table}, row {i}, {key!r}")
+            continue
+        if isinstance(rows[0].get(key), dict):
+            raise RealDataError(f"{table}, row 0: {key!r} is an object; it must be a list of numbers or the "
+                                f"columns {prefix}0, {prefix}1, ...")
         for i, r in enumerate(rows):
             r[key] = [_number(r.pop(k, None), f"{table}, row {i}, column {k}") for k in cols]
     for key in prefixes:
@@ -78,6 +121,19 @@ def _rows(root: Path, prefixes: dict[str, str]) -> tuple[list[dict], Path]:
             i = next(j for j, r in enumerate(rows) if len(r.get(key) or []) != len(rows[0].get(key) or []))
             raise RealDataError(f"{table}, row {i}: {len(rows[i].get(key) or [])} {key} values, "
                                 f"row 0 has {len(rows[0].get(key) or [])}")
+    for i, r in enumerate(rows):
+        for key in ("episode", "depth"):
+            if key not in rows[0]:
+                continue  # no such column at all: import_frames names it
+            value = r.get(key)
+            if value is None or value == "":
+                raise MissingTopicError(f"{table}, row {i}: no {key!r}" + (" (a 16-bit PNG path relative to the "
+                                        "folder)" if key == "depth" else ""))
+            kinds = (str,) if key == "depth" else (str, int)
+            if not isinstance(value, kinds) or isinstance(value, bool):
+                raise RealDataError(f"{table}, row {i}: {key!r} must be "
+                                    f"{'a path' if key == 'depth' else 'a name or a number'}, got "
+                                    f"{type(value).__name__} {value!r:.40}")
     return rows, table
 
 
@@ -97,6 +153,7 @@ def read_depth_png(path: Path, where: str = "") -> np.ndarray:
     return img
 
 
+@locked_import
 def import_frames(src: str | os.PathLike, out: str | os.PathLike, camera: CameraConfig, *,
                   state_prefix: str = "state.", action_prefix: str = "action.", skip_bad_frames: bool = False,
                   summary: ImportSummary | None = None, attrs: dict | None = None, overwrite: bool = False) -> Path:
@@ -133,6 +190,7 @@ def import_frames(src: str | os.PathLike, out: str | os.PathLike, camera: Camera
     return write_dataset(out, episodes, camera, dataset_attrs(camera, summary, meta), overwrite=overwrite)
 
 
+@locked_import
 def import_dp3(src: str | os.PathLike, out: str | os.PathLike, *, attrs: dict | None = None,
                overwrite: bool = False) -> Path:
     """A DP3 real-robot zarr (v2) as it is: ``point_cloud`` (xyz or xyzrgb), ``state``, ``action`` and, when
@@ -146,6 +204,10 @@ def import_dp3(src: str | os.PathLike, out: str | os.PathLike, *, attrs: dict | 
     pc = buf.data["point_cloud"]
     if pc.ndim != 3 or pc.shape[2] not in (3, 6):
         raise WrongEncodingError(f"{src}: point_cloud is {pc.shape}; DP3 stores (N, P, 3) or (N, P, 6)")
+    for key in ("state", "action"):
+        if buf.data[key].ndim != 2 or not buf.data[key].shape[1]:
+            raise WrongEncodingError(f"{src}: data/{key} is {buf.data[key].shape}; DP3 stores (N, D), one vector "
+                                     f"a step")
     data = {"point_cloud": pc.astype(np.float32), "state": buf.data["state"].astype(np.float32),
             "action": buf.data["action"].astype(np.float32)}
     for key in ("img", "depth"):

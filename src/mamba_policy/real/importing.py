@@ -4,8 +4,10 @@ prints and stores (``import_summary`` in the dataset's attributes)."""
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
@@ -57,6 +59,100 @@ class ImportSummary:
         if len(self.skipped) > 20:
             out.append(f"  ... and {len(self.skipped) - 20} more skipped frames")
         return out
+
+
+def locked_import(importer: Callable[..., Path]) -> Callable[..., Path]:
+    """An importer ``f(src, out, ..., overwrite=False)`` whose `out` is checked before any reading (writable,
+    and replaceable only when it is a dataset and `overwrite` is given), held against a second import or
+    collect into it for the whole import, and written through when it is a symbolic link."""
+    import functools
+
+    @functools.wraps(importer)
+    def run(src: Any, out: Any, *args: Any, overwrite: bool = False, **kwargs: Any) -> Path:
+        from ..collect import dataset_target
+        from ..data.replay_buffer import check_replaceable
+        from ..fileio import check_writable, exclusive
+
+        target = dataset_target(out)
+        check_writable(target)
+        check_replaceable(target, overwrite)
+        with exclusive(target):
+            check_replaceable(target, overwrite)  # something may have appeared there before the lock
+            return importer(src, target, *args, overwrite=overwrite, **kwargs)
+    return run
+
+
+def read_json(path: Path) -> Any:
+    """A metadata file's value; text that is not UTF-8 or not JSON is one error naming the file and line,
+    never a parser's message that names no file."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as err:
+        raise RealDataError(f"{path}: not UTF-8 text (byte {err.start})") from None
+    return parse_json(text, str(path))
+
+
+def parse_json(text: str, where: str, one_line: bool = False) -> Any:
+    """`one_line`: `where` already names the line (a JSON-lines file)."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as err:
+        at = f"column {err.colno}" if one_line else f"line {err.lineno}, column {err.colno}"
+        raise RealDataError(f"{where}: not valid JSON at {at}: {err.msg}") from None
+    except RecursionError:
+        raise RealDataError(f"{where}: JSON nested too deeply to be metadata") from None
+
+
+def _shown(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def need(obj: Any, key: str, where: str, kinds: type | tuple[type, ...], what: str, default: Any = ...) -> Any:
+    """``obj[key]`` when `obj` is a mapping holding a `kinds` value there; else one error naming `where`, the
+    key and what was expected (a dict where a list belongs, a missing key, a string for a number)."""
+    if not isinstance(obj, dict):
+        raise RealDataError(f"{where}: expected an object with {key!r}, got {type(obj).__name__} {_shown(obj)}")
+    if key not in obj or obj[key] is None:
+        if default is not ...:
+            return default
+        have = ", ".join(map(str, obj)) or "nothing"
+        raise RealDataError(f"{where}: no {key!r} (it has: {have})")
+    value = obj[key]
+    kinds = kinds if isinstance(kinds, tuple) else (kinds,)
+    if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+        raise RealDataError(f"{where}: {key!r} must be {what}, got {type(value).__name__} {_shown(value)}")
+    return value
+
+
+def need_int(obj: Any, key: str, where: str, minimum: int = 0, default: Any = ...) -> int:
+    """An integer field (numpy integers and integral floats from parquet included) of at least `minimum`."""
+    value = need(obj, key, where, (int, float, np.integer, np.floating), f"an integer >= {minimum}", default)
+    if isinstance(value, (float, np.floating)) and not float(value).is_integer():
+        raise RealDataError(f"{where}: {key!r} must be an integer >= {minimum}, got {value!r}")
+    if int(value) < minimum:
+        raise RealDataError(f"{where}: {key!r} must be an integer >= {minimum}, got {int(value)}")
+    return int(value)
+
+
+def need_number(obj: Any, key: str, where: str, positive: bool = False, default: Any = ...) -> float:
+    value = need(obj, key, where, (int, float, np.integer, np.floating), "a number", default)
+    v = float(value)
+    if not math.isfinite(v) or (positive and v <= 0):
+        raise RealDataError(f"{where}: {key!r} must be a {'positive ' if positive else ''}finite number, got {value!r}")
+    return v
+
+
+def check_finite(values: np.ndarray, where: str, what: str) -> np.ndarray:
+    """Refuse NaN or inf in a state or action at the frame that holds it, before the dataset's own check
+    would name only the output file."""
+    v = np.asarray(values)
+    bad = ~np.isfinite(v.reshape(len(v), -1)).all(axis=1) if len(v) else np.zeros(0, bool)
+    if bad.any():
+        t = int(np.flatnonzero(bad)[0])
+        raise RealDataError(f"{where}, frame {t}: {what} holds NaN or inf ({v[t].tolist()})")
+    return v
 
 
 def check_tolerance(tolerance: float, name: str = "tolerance (--tolerance)") -> float:
@@ -148,4 +244,5 @@ def dataset_attrs(camera: CameraConfig, summary: ImportSummary, meta: dict) -> d
     return out
 
 
-__all__ = ["ImportSummary", "check_increasing", "check_rate", "check_tolerance", "dataset_attrs", "episode_frames"]
+__all__ = ["ImportSummary", "check_finite", "check_increasing", "check_rate", "check_tolerance", "dataset_attrs",
+           "episode_frames", "locked_import", "need", "need_int", "need_number", "parse_json", "read_json"]

@@ -20,21 +20,67 @@ from .camera import CameraConfig
 from .errors import (
     MissingTopicError, RealDataError, TruncatedRecordingError, UnalignedTimestampsError, WrongEncodingError,
 )
-from .importing import ImportSummary, check_increasing, dataset_attrs, episode_frames
+from .importing import (
+    ImportSummary, check_finite, check_increasing, dataset_attrs, episode_frames, locked_import, need, need_int,
+    need_number, parse_json, read_json,
+)
 from .recorder import write_dataset
 
 DEPTH_PIX_FMTS = ("gray12le", "gray16le", "gray16be", "gray12be", "gray")
 
 
 def _info(root: Path) -> dict:
+    """``meta/info.json``, its fields checked where they are read: each error names the file and key."""
     p = root / "meta" / "info.json"
     if not p.exists():
         raise MissingTopicError(f"{root} is not a LeRobot dataset: no meta/info.json")
-    info = json.loads(p.read_text())
-    version = str(info.get("codebase_version", ""))
-    if not version.startswith(("v2.1", "v3")):
+    info = read_json(p)
+    if not isinstance(info, dict):
+        raise RealDataError(f"{p}: must hold an object (codebase_version, fps, features, ...), "
+                            f"got {type(info).__name__}")
+    version = need(info, "codebase_version", str(p), str, "a string such as 'v3.0'", default="")
+    if not str(version).startswith(("v2.1", "v3")):
         raise RealDataError(f"{p}: codebase_version {version!r}; this reader knows v2.1 and v3.x")
+    need_number(info, "fps", str(p), positive=True)
+    features = need(info, "features", str(p), dict, "an object of feature name -> {dtype, shape}")
+    need(info, "data_path", str(p), str, "a path template")
+    if str(version).startswith("v2.1"):
+        need_int(info, "chunks_size", str(p), minimum=1, default=1000)
     return info
+
+
+def _feature(root: Path, features: dict, name: str) -> dict:
+    """A feature the import reads: an object whose shape, when given, is a list of positive integers."""
+    where = f"{root / 'meta' / 'info.json'}: features.{name}"
+    if name not in features:
+        raise MissingTopicError(f"{root}: no feature {name!r} (it has: {', '.join(features)})")
+    feature = features[name]
+    if not isinstance(feature, dict):
+        raise RealDataError(f"{where} must be an object ({{dtype, shape}}), got {type(feature).__name__} "
+                            f"{feature!r:.40}")
+    shape = feature.get("shape")
+    if shape is not None and not (isinstance(shape, list) and all(
+            isinstance(n, int) and not isinstance(n, bool) and n > 0 for n in shape)):
+        raise RealDataError(f"{where}.shape must be a list of positive integers, got {shape!r:.40}")
+    if not isinstance(feature.get("dtype", ""), str):
+        raise RealDataError(f"{where}.dtype must be a string, got {feature['dtype']!r:.40}")
+    return feature
+
+
+def _path(root: Path, info: dict, key: str, **fields: Any) -> Path:
+    """A file of the dataset from its template in info.json; a template that asks for another field, or
+    leads out of the dataset, is refused."""
+    where = root / "meta" / "info.json"
+    template = need(info, key, str(where), str, "a path template")
+    try:
+        rel = template.format(**fields)
+    except (KeyError, IndexError, ValueError, AttributeError) as err:
+        raise RealDataError(f"{where}: {key} {template!r} cannot be filled ({type(err).__name__}: {err}); this "
+                            f"reader fills {', '.join(fields)}") from None
+    path = root / rel
+    if not os.path.realpath(path).startswith(os.path.realpath(root) + os.sep):
+        raise RealDataError(f"{where}: {key} {template!r} leads out of the dataset ({rel})")
+    return path
 
 
 def _table(path: Path):  # noqa: ANN202 - a pyarrow.Table
@@ -48,35 +94,52 @@ def _table(path: Path):  # noqa: ANN202 - a pyarrow.Table
         raise TruncatedRecordingError(f"cannot read {path}: {type(err).__name__}: {err}") from err
 
 
-def _episodes(root: Path, info: dict) -> list[dict[str, Any]]:
-    """Per episode: index, length, data file, first row, and per video key (file, from_timestamp)."""
+def _episode_rows(root: Path, info: dict) -> list[tuple[str, dict]]:
+    """(where, row) of every episode's metadata: the v2.1 JSON lines or the v3 parquet rows."""
     if str(info["codebase_version"]).startswith("v2.1"):
-        rows = [json.loads(line) for line in (root / "meta" / "episodes.jsonl").read_text().splitlines() if line]
-        size = int(info.get("chunks_size", 1000))
-        out = []
-        for r in rows:
-            i = int(r["episode_index"])
-            chunk = i // size
-            out.append({"index": i, "length": int(r["length"]), "from_row": None,
-                        "data": root / info["data_path"].format(episode_chunk=chunk, episode_index=i),
-                        "video": lambda key, i=i, chunk=chunk: (root / info["video_path"].format(
-                            episode_chunk=chunk, video_key=key, episode_index=i), 0.0)})
-        return out
+        p = root / "meta" / "episodes.jsonl"
+        if not p.exists():
+            raise MissingTopicError(f"{root}: no meta/episodes.jsonl (a v2.1 dataset lists its episodes there)")
+        try:
+            lines = p.read_text(encoding="utf-8").splitlines()
+        except UnicodeDecodeError as err:
+            raise RealDataError(f"{p}: not UTF-8 text (byte {err.start})") from None
+        return [(f"{p}, line {n}", parse_json(line, f"{p}, line {n}", one_line=True)) for n, line in enumerate(lines, 1)
+                if line.strip()]
     files = sorted((root / "meta" / "episodes").rglob("*.parquet"))
     if not files:
         raise MissingTopicError(f"{root}: no meta/episodes/*.parquet")
-    out = []
-    for f in files:
-        for r in _table(f).to_pylist():
-            def video(key: str, r=r) -> tuple[Path, float]:
-                path = root / info["video_path"].format(video_key=key, chunk_index=r[f"videos/{key}/chunk_index"],
-                                                        file_index=r[f"videos/{key}/file_index"])
-                return path, float(r[f"videos/{key}/from_timestamp"])
-            out.append({"index": int(r["episode_index"]), "length": int(r["length"]),
-                        "from_row": int(r["dataset_from_index"]),
-                        "data": root / info["data_path"].format(chunk_index=r["data/chunk_index"],
-                                                                file_index=r["data/file_index"]),
-                        "video": video})
+    return [(f"{f}, row {n}", r) for f in files for n, r in enumerate(_table(f).to_pylist())]
+
+
+def _episodes(root: Path, info: dict) -> list[dict[str, Any]]:
+    """Per episode: index, length, data file, first row, and per video key (file, from_timestamp)."""
+    v21 = str(info["codebase_version"]).startswith("v2.1")
+    size = int(info.get("chunks_size") or 1000)
+    out, seen = [], {}
+    for where, r in _episode_rows(root, info):
+        i = need_int(r, "episode_index", where)
+        if i in seen:
+            raise RealDataError(f"{where}: episode_index {i} is listed twice (also at {seen[i]})")
+        seen[i] = where
+        length = need_int(r, "length", where, minimum=1)
+        if v21:
+            chunk = i // size
+            out.append({"index": i, "length": length, "from_row": None,
+                        "data": _path(root, info, "data_path", episode_chunk=chunk, episode_index=i),
+                        "video": lambda key, i=i, chunk=chunk: (_path(root, info, "video_path", episode_chunk=chunk,
+                                                                      video_key=key, episode_index=i), 0.0)})
+            continue
+
+        def video(key: str, r=r, where=where) -> tuple[Path, float]:
+            path = _path(root, info, "video_path", video_key=key,
+                         chunk_index=need_int(r, f"videos/{key}/chunk_index", where),
+                         file_index=need_int(r, f"videos/{key}/file_index", where))
+            return path, need_number(r, f"videos/{key}/from_timestamp", where)
+        out.append({"index": i, "length": length, "from_row": need_int(r, "dataset_from_index", where, default=0),
+                    "data": _path(root, info, "data_path", chunk_index=need_int(r, "data/chunk_index", where),
+                                  file_index=need_int(r, "data/file_index", where)),
+                    "video": video})
     return sorted(out, key=lambda e: e["index"])
 
 
@@ -116,6 +179,20 @@ def _decode_video(path: Path, start: float, count: int, fps: float) -> tuple[np.
     return np.stack(frames), np.asarray(times)
 
 
+def _check_columns(path: Path, table, columns: list[str]) -> None:  # noqa: ANN001 - a pyarrow.Table
+    """The columns an episode is read from are there and of the kind read from them."""
+    import pyarrow.types as pat
+
+    for col in ("episode_index", "timestamp", *columns):
+        if col not in table.column_names:
+            raise MissingTopicError(f"{path}: no column {col!r} (it has: {', '.join(table.column_names)})")
+    for col, ok, what in (("episode_index", pat.is_integer, "integers"),
+                          ("timestamp", lambda t: pat.is_floating(t) or pat.is_integer(t), "numbers (seconds)")):
+        kind = table.schema.field(col).type
+        if not ok(kind):
+            raise RealDataError(f"{path}: column {col!r} must hold {what}, it holds {kind}")
+
+
 def _vectors(part, key: str, shape: list | None, where: str) -> np.ndarray:
     """A list column as (L, D) float32; rows of another length than the feature's are refused by row."""
     values = part.column(key).to_pylist()
@@ -126,9 +203,10 @@ def _vectors(part, key: str, shape: list | None, where: str) -> np.ndarray:
             raise RealDataError(f"{where}, frame {t}: column {key!r} holds {n} values; the feature's shape is "
                                 f"{shape if shape else [want]}")
     try:
-        return np.asarray(values, np.float32).reshape(len(values), -1)
+        out = np.asarray(values, np.float32).reshape(len(values), -1)
     except (TypeError, ValueError) as err:
         raise RealDataError(f"{where}: column {key!r} is not numeric ({err})") from None
+    return check_finite(out, where, f"column {key!r}")
 
 
 def _image(value: Any, what: str) -> np.ndarray:
@@ -147,6 +225,7 @@ def _image(value: Any, what: str) -> np.ndarray:
     return img
 
 
+@locked_import
 def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, camera: CameraConfig, *, depth_key: str,
                    state_key: str = "observation.state", action_key: str = "action", skip_bad_frames: bool = False,
                    summary: ImportSummary | None = None, attrs: dict | None = None, overwrite: bool = False) -> Path:
@@ -160,10 +239,11 @@ def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, camera: Camer
     info = _info(root)
     features = info.get("features", {})
     for key in (depth_key, state_key, action_key):
-        if key not in features:
-            raise MissingTopicError(f"{root}: no feature {key!r} (it has: {', '.join(features)})")
+        _feature(root, features, key)
     fps = float(info["fps"])
     is_video = features[depth_key].get("dtype") == "video"
+    if is_video:
+        need(info, "video_path", str(root / "meta" / "info.json"), str, "a path template")
     summary = summary if summary is not None else ImportSummary()
     summary.time = "the timestamp column (video frames matched on their presentation time)"
     summary.intrinsics = "the camera file"
@@ -174,9 +254,7 @@ def import_lerobot(src: str | os.PathLike, out: str | os.PathLike, camera: Camer
             tables[ep["data"]] = _table(ep["data"])
         table = tables[ep["data"]]
         where = f"{ep['data']}, episode {ep['index']}"
-        for col in ("episode_index", "timestamp"):
-            if col not in table.column_names:
-                raise MissingTopicError(f"{ep['data']}: no column {col!r} (it has: {', '.join(table.column_names)})")
+        _check_columns(ep["data"], table, [state_key, action_key, *([] if is_video else [depth_key])])
         idx = np.asarray(table.column("episode_index").to_numpy())
         rows = np.flatnonzero(idx == ep["index"])
         if len(rows) != ep["length"]:

@@ -30,7 +30,9 @@ from .errors import (
     IntrinsicsMismatchError, MissingTopicError, RealDataError, TruncatedRecordingError,
     UnalignedTimestampsError, WrongEncodingError,
 )
-from .importing import ImportSummary, check_rate, check_tolerance, dataset_attrs, episode_frames
+from .importing import (
+    ImportSummary, check_finite, check_rate, check_tolerance, dataset_attrs, episode_frames, locked_import,
+)
 from .poses import PoseTrack, TfTree, pose_of, transforms
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -145,6 +147,7 @@ def _differences(a: Intrinsics, b: Intrinsics) -> str:
     return ", ".join(out)
 
 
+@locked_import
 def import_rosbag(bags: Sequence[str | os.PathLike], out: str | os.PathLike, camera: CameraConfig, *,
                   depth_topic: str, state_topic: str, action_topic: str, camera_info_topic: str | None = None,
                   marker_topic: str | None = None, rate: float | None = None, tolerance: float = 0.02,
@@ -270,7 +273,10 @@ def _episode(where: str, bag: Path, msgs, types, stamps, camera: CameraConfig, l
             k = next(j for j, v in enumerate(vecs) if len(v) != len(vecs[0]))
             raise WrongEncodingError(f"{where}: {topic} holds {len(vecs[0])} values at step 0 but {len(vecs[k])} "
                                      f"at step {k}")
-        ep[key] = np.stack(vecs).astype(np.float32)
+        if not len(vecs[0]):
+            field = "position" if types[topic] == "sensor_msgs/msg/JointState" else "data"
+            raise WrongEncodingError(f"{where}: {topic} message at step 0 has an empty {field}: no {key} values")
+        ep[key] = check_finite(np.stack(vecs).astype(np.float32), f"{where}: {topic}", key)
     extrinsics = None
     if tree is not None:
         target = camera_frame or str(frames[pick[0]].header.frame_id)
