@@ -11,7 +11,7 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Literal, Mapping
+from typing import Any, Literal, Mapping, Optional
 
 import numpy as np
 
@@ -35,8 +35,15 @@ class Intrinsics:
     depth_scale: float = 0.001
 
     def __post_init__(self) -> None:
-        for name in ("width", "height"):
-            object.__setattr__(self, name, int(getattr(self, name)))
+        for name in ("width", "height", "fx", "fy", "cx", "cy", "depth_scale"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+                raise IntrinsicsMismatchError(f"intrinsics {name} must be a number, got {value!r}")
+        for name in ("width", "height"):  # a fractional size is refused, never truncated
+            value = getattr(self, name)
+            if not float(value).is_integer():
+                raise IntrinsicsMismatchError(f"intrinsics {name} must be a whole number of pixels, got {value!r}")
+            object.__setattr__(self, name, int(value))
         for name in ("fx", "fy", "cx", "cy", "depth_scale"):
             object.__setattr__(self, name, float(getattr(self, name)))
         if self.width <= 0 or self.height <= 0:
@@ -89,10 +96,12 @@ class CameraConfig:
     """Everything that decides which cloud a depth frame becomes."""
 
     intrinsics: Intrinsics
-    T_base_cam: tuple = field(default_factory=lambda: tuple(map(tuple, np.eye(4))))
+    # ``metadata["file"]``: how a camera file spells the field (user_files.validate checks files against it)
+    T_base_cam: tuple = field(default_factory=lambda: tuple(map(tuple, np.eye(4))),
+                              metadata={"file": list[list[float]]})
     near: float = 0.0
     far: float = 10.0
-    crop: CropBox | None = None
+    crop: CropBox | None = field(default=None, metadata={"file": Optional[list[list[float]]]})
     voxel: float | None = None  # metres; iDP3 uses 0.005
     # keep a cropped pixel only with at least this many of its 8 image neighbours cropped too (0: off);
     # 3 removes the speckle a noisy sensor scatters across the crop box's faces (docs/real-data.md)
@@ -116,8 +125,10 @@ class CameraConfig:
         object.__setattr__(self, "T_base_cam", tuple(tuple(float(v) for v in row) for row in T))
         if not 0.0 <= self.near < self.far:
             raise RealDataError(f"need 0 <= near < far, got near={self.near} far={self.far}")
-        if self.num_points <= 0:
-            raise RealDataError(f"num_points must be positive, got {self.num_points}")
+        if isinstance(self.num_points, bool) or not isinstance(self.num_points, (int, np.integer)) \
+                or self.num_points <= 0:
+            raise RealDataError(f"num_points must be a positive integer, got {self.num_points!r}")
+        object.__setattr__(self, "num_points", int(self.num_points))
         if self.fps not in ("bucket", "exact"):
             raise RealDataError(f"fps must be 'bucket' or 'exact', got {self.fps!r}")
         if self.too_few not in ("error", "pad"):
@@ -149,21 +160,34 @@ class CameraConfig:
         return d
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "CameraConfig":
-        d = dict(d)
+    def from_dict(cls, d: Mapping[str, Any], where: str = "camera config") -> "CameraConfig":
+        """A config from its :meth:`to_dict` keys, type-checked against this dataclass (missing or unknown keys,
+        a scalar where a list belongs, a fractional width): every error is one RealDataError naming ``where``
+        (the file) and the key."""
+        from ..user_files import UserFileError, validate
+
+        if not isinstance(d, Mapping):
+            raise RealDataError(f"{where} must hold a mapping of camera settings, not {type(d).__name__}")
+        d = {k: _file_form(v) for k, v in d.items()}
         known = set(cls.__dataclass_fields__)
-        unknown = sorted(set(d) - known)
+        unknown = sorted(str(k) for k in set(d) - known)
         if unknown:
-            raise RealDataError(f"unknown camera config keys {unknown}; known: {sorted(known)}")
+            raise RealDataError(f"{where}: unknown camera config keys {unknown}; known: {sorted(known)}")
         if "intrinsics" not in d:
-            raise RealDataError("the camera config needs intrinsics: {width, height, fx, fy, cx, cy, depth_scale}")
-        intr = d["intrinsics"]
-        d["intrinsics"] = intr if isinstance(intr, Intrinsics) else Intrinsics(**intr)
-        if "T_base_cam" in d:
-            d["T_base_cam"] = tuple(map(tuple, np.asarray(d["T_base_cam"], dtype=np.float64)))
-        if d.get("crop") is not None and not isinstance(d["crop"], CropBox):
-            d["crop"] = CropBox.from_list(d["crop"])
-        return cls(**d)
+            raise RealDataError(f"{where}: the camera config needs intrinsics: "
+                                "{width, height, fx, fy, cx, cy, depth_scale}")
+        try:
+            plain = validate(d, cls, where)
+        except UserFileError as err:
+            raise RealDataError(str(err)) from None
+        try:
+            plain["intrinsics"] = Intrinsics(**plain["intrinsics"])
+            plain["T_base_cam"] = tuple(map(tuple, plain["T_base_cam"]))
+            if plain["crop"] is not None:
+                plain["crop"] = CropBox.from_list(plain["crop"])
+            return cls(**plain)
+        except (ValueError, TypeError) as err:
+            raise RealDataError(f"{where}: {err}") from None
 
     def hash(self) -> str:
         """sha256 (16 hex digits) of the canonical JSON: equal configs give equal hashes on any machine."""
@@ -187,15 +211,18 @@ class CameraConfig:
     @classmethod
     def load(cls, path: str | Path) -> "CameraConfig":
         """Read a YAML or JSON camera file (the keys of :meth:`to_dict`)."""
-        import yaml
+        from ..user_files import UserFileError, read_yaml
 
         p = Path(path)
         if not p.exists():
             raise FileNotFoundError(f"no camera file at {p}")
-        data = yaml.safe_load(p.read_text())
+        try:
+            data = read_yaml(p, "camera file")
+        except UserFileError as err:
+            raise RealDataError(str(err)) from None
         if not isinstance(data, dict):
-            raise RealDataError(f"{p} must hold a mapping of camera settings")
-        return cls.from_dict(data)
+            raise RealDataError(f"camera file {p} must hold a mapping of camera settings")
+        return cls.from_dict(data, f"camera file {p}")
 
     def save(self, path: str | Path) -> Path:
         import yaml
@@ -209,6 +236,24 @@ class CameraConfig:
     def from_row_vector_transform(T_rows: np.ndarray) -> np.ndarray:
         """DP3 scripts write ``points @ T`` (row vectors): the column-vector ``T_base_cam`` is its transpose."""
         return np.asarray(T_rows, dtype=np.float64).T
+
+
+def _file_form(value: Any) -> Any:
+    """A value as a camera file spells it: arrays and tuples as lists, numpy scalars as numbers, an
+    Intrinsics as its mapping, a CropBox as its two lists."""
+    if isinstance(value, Intrinsics):
+        return asdict(value)
+    if isinstance(value, CropBox):
+        return value.to_list()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, (list, tuple)):
+        return [_file_form(v) for v in value]
+    if isinstance(value, Mapping):
+        return {k: _file_form(v) for k, v in value.items()}
+    return value
 
 
 __all__ = ["MUJOCO_TO_CV", "CameraConfig", "Intrinsics", "mujoco_camera_pose", "pose_matrix"]
