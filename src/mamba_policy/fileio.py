@@ -6,6 +6,7 @@ everything is written under a hidden temporary name beside its target and rename
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import uuid
@@ -87,37 +88,122 @@ def check_writable(target: Path, what: str = "--out") -> None:
         raise ValueError(f"{what} {target} cannot be written: no write permission in {probe}")
 
 
+_HELD: dict[str, int] = {}  # lock path -> fd, for the locks this process holds
+
+
+def _make_parents(directory: Path) -> list[Path]:
+    """``mkdir -p``; returns the directories it made, deepest last, so a refusal can take them away."""
+    made = []
+    for d in reversed([directory, *directory.parents]):
+        if not d.exists():
+            try:
+                d.mkdir()
+                made.append(d)
+            except FileExistsError:
+                pass
+    return made
+
+
+def _remove_if_empty(dirs: list[Path]) -> None:
+    for d in reversed(dirs):
+        try:
+            d.rmdir()
+        except OSError:  # no longer empty: it holds what the job wrote
+            return
+
+
+def lock_path(target: Path) -> Path:
+    """Where :func:`exclusive` keeps the lock of ``target``: ``.<name>.lock`` beside it."""
+    target = Path(target)
+    return target.parent / f".{target.name}.lock"
+
+
 @contextmanager
-def exclusive(target: Path):
+def exclusive(target: Path, what: str = "--out", reentrant: bool = False):
     """Hold ``.<name>.lock`` beside ``target`` for the duration, so two jobs never write one target at
-    once; the lock dies with its process, so a kill leaves nothing to clear by hand."""
+    once. The lock is an flock, so it dies with its process: a lock file left by a killed job is taken over
+    with nothing to clear by hand. ``reentrant``: a lock this process already holds through another call
+    is fine (the job called by the command that took it); otherwise it is refused like anyone's. A refusal
+    leaves nothing behind, not even the directories made for the lock."""
     import fcntl
 
     target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    lock = target.parent / f".{target.name}.lock"
-    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
+    lock = lock_path(target)
+    key = os.path.abspath(lock)
+    if reentrant and key in _HELD:
+        yield
+        return
+    made = _make_parents(target.parent)
+    while True:
+        try:
+            fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        except BaseException:
+            _remove_if_empty(made)
+            raise
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             other = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            _remove_if_empty(made)
             raise ValueError(f"{target} is being written by another process (pid {other}); "
-                             f"wait for it or choose another --out") from None
+                             f"wait for it or choose another {what}") from None
+        try:  # the holder may have unlinked the file between our open and our flock: lock the one there now
+            same = os.stat(lock).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    _HELD[key] = fd
+    try:
         os.ftruncate(fd, 0)
         os.pwrite(fd, str(os.getpid()).encode(), 0)
         yield
-        os.unlink(lock)
     finally:
+        del _HELD[key]
+        try:
+            os.unlink(lock)  # while still holding it, so nobody locks a file about to vanish unnoticed
+        except FileNotFoundError:
+            pass
         os.close(fd)
+        _remove_if_empty(made)
+
+
+class WriteFailed(OSError):
+    """A write the filesystem refused, with the file named: bad input to the CLI (one line, exit 2)."""
+
+
+WRITE_ERRNOS = {errno.ENOSPC, errno.EFBIG, errno.EDQUOT, errno.EROFS, errno.EIO}
+
+
+def write_failure(err: BaseException) -> str | None:
+    """What went wrong when ``err`` is a write the filesystem refused (disk full, file-size limit, quota,
+    read-only), as a short phrase; None for any other error. safetensors reports these as its own error
+    type with the OS error in its message."""
+    if isinstance(err, OSError) and err.errno in WRITE_ERRNOS:
+        return os.strerror(err.errno)
+    if type(err).__name__ == "SafetensorError":
+        text = str(err)
+        for code in WRITE_ERRNOS:
+            if f"os error {code})" in text:
+                return os.strerror(code)
+    return None
 
 
 def atomic_write_text(path: Path, text: str) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}-{uuid.uuid4().hex[:8]}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    except BaseException as err:
+        tmp.unlink(missing_ok=True)
+        reason = write_failure(err)
+        if reason:
+            raise WriteFailed(f"writing {path} failed: {reason}") from None
+        raise
 
 
 CORE_PACKAGES = ("mamba-policy", "torch", "numpy", "diffusers", "mujoco", "metaworld", "gymnasium", "zarr",

@@ -8,7 +8,7 @@ import json
 import sys
 from pathlib import Path
 
-from ..fileio import recover_leftovers
+from ..fileio import check_writable, exclusive, recover_leftovers
 from ..layout import RunLayout
 
 
@@ -26,16 +26,17 @@ def _run(args: argparse.Namespace) -> int:
         layout = RunLayout(run_dir)
         if not layout.run_spec.is_file():
             raise FileNotFoundError(f"{run_dir} is not a run directory (no {RunLayout.RUN_SPEC})")
-        try:
-            run = run_config_from_dict(json.loads(layout.run_spec.read_text()))
-        except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as err:
-            raise ValueError(f"{layout.run_spec} is damaged: {' '.join(str(err).split())[:300]}") from None
-        recover_leftovers(layout.last)
-        if not layout.state_dir(layout.last).is_dir():
-            print(f"{run_dir} has no checkpoint yet: starting it from the beginning", file=sys.stderr)
-            summary = train(run, run_dir, resume=False)
-        else:
-            summary = train(run, run_dir, resume=True)
+        with exclusive(run_dir, "run directory"):  # the run may still be going in another process
+            try:
+                run = run_config_from_dict(json.loads(layout.run_spec.read_text()))
+            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as err:
+                raise ValueError(f"{layout.run_spec} is damaged: {' '.join(str(err).split())[:300]}") from None
+            recover_leftovers(layout.last)
+            if not layout.state_dir(layout.last).is_dir():
+                print(f"{run_dir} has no checkpoint yet: starting it from the beginning", file=sys.stderr)
+                summary = train(run, run_dir, resume=False)
+            else:
+                summary = train(run, run_dir, resume=True)
     else:
         policy, preset = args.policy or "mamba_policy", args.train_preset or "paper"
         if args.task:
@@ -51,9 +52,11 @@ def _run(args: argparse.Namespace) -> int:
             raise ValueError("pass --task TASK (a simulator's demonstrations), --data DATASET.zarr (a recorded "
                              "robot's, no simulator) or --resume RUN_DIR")
         run_dir = Path(args.out) if args.out else Path("runs") / f"{name}_{run.preset}_seed{run.train.seed}"
-        if RunLayout(run_dir).run_spec.exists():
-            raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
-        summary = train(run, run_dir)
+        check_writable(run_dir)
+        with exclusive(run_dir):  # held before the check, so two runs into one --out cannot both pass it
+            if RunLayout(run_dir).run_spec.exists():
+                raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
+            summary = train(run, run_dir)
     print(json.dumps({k: v for k, v in summary.items() if k != "eval_history"}, indent=2))
     return 0
 

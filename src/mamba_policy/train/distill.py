@@ -17,6 +17,7 @@ config samples with ``sampler="lcm"`` at ``--steps`` steps.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 import math
@@ -32,12 +33,12 @@ import torch.nn.functional as F
 from omegaconf import OmegaConf
 
 from ..config import PolicyConfig
-from ..fileio import atomic_write_text
+from ..fileio import atomic_write_text, check_writable, exclusive, recover_leftovers
 from ..layout import RunLayout
 from ..sampling import consistency_scalings
-from .config import default_data_path
-from .loop import (RunClock, _Logger, checkpoint_due, log_step, make_ema, make_optimizer,
-                   record_eval, sr_k)
+from .config import LR_SCHEDULERS, default_data_path
+from .loop import (RunClock, _Logger, _is_main_rank, checkpoint_due, failed_write, log_step, make_ema,
+                   make_optimizer, record_eval, sr_k, trim_log)
 from .state import Progress, load_training_state, save_checkpoint
 
 
@@ -81,6 +82,56 @@ class DistillRun:
     data: str
     student: PolicyConfig
     distill: DistillConfig = field(default_factory=DistillConfig)
+
+
+def check_distill_config(cfg: DistillConfig) -> None:
+    """Every setting in range before any work: a zero count or a non-finite rate would otherwise run an
+    empty distillation or train to NaN weights."""
+    def number(name: str, low: float, integer: bool = True, strict: bool = False, none: bool = False,
+               high: float | None = None) -> None:
+        value = getattr(cfg, name)
+        if value is None and none:
+            return
+        kind = int if integer else (int, float)
+        ok = (isinstance(value, kind) and not isinstance(value, bool) and math.isfinite(value)
+              and (value > low if strict else value >= low) and (high is None or value <= high))
+        if not ok:
+            bound = f"> {low}" if strict else f"≥ {low}"
+            bound += "" if high is None else f" and ≤ {high}"
+            raise ValueError(f"distill setting {name} must be {'an integer' if integer else 'a number'} {bound}"
+                             f"{' (or null)' if none else ''}, got {value!r}")
+
+    for name in ("epochs", "batch_size", "log_every", "grid_steps", "eval_episodes", "eval_envs"):
+        number(name, 1)
+    for name in ("max_steps", "max_train_episodes", "threads"):
+        number(name, 1, none=True)
+    for name in ("seed", "warmup_steps", "eval_every", "checkpoint_every", "eval_seed"):
+        number(name, 0)
+    number("lr", 0, integer=False, strict=True)
+    number("grad_clip", 0, integer=False, strict=True)
+    for name in ("eps", "weight_decay"):
+        number(name, 0, integer=False)
+    number("ema_decay", 0, integer=False, high=1)
+    if not (isinstance(cfg.val_ratio, (int, float)) and 0 <= cfg.val_ratio < 1):
+        raise ValueError(f"distill setting val_ratio must be in [0, 1), got {cfg.val_ratio!r}")
+    if len(cfg.betas) != 2 or not all(isinstance(b, (int, float)) and 0 <= b < 1 for b in cfg.betas):
+        raise ValueError(f"distill setting betas must be two numbers in [0, 1), got {list(cfg.betas)}")
+    if cfg.lr_scheduler not in LR_SCHEDULERS:
+        raise ValueError(f"distill setting lr_scheduler must be one of {', '.join(LR_SCHEDULERS)}, "
+                         f"got {cfg.lr_scheduler!r}")
+
+
+def check_teacher_data(teacher_ckpt, task: str, num_points: int, path: Path) -> None:
+    """The demonstrations must exist and be of the teacher's task and point count (when the file says)."""
+    from ..data.replay_buffer import dataset_attrs
+
+    if not path.exists():
+        raise FileNotFoundError(f"no demonstrations at {path} for the teacher {teacher_ckpt} ({task}); "
+                                f"pass --data DEMOS.zarr")
+    stored = dataset_attrs(path).get("task_id")
+    if stored is not None and stored != task:
+        raise ValueError(f"the teacher {teacher_ckpt} was trained on {task} but {path} holds demonstrations of "
+                         f"{stored}; distil it on {task}'s demonstrations")
 
 
 def student_config(teacher: PolicyConfig, steps: int, grid_steps: int = 10) -> PolicyConfig:
@@ -144,24 +195,45 @@ def make_run(teacher_ckpt: str | os.PathLike, steps: int = 1, overrides: list[st
         cfg = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(DistillConfig),
                                                   OmegaConf.from_dotlist(list(overrides))))
     except Exception as err:  # omegaconf's own error types
-        raise ValueError(f"invalid distillation setting: {err}") from None
+        raise ValueError(f"invalid distillation setting: {' '.join(str(err).split())}") from None
+    check_distill_config(cfg)
     teacher = DiffusionPolicy.from_pretrained(teacher_ckpt)
     c = teacher.config
     if c.task is None:
         raise ValueError(f"{teacher_ckpt} does not say which task it was trained on")
     path = Path(data) if data else teacher_data(Path(teacher_ckpt), c.task, c.num_points)
+    check_teacher_data(teacher_ckpt, c.task, c.num_points, path)
     return DistillRun(str(teacher_ckpt), checkpoint_sha256(teacher_ckpt), c.task, str(path),
                       student_config(c, steps, cfg.grid_steps), cfg)
 
 
 def run_from_dict(d: dict) -> DistillRun:
-    return DistillRun(d["teacher"], d["teacher_sha256"], d["task"], d["data"], PolicyConfig.from_dict(d["student"]),
-                      OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(DistillConfig), d["distill"])))
+    run = DistillRun(d["teacher"], d["teacher_sha256"], d["task"], d["data"], PolicyConfig.from_dict(d["student"]),
+                     OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(DistillConfig), d["distill"])))
+    check_distill_config(run.distill)
+    return run
 
 
 def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
             stop_after_epochs: int | None = None) -> dict:
-    """Distil (or resume) a run; returns a summary. ``stop_after_epochs`` ends early (tests, budgets)."""
+    """Distil (or resume) a run; returns a summary. ``stop_after_epochs`` ends early (tests, budgets).
+
+    Locked and failing like ``train``: one job per run directory; a refused write keeps the last checkpoint."""
+    check_distill_config(run.distill)
+    check_writable(Path(run_dir))
+    main = _is_main_rank()
+    with exclusive(Path(run_dir), reentrant=True) if main else contextlib.nullcontext():
+        created = not Path(run_dir).exists()
+        try:
+            return _distill(run, Path(run_dir), resume, stop_after_epochs)
+        except Exception as err:
+            failed = failed_write(err, RunLayout(run_dir), created, "distill") if main else None
+            if failed is None:
+                raise
+            raise failed from None
+
+
+def _distill(run: DistillRun, run_dir: Path, resume: bool, stop_after_epochs: int | None) -> dict:
     from diffusers.optimization import get_scheduler
     from tqdm.auto import tqdm
 
@@ -187,6 +259,18 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
     if shapes["agent_pos"] != (sc.state_dim,) or shapes["action"] != (sc.action_dim,):
         raise ValueError(f"{run.data}: state/action sizes {shapes['agent_pos']}/{shapes['action']} do not match "
                          f"the teacher's ({sc.state_dim}/{sc.action_dim})")
+    points = shapes["point_cloud"][0]
+    if points != sc.num_points:
+        raise ValueError(f"{run.data}: clouds have {points} points but the teacher {run.teacher} takes "
+                         f"{sc.num_points}")
+    n_windows = len(train_set)
+    total_steps = math.ceil(n_windows / cfg.batch_size) * cfg.epochs
+    if cfg.max_steps is not None:
+        total_steps = min(total_steps, cfg.max_steps)
+    if total_steps <= 0:
+        raise ValueError(f"{run.data}: no training windows ({n_windows}), nothing to distil on")
+    if not resume and layout.run_spec.exists():
+        raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
     run_dir.mkdir(parents=True, exist_ok=True)
     if not resume:
         atomic_write_text(layout.run_spec, json.dumps(dataclasses.asdict(run), indent=2))
@@ -201,10 +285,6 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
     trained = [p for p in student.parameters() if p.requires_grad]
     optimizer = make_optimizer(trained, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps,
                                weight_decay=cfg.weight_decay)
-    n_windows = len(train_set)
-    total_steps = math.ceil(n_windows / cfg.batch_size) * cfg.epochs
-    if cfg.max_steps is not None:
-        total_steps = min(total_steps, cfg.max_steps)
     scheduler = get_scheduler(cfg.lr_scheduler, optimizer, num_warmup_steps=cfg.warmup_steps,
                               num_training_steps=total_steps)
     # a constant decay from the first step (update_after_step=-1 skips EMAModel's copy-at-step-1 rule)
@@ -214,6 +294,7 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
     if resume:
         progress = load_training_state(layout.last, student, optimizer, scheduler, ema)
         ema.copy_to(target.parameters())
+        trim_log(layout.log, progress.step)
         say(f"resumed {run_dir} at epoch {progress.epoch}, step {progress.step}")
     logger = _Logger(layout, True)
 
@@ -267,7 +348,7 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
                "sampling_steps": sc.num_inference_steps, "eval_history": progress.eval_history,
                **{f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)},
                "train_seconds": progress.train_seconds, "wall_seconds": time.perf_counter() - t_start,
-               "checkpoint": str(layout.last)}
+               "checkpoint": str(layout.last) if layout.last.is_dir() else None}
     atomic_write_text(layout.summary, json.dumps(summary, indent=2))
     return summary
 
@@ -281,20 +362,31 @@ def _run(args: argparse.Namespace) -> int:
         layout = RunLayout(run_dir)
         if not layout.run_spec.is_file():
             raise FileNotFoundError(f"{run_dir} is not a run directory (no {RunLayout.RUN_SPEC})")
-        run = run_from_dict(json.loads(layout.run_spec.read_text()))
-        started = layout.state_dir(layout.last).is_dir()
-        if not started:
-            print(f"{run_dir} has no checkpoint yet: starting it from the beginning", file=sys.stderr)
-        summary = distill(run, run_dir, resume=started)
+        with exclusive(run_dir, "run directory"):  # the run may still be going in another process
+            try:
+                run = run_from_dict(json.loads(layout.run_spec.read_text()))
+            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
+                raise ValueError(f"{layout.run_spec} is damaged: {' '.join(str(err).split())[:300]}") from None
+            except Exception as err:
+                if type(err).__module__.startswith("omegaconf"):
+                    raise ValueError(f"{layout.run_spec} is damaged: {' '.join(str(err).split())[:300]}") from None
+                raise
+            recover_leftovers(layout.last)
+            started = layout.state_dir(layout.last).is_dir()
+            if not started:
+                print(f"{run_dir} has no checkpoint yet: starting it from the beginning", file=sys.stderr)
+            summary = distill(run, run_dir, resume=started)
     else:
         if not args.teacher:
             raise ValueError("give the teacher checkpoint (or --resume RUN_DIR)")
         run = make_run(args.teacher, args.steps, args.overrides, args.data)
         run_dir = Path(args.out) if args.out else (
             Path("runs") / f"{run.task.replace('/', '_')}_{run.student.name}_lcm{args.steps}_seed{run.distill.seed}")
-        if RunLayout(run_dir).run_spec.exists():
-            raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
-        summary = distill(run, run_dir)
+        check_writable(run_dir)
+        with exclusive(run_dir):  # held before the check, so two runs into one --out cannot both pass it
+            if RunLayout(run_dir).run_spec.exists():
+                raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
+            summary = distill(run, run_dir)
     print(json.dumps({k: v for k, v in summary.items() if k != "eval_history"}, indent=2))
     return 0
 

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..fileio import atomic_write_text, check_writable, recover_leftovers
+from ..fileio import WriteFailed, atomic_write_text, check_writable, exclusive, recover_leftovers, write_failure
 from ..layout import RunLayout
 from .config import RunConfig, check_run_config, default_data_path
 from .budget import Budget, TrainClock, minutes_crossed
@@ -270,11 +270,16 @@ def final_offline_eval(run: RunConfig, layout: RunLayout, policy, buffer, held_o
 
 
 class _Logger:
+    """``log.jsonl`` (and TensorBoard when installed). A line the disk refuses is taken back whole, so the
+    log never ends in half a line that a resumed run would append after."""
+
     def __init__(self, layout: RunLayout, enabled: bool) -> None:
         self.enabled = enabled
+        self.path = layout.log
         self.tb = None
+        self.fd = None
         if enabled:
-            self.jsonl = open(layout.log, "a")
+            self.fd = os.open(layout.log, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
             try:
                 from torch.utils.tensorboard import SummaryWriter
 
@@ -285,18 +290,106 @@ class _Logger:
     def log(self, step: int, **values: Any) -> None:
         if not self.enabled:
             return
-        self.jsonl.write(json.dumps({"step": step, "time": time.time(), **values}) + "\n")
-        self.jsonl.flush()
+        line = (json.dumps({"step": step, "time": time.time(), **values}) + "\n").encode()
+        size = os.fstat(self.fd).st_size
+        try:
+            view = memoryview(line)
+            while view:
+                view = view[os.write(self.fd, view):]
+        except OSError as err:
+            os.ftruncate(self.fd, size)
+            reason = write_failure(err)
+            if reason:
+                raise WriteFailed(f"writing {self.path} failed: {reason}") from None
+            raise
         if self.tb is not None:
             for k, v in values.items():
                 if isinstance(v, (int, float)) and not isinstance(v, bool):
                     self.tb.add_scalar(k, v, step)
 
     def close(self) -> None:
-        if self.enabled:
-            self.jsonl.close()
-            if self.tb is not None:
-                self.tb.close()
+        if self.fd is not None:
+            os.close(self.fd)
+            self.fd = None
+        if self.tb is not None:
+            tb, self.tb = self.tb, None
+            tb.close()
+
+
+def trim_log(path: Path, step: int) -> None:
+    """Drop what a stopped run logged after its last checkpoint (and any unreadable line): the resumed run
+    logs those steps again."""
+    if not path.is_file():
+        return
+    kept, dropped = [], False
+    for line in path.read_text(errors="replace").splitlines():
+        try:
+            ok = json.loads(line)["step"] <= step
+        except (ValueError, TypeError, KeyError):
+            ok = False
+        kept.append(line) if ok else None
+        dropped = dropped or not ok
+    if dropped:
+        atomic_write_text(path, "".join(f"{ln}\n" for ln in kept))
+
+
+def _is_main_rank() -> bool:
+    """Whether this process is the one that writes (rank 0 under ``accelerate launch``, or alone)."""
+    return os.environ.get("RANK", "0") in ("", "0")
+
+
+def _same_spec(layout: RunLayout, run) -> bool:
+    try:
+        return json.loads(layout.run_spec.read_text()) == json.loads(json.dumps(dataclasses.asdict(run)))
+    except (OSError, ValueError):
+        return False
+
+
+def start_fresh(layout: RunLayout, run, resume: bool) -> None:
+    """A new run never lands on another: a directory holding a run is refused, except the same run killed
+    before its first checkpoint, whose leftovers (log, TensorBoard files) are cleared to start it over."""
+    import shutil
+
+    if resume or not layout.run_spec.exists():
+        return
+    if layout.last_state.is_file() or not _same_spec(layout, run):
+        raise ValueError(f"{layout.root} already holds a run; use --resume {layout.root} or another --out")
+    for path in (layout.log, layout.summary):
+        path.unlink(missing_ok=True)
+    for path in (layout.tensorboard, layout.checkpoints):
+        shutil.rmtree(path, ignore_errors=True)
+
+
+def failed_write(err: BaseException, layout: RunLayout, created: bool, command: str = "train"
+                 ) -> OSError | None:
+    """A write the disk refused, as one error that says what is kept and how to go on; before the first
+    checkpoint what the run wrote is taken away (and the directory, if the run made it). None: not a
+    failed write."""
+    import shutil
+
+    if isinstance(err, WriteFailed):
+        what = str(err)
+    elif write_failure(err):
+        what = f"writing in {layout.root} failed: {write_failure(err)}"
+    else:
+        return None
+    if layout.last_state.is_file():
+        try:
+            step = f" (step {json.loads(layout.last_state.read_text())['progress']['step']})"
+        except (OSError, ValueError, KeyError, TypeError):
+            step = ""
+        return WriteFailed(f"{what}; the last checkpoint {layout.last}{step} is kept: free space and continue "
+                           f"with `mamba-policy {command} --resume {layout.root}`")
+    for path in (layout.run_spec, layout.log, layout.summary):
+        path.unlink(missing_ok=True)
+    for path in (layout.tensorboard, layout.checkpoints):
+        shutil.rmtree(path, ignore_errors=True)
+    if created:
+        try:
+            layout.root.rmdir()
+        except OSError:
+            pass
+    return WriteFailed(f"{what}; nothing of the run is left in {layout.root}: free space and start it again")
 
 
 # ------------------------------------------------------------------------------------------------ the loop
@@ -304,7 +397,25 @@ class _Logger:
 
 def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop_after_epochs: int | None = None
           ) -> dict:
-    """Train (or resume) a run; returns a summary. ``stop_after_epochs`` ends early (tests, budgets)."""
+    """Train (or resume) a run; returns a summary. ``stop_after_epochs`` ends early (tests, budgets).
+
+    The run directory is locked for the whole run (a second job into it is refused, naming this one's pid);
+    a write the disk refuses ends it with the last checkpoint kept, resumable."""
+    check_run_config(run)
+    check_writable(Path(run_dir))
+    main = _is_main_rank()
+    with exclusive(Path(run_dir), reentrant=True) if main else contextlib.nullcontext():
+        created = not Path(run_dir).exists()
+        try:
+            return _train(run, Path(run_dir), resume, stop_after_epochs)
+        except Exception as err:
+            failed = failed_write(err, RunLayout(run_dir), created) if main else None
+            if failed is None:
+                raise
+            raise failed from None
+
+
+def _train(run: RunConfig, run_dir: Path, resume: bool, stop_after_epochs: int | None) -> dict:
     from accelerate import Accelerator, DistributedDataParallelKwargs
     from diffusers.optimization import get_scheduler
     from tqdm.auto import tqdm
@@ -315,8 +426,6 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
 
     t_start = time.perf_counter()
     cfg = run.train
-    check_run_config(run)
-    check_writable(Path(run_dir))
     for ckpt in (RunLayout(run_dir).last, RunLayout(run_dir).best):
         recover_leftovers(ckpt)  # a kill between the two renames of a checkpoint swap
     if resume:
@@ -350,6 +459,8 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
         held_out = [] if val_set is None else [int(e) for e in val_set.episodes]
         camera = recorded_setup(run, data_path, [int(e) for e in train_set.episodes], held_out, resume)
     normalizer_data = train_set.normalizer_data()  # refuses outliers, before anything is written
+    if main:
+        start_fresh(layout, run, resume)
     if main:  # only now: a refused run leaves no directory behind
         run_dir.mkdir(parents=True, exist_ok=True)
     if main and not resume:
@@ -394,6 +505,8 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
         except (OSError, KeyError, TypeError, RuntimeError, ValueError, SafetensorError) as err:
             raise ValueError(f"{layout.state_dir(last_dir)} is damaged, cannot resume: "
                              f"{type(err).__name__}: {' '.join(str(err).split())[:300]}") from None
+        if main:
+            trim_log(layout.log, progress.step)
         say(f"resumed {run_dir} at epoch {progress.epoch}, step {progress.step}")
     model = acc.prepare_model(policy) if acc.num_processes > 1 else policy
     logger = _Logger(layout, main)
@@ -485,7 +598,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
                **({"max_minutes": cfg.max_minutes, "budget_clock": cfg.budget_clock} if budget.active else {}),
                "wall_seconds": time.perf_counter() - t_start,
                "world_size": world, "param_checksum_per_rank": per_rank,
-               "checkpoint": str(last_dir)}
+               "checkpoint": str(last_dir) if last_dir.is_dir() else None}
     if main and recorded:
         sync_ema()
         summary.update(final_offline_eval(run, layout, ema_policy or policy, train_set.buffer, held_out, say))

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import torch
 
-from ..fileio import replace_dir, temp_dir_beside
+from ..fileio import WriteFailed, replace_dir, temp_dir_beside, write_failure
 from ..layout import STATE_DIR, RunLayout
 
 ONLINE_MODEL = "online_model.safetensors"
@@ -86,8 +86,11 @@ def save_checkpoint(target: Path, policy, ema_policy, optimizer, scheduler, ema,
                     "ema_optimization_step": None if ema is None else int(ema.optimization_step)}
             (sd / RunLayout.STATE).write_text(json.dumps(meta, indent=1, default=float))
         replace_dir(tmp, target)
-    except BaseException:
+    except BaseException as err:
         shutil.rmtree(tmp, ignore_errors=True)
+        reason = write_failure(err)
+        if reason:
+            raise WriteFailed(f"writing the checkpoint {target} failed: {reason}") from None
         raise
 
 
