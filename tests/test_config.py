@@ -70,9 +70,9 @@ def test_preset_errors_name_the_problem(tmp_path):
         load_preset("experiment", "nope")
     with pytest.raises(ValueError, match="unknown preset kind 'robot'; kinds: policy, train, experiment"):
         load_preset("robot", "x")
-    with pytest.raises(ValueError, match=r"(?s)invalid training configuration: .*full_key: no_such"):
+    with pytest.raises(ValueError, match=r"invalid training configuration: override no_such=1: unknown key train.no_such; known: seed"):
         load_preset("train", "cpu", ["no_such=1"])
-    with pytest.raises(ValueError, match=r"(?s)invalid training configuration: .*full_key: lr"):
+    with pytest.raises(ValueError, match=r"override lr=fast: train.lr must be a number, got a string 'fast'"):
         load_preset("train", "cpu", ["lr=fast"])
     with pytest.raises(ValueError, match="overrides must look like key=value"):
         load_preset("policy", "dp3", ["horizon"])

@@ -16,9 +16,10 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Optional
 
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import OmegaConf
 
 from .nn.blocks import BlockConfig
+from .user_files import describe_config_error, non_finite, read_yaml
 
 PRESET_DIR = resources.files("mamba_policy") / "presets"
 
@@ -78,17 +79,18 @@ class PresetKind:
     invalid: str  # format fields: source, err
     bad_override: str  # format field: bad
     named: bool = False  # a preset loaded by name gets that name in its ``name`` field unless it sets one
+    key_prefix: str = ""  # how the command line spells its keys in errors (``train.lr``)
 
 
 PRESET_KINDS: dict[str, PresetKind] = {
     "policy": PresetKind("policy", "policy preset", "mamba_policy.config:PolicyConfig",
                          "unknown policy preset {name!r}; available: {names}",
                          "invalid policy configuration: {err}",
-                         "overrides must look like key=value, got {bad}", named=True),
+                         "overrides must look like key=value, got {bad}", named=True, key_prefix="policy."),
     "train": PresetKind("train", "train preset", "mamba_policy.train.config:TrainConfig",
                         "unknown train preset {name!r}; available: {names}",
                         "invalid training configuration: {err}",
-                        "overrides must look like key=value, got {bad}"),
+                        "overrides must look like key=value, got {bad}", key_prefix="train."),
     "experiment": PresetKind("experiments", "experiment", "mamba_policy.sweep.experiment:Experiment",
                              "unknown experiment {name!r}; presets: {names} (or pass a YAML file)",
                              "invalid experiment {source}: {err}",
@@ -130,17 +132,23 @@ def _preset_node(kind: str, source: str | os.PathLike, seen: tuple[str, ...] = (
         path = Path(source)
         if not path.is_file():
             raise FileNotFoundError(f"no {what} file {path}")
-        key, text, here = str(path.resolve()), path.read_text(), path.parent
+        key, here = str(path.resolve()), path.parent
     else:
         path = PRESET_DIR / k.folder / f"{source}.yaml"
         if not path.is_file():
             raise ValueError(k.unknown.format(name=str(source), names=", ".join(list_presets(kind))))
-        key, text, here = str(source), path.read_text(), None
+        key, here = str(source), None
     if key in seen:
         raise ValueError(f"{kind} preset {str(source)!r} inherits from itself ({' -> '.join(seen + (key,))})")
-    node = OmegaConf.create(text)
-    if not isinstance(node, DictConfig):
+    data = read_yaml(path, what)  # alias, nesting and repeated-key limits; errors name the file and line
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
         raise ValueError(f"{what} {source} must be a YAML mapping")
+    try:
+        node = OmegaConf.create(data)
+    except Exception as err:  # a value OmegaConf cannot hold (a date): name the file
+        raise ValueError(f"{what} {path}: {' '.join(str(err).split())}") from None
     base = node.pop("base", None)
     if base is None:
         return node
@@ -158,11 +166,42 @@ def apply_overrides(config: Any, overrides: list[str] | tuple[str, ...], kind: s
         raise ValueError(k.bad_override.format(bad=bad))
     if not overrides:
         return config
+    dotlist = None
     try:
-        return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(config),
-                                                   OmegaConf.from_dotlist(list(overrides))))
-    except Exception as err:  # omegaconf raises its own error types; name the problem plainly
-        raise ValueError(k.invalid.format(source=source, err=err)) from None
+        dotlist = OmegaConf.from_dotlist(list(overrides))
+        merged = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(config), dotlist))
+    except Exception as err:  # omegaconf raises its own error types; name the key and what it must be
+        raise ValueError(k.invalid.format(source=source, err=_described(
+            k, err, type(config), dotlist, "override " + _override_of(err, overrides)))) from None
+    _check_finite(k, merged, source, overrides)
+    return merged
+
+
+def _override_of(err: Exception | str, overrides) -> str:
+    """The ``key=value`` override an OmegaConf error (or a key) is about (or all of them when none matches)."""
+    key = err if isinstance(err, str) else str(getattr(err, "full_key", "") or "")
+    for o in overrides:
+        name = o.split("=", 1)[0].strip()
+        if key and (name == key or key.startswith(name + ".") or key.startswith(name + "[")):
+            return o
+    return ", ".join(overrides)
+
+
+def _described(k: PresetKind, err: Exception, schema: type, data: Any, where: str) -> str:
+    """``where: key must be ...``; the kind's message adds the source when it names it itself."""
+    detail = describe_config_error(err, schema, data, prefix=k.key_prefix)
+    return detail if "{source}" in k.invalid else f"{where}: {detail}"
+
+
+def _check_finite(k: PresetKind, config: Any, source: str, overrides=None) -> None:
+    """NaN and infinity are never a setting: a learning rate of inf trains to NaN weights."""
+    found = non_finite(config)
+    if found is not None:
+        key, value = found
+        where = source if overrides is None else "override " + _override_of(key, overrides)
+        detail = f"{k.key_prefix}{key} must be a finite number, got {value}"
+        raise ValueError(k.invalid.format(source=source, err=detail if "{source}" in k.invalid
+                                          else f"{where}: {detail}"))
 
 
 def load_preset(kind: str, name_or_path: str | os.PathLike, overrides: list[str] | tuple[str, ...] = ()) -> Any:
@@ -179,7 +218,9 @@ def load_preset(kind: str, name_or_path: str | os.PathLike, overrides: list[str]
     try:
         config = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), node))
     except Exception as err:
-        raise ValueError(k.invalid.format(source=name_or_path, err=err)) from None
+        raise ValueError(k.invalid.format(source=name_or_path, err=_described(
+            k, err, schema, node, str(name_or_path)))) from None
+    _check_finite(k, config, str(name_or_path))
     return apply_overrides(config, overrides, kind, str(name_or_path))
 
 

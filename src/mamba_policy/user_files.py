@@ -318,11 +318,16 @@ _MISSING_VALUE = object()
 
 
 def _value_at(data: Any, key: str) -> Any:
-    for part in _path_parts(key):
-        try:
+    """The value at ``key`` as written (interpolations unresolved), or _MISSING_VALUE."""
+    from omegaconf import OmegaConf
+
+    try:
+        if OmegaConf.is_config(data):
+            data = OmegaConf.to_container(data, resolve=False)
+        for part in _path_parts(key):
             data = data[part]
-        except (KeyError, IndexError, TypeError):
-            return _MISSING_VALUE
+    except Exception:  # noqa: BLE001 - only a better message is at stake; the caller has the error
+        return _MISSING_VALUE
     return data
 
 
@@ -344,7 +349,9 @@ def describe_config_error(err: Exception, schema: type, data: Any = None, prefix
     if key and type_at(schema, key) is not Any:
         got = f", got {_kind_of(value)} {_shown(value)}" if value is not _MISSING_VALUE else ""
         return f"{named} must be {expected(type_at(schema, key))}{got}"
-    msg = str(getattr(err, "msg", "") or err).splitlines()[0].strip()
+    lines = str(getattr(err, "msg", "") or err).splitlines()
+    msg = " ".join(line.strip() for line in lines
+                   if not line.strip().startswith(("full_key:", "object_type=", "reference_type=")))
     return f"{named}: {msg}" if key else msg
 
 
