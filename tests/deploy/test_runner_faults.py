@@ -196,7 +196,7 @@ def run_once(script, frames, clocks, crash_at, hello_bounds, mode):
     return robot, client, runner, raised, t_end
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=400, deadline=None, derandomize=True, suppress_health_check=[HealthCheck.too_slow])
 @given(script=st.lists(st.sampled_from(REPLIES), min_size=1, max_size=40),
        frames=st.lists(st.sampled_from(FRAMES), min_size=1, max_size=20),
        clocks=st.lists(st.sampled_from(CLOCKS), min_size=1, max_size=30),

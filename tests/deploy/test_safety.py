@@ -280,7 +280,7 @@ def test_the_documented_robot_side_example_is_valid():
     text = (Path(__file__).resolve().parents[2] / "docs" / "robot.md").read_text()
     block = text.split("## On the robot computer", 1)[1].split("```python\n", 1)[1].split("```", 1)[0]
     compile(block, "docs/robot.md", "exec")
-    limits = block.split("# the arm's own limits", 1)[1].split("client =", 1)[0]
+    limits = block[block.index("PANDA_LOW ="):block.index("client =")]
     scope = {"SafetyConfig": SafetyConfig}
     exec(limits, scope)
     safety = scope["safety"]

@@ -147,6 +147,7 @@ class SafetyLayer:
         self._last_valid_t = self._now_unchecked()
         self._last_valid_os = time.monotonic()
         self._last_frame: Any = None
+        self._clock_faulted = False
         self._lock = threading.RLock()
         self._closed = threading.Event()
         self._watchdog: threading.Thread | None = None
@@ -181,10 +182,12 @@ class SafetyLayer:
 
     def now(self) -> float:
         """The loop's clock, checked: a reading that is not finite or earlier than the last one is a clock
-        fault and stops the robot (the reading returned is then the last good one)."""
+        fault and stops the robot (the reading returned is then the last good one); until the next
+        :meth:`arm` no frame counts as usable, since its age can no longer be told."""
         with self._lock:
             t = self._now_unchecked()
             if not math.isfinite(t) or t < self._last_now:
+                self._clock_faulted = True  # frame ages mean nothing now: no frame is usable until arm()
                 if self.armed or not self.counts["clock_fault"]:
                     self._event("clock_fault", f"the clock read {t!r} after {self._last_now!r}", logging.ERROR)
                 else:  # already stopped for it: count, do not flood the log every read
@@ -228,6 +231,9 @@ class SafetyLayer:
         stamped on this clock)."""
         obs = self._robot.get_observation()
         now = self.now()
+        if self._clock_faulted:
+            self.counts["frames_after_clock_fault"] += 1
+            return obs, False
         fid = getattr(obs, "frame_id", None)
         try:
             stamp = float(getattr(obs, "timestamp", math.nan))
@@ -289,6 +295,7 @@ class SafetyLayer:
                 raise SafetyError("cannot arm: the robot's current_action() gave no finite action of size "
                                   f"{self.dim}, so the first command could not be limited from where it is")
             self._ref, self._last_sent = ref, None
+            self._clock_faulted = False
             self.armed, self.state = True, "idle"
             self._last_valid_t, self._last_valid_os = now, time.monotonic()
             self._event("armed")
