@@ -78,6 +78,15 @@ def checkpoint_camera(checkpoint: str | Path | None) -> dict:
     return {k: meta[k] for k in ("camera_config", "camera_config_hash") if k in meta}
 
 
+def checkpoint_control_hz(checkpoint: str | Path | None) -> float | None:
+    """The control rate a checkpoint trained on recorded data keeps in its config.json (None otherwise)."""
+    try:
+        hz = json.loads((Path(checkpoint) / "config.json").read_text()).get("control_hz") if checkpoint else None
+    except (OSError, ValueError, AttributeError):
+        return None
+    return float(hz) if isinstance(hz, (int, float)) and not isinstance(hz, bool) and hz > 0 else None
+
+
 def preprocessing_info(config, crop: Any = None, camera: dict | None = None) -> dict:
     """What turns a depth image into the policy's input (crop box, point count, colour, and the camera
     config with its hash for a checkpoint trained on recorded data), and a hash of it all."""
@@ -221,7 +230,8 @@ class PolicyService:
             "chunk_length": c.horizon - c.n_obs_steps + 1,
             "action_dim": c.action_dim,
             "action_bounds": {"low": stats["min"].tolist(), "high": stats["max"].tolist()},
-            "control_hz": control_hz, "preprocessing": preprocessing_info(c, crop, checkpoint_camera(checkpoint)),
+            "control_hz": control_hz if control_hz is not None else checkpoint_control_hz(checkpoint),
+            "preprocessing": preprocessing_info(c, crop, checkpoint_camera(checkpoint)),
             "inference": backend, "precision": precision, "sampler": c.sampler, "steps": c.num_inference_steps,
             "spacing": c.timestep_spacing,
             # infer may carry the actions the robot has committed to; they are inpainted into the chunk
@@ -538,10 +548,14 @@ class PolicyService:
         self.counts["inpainted"] += 1
         return known, mask
 
-    def close(self) -> None:
+    def close(self, timeout: float = 60.0) -> None:
+        """Stop the worker and wait for the chunk it is computing: a native runtime (OpenVINO) still
+        running in a daemon thread at interpreter exit aborts the process."""
         with self._cv:
             self._closed = True
             self._cv.notify_all()
+        if self._worker is not threading.current_thread():
+            self._worker.join(timeout)
 
 
 class InProcessClient(ClientBase):
