@@ -158,7 +158,7 @@ def test_a_franka_bag_to_a_served_policy_driving_a_replay_robot(tmp_path):
     assert config["control_hz"] == pytest.approx(FRAME_HZ, rel=0.01)
     assert np.isfinite(summary["offline_eval"]["mse"])
 
-    service = PolicyService(DiffusionPolicy.from_pretrained(ckpt), checkpoint=ckpt, control_hz=config["control_hz"])
+    service = PolicyService(DiffusionPolicy.from_pretrained(ckpt), checkpoint=ckpt)  # reads control_hz itself
     server = PolicyServer(service)  # 127.0.0.1, a free port
     url = server.start_in_thread()
     client = PolicyClient(url)
