@@ -19,7 +19,7 @@ from typing import Any, Optional
 from omegaconf import OmegaConf
 
 from .nn.blocks import BlockConfig
-from .user_files import describe_config_error, non_finite, read_yaml
+from .user_files import describe_config_error, merge_located, non_finite, read_yaml
 
 PRESET_DIR = resources.files("mamba_policy") / "presets"
 
@@ -216,7 +216,7 @@ def load_preset(kind: str, name_or_path: str | os.PathLike, overrides: list[str]
     if prepare is not None:
         node = prepare(node)
     try:
-        config = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), node))
+        config = OmegaConf.to_object(merge_located(schema, node))
     except Exception as err:
         raise ValueError(k.invalid.format(source=name_or_path, err=_described(
             k, err, schema, node, str(name_or_path)))) from None

@@ -366,6 +366,49 @@ def check_literals(value: Any, cls: type, where: str, prefix: str = "") -> None:
             check_literals(v, t, where, f"{prefix}{f.name}.")
 
 
+def merge_located(schema: type, data: Any) -> Any:
+    """``OmegaConf.merge(OmegaConf.structured(schema), data)`` one top-level key at a time, so that an error
+    inside a list (whose OmegaConf key is relative to the element) gets its full path, ``methods[1].overrides``,
+    in its ``full_key``."""
+    from omegaconf import DictConfig, OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    cfg = OmegaConf.structured(schema)
+    for key in list(data.keys()):
+        part = OmegaConf.masked_copy(data, [key]) if isinstance(data, DictConfig) else {key: data[key]}
+        try:
+            cfg = OmegaConf.merge(cfg, part)
+        except OmegaConfBaseException as err:
+            err.full_key = _locate(schema, str(key), part, err)  # type: ignore[attr-defined]
+            raise
+    return cfg
+
+
+def _locate(schema: type, key: str, part: Any, err: Exception) -> str:
+    from omegaconf import OmegaConf
+    from omegaconf.errors import OmegaConfBaseException
+
+    full = str(getattr(err, "full_key", "") or "")
+    if full == key or full.startswith((key + ".", key + "[")):
+        return full
+    t = type_at(schema, key)
+    t = _optional_arg(t) or t
+    value = _value_at(part, key)
+    args = typing.get_args(t)
+    if typing.get_origin(t) is list and args and dataclasses.is_dataclass(args[0]) and isinstance(value, list):
+        for i, element in enumerate(value):
+            try:
+                OmegaConf.merge(OmegaConf.structured(args[0]), element)
+            except OmegaConfBaseException as inner:
+                sub = str(getattr(inner, "full_key", "") or "")
+                return f"{key}[{i}].{sub}" if sub else f"{key}[{i}]"
+            except Exception:  # noqa: BLE001 - not a mapping: the element itself is wrong
+                return f"{key}[{i}]"
+    if full.isdigit():
+        return f"{key}[{full}]"
+    return f"{key}.{full}" if full else key
+
+
 def validate(data: Mapping[str, Any], cls: type, where: str) -> dict[str, Any]:
     """``data`` checked against ``cls``'s file schema (unknown and missing keys, types, Literal choices);
     returns it as plain values with the defaults filled in. ``where`` names the file in errors."""
@@ -375,18 +418,12 @@ def validate(data: Mapping[str, Any], cls: type, where: str) -> dict[str, Any]:
     schema = file_schema(cls)
     if not isinstance(data, Mapping):
         raise UserFileError(f"{where} must hold a mapping of settings, not {_kind_of(data)}")
-    cfg = OmegaConf.structured(schema)
-    for key in data:  # one key at a time, so an error inside a nested list still names its key
-        try:
-            cfg = OmegaConf.merge(cfg, {key: data[key]})
-        except OmegaConfBaseException as err:
-            full = str(getattr(err, "full_key", "") or "")
-            if not full.startswith(str(key)):
-                full = f"{key}[{full}]" if full.isdigit() else (f"{key}.{full}" if full else str(key))
-            err.full_key = full  # type: ignore[attr-defined]
-            raise UserFileError(f"{where}: {describe_config_error(err, cls, data)}") from None
-        except (ValueError, TypeError) as err:  # a value OmegaConf cannot hold at all (a date, bytes)
-            raise UserFileError(f"{where}: {key}: {' '.join(str(err).split())}") from None
+    try:
+        cfg = merge_located(schema, data)
+    except OmegaConfBaseException as err:
+        raise UserFileError(f"{where}: {describe_config_error(err, cls, data)}") from None
+    except (ValueError, TypeError) as err:  # a value OmegaConf cannot hold at all (a date, bytes)
+        raise UserFileError(f"{where}: {' '.join(str(err).split())}") from None
     try:
         plain = OmegaConf.to_container(cfg, resolve=True, throw_on_missing=True)
     except OmegaConfBaseException as err:
@@ -415,4 +452,4 @@ def non_finite(value: Any, key: str = "") -> tuple[str, float] | None:
 
 
 __all__ = ["MAX_DEPTH", "MAX_EXPANDED_NODES", "UserFileError", "describe_config_error", "expected", "file_schema",
-           "non_finite", "parse_yaml", "read_mapping", "read_yaml", "type_at", "validate"]
+           "merge_located", "non_finite", "parse_yaml", "read_mapping", "read_yaml", "type_at", "validate"]
