@@ -8,13 +8,13 @@ import json
 import sys
 from pathlib import Path
 
-from ..fileio import check_writable, exclusive, recover_leftovers
+from ..fileio import check_writable, recover_leftovers
 from ..layout import RunLayout
 
 
 def _run(args: argparse.Namespace) -> int:
     from .config import load_recorded_run_config, load_run_config, run_config_from_dict
-    from .loop import train
+    from .loop import run_lock, train
 
     if args.resume:
         given = [f"--{n.replace('_', '-')}" for n in ("task", "policy", "train_preset", "data", "out", "control_hz")
@@ -26,7 +26,7 @@ def _run(args: argparse.Namespace) -> int:
         layout = RunLayout(run_dir)
         if not layout.run_spec.is_file():
             raise FileNotFoundError(f"{run_dir} is not a run directory (no {RunLayout.RUN_SPEC})")
-        with exclusive(run_dir, "run directory"):  # the run may still be going in another process
+        with run_lock(run_dir, "run directory"):  # the run may still be going in another process
             try:
                 run = run_config_from_dict(json.loads(layout.run_spec.read_text()))
             except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as err:
@@ -53,7 +53,7 @@ def _run(args: argparse.Namespace) -> int:
                              "robot's, no simulator) or --resume RUN_DIR")
         run_dir = Path(args.out) if args.out else Path("runs") / f"{name}_{run.preset}_seed{run.train.seed}"
         check_writable(run_dir)
-        with exclusive(run_dir):  # held before the check, so two runs into one --out cannot both pass it
+        with run_lock(run_dir):  # held before the check, so two runs into one --out cannot both pass it
             if RunLayout(run_dir).run_spec.exists():
                 raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
             summary = train(run, run_dir)

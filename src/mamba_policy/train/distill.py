@@ -17,7 +17,6 @@ config samples with ``sampler="lcm"`` at ``--steps`` steps.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import dataclasses
 import json
 import math
@@ -33,12 +32,12 @@ import torch.nn.functional as F
 from omegaconf import OmegaConf
 
 from ..config import PolicyConfig
-from ..fileio import atomic_write_text, check_writable, exclusive, recover_leftovers
+from ..fileio import atomic_write_text, check_writable, recover_leftovers
 from ..layout import RunLayout
 from ..sampling import consistency_scalings
 from .config import LR_SCHEDULERS, default_data_path
 from .loop import (RunClock, _Logger, _is_main_rank, checkpoint_due, failed_write, log_step, make_ema,
-                   make_optimizer, record_eval, sr_k, trim_log)
+                   make_optimizer, record_eval, run_lock, sr_k, trim_log)
 from .state import Progress, load_training_state, save_checkpoint
 
 
@@ -222,7 +221,7 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
     check_distill_config(run.distill)
     check_writable(Path(run_dir))
     main = _is_main_rank()
-    with exclusive(Path(run_dir), reentrant=True) if main else contextlib.nullcontext():
+    with run_lock(Path(run_dir), reentrant=True):
         created = not Path(run_dir).exists()
         try:
             return _distill(run, Path(run_dir), resume, stop_after_epochs)
@@ -362,7 +361,7 @@ def _run(args: argparse.Namespace) -> int:
         layout = RunLayout(run_dir)
         if not layout.run_spec.is_file():
             raise FileNotFoundError(f"{run_dir} is not a run directory (no {RunLayout.RUN_SPEC})")
-        with exclusive(run_dir, "run directory"):  # the run may still be going in another process
+        with run_lock(run_dir, "run directory"):  # the run may still be going in another process
             try:
                 run = run_from_dict(json.loads(layout.run_spec.read_text()))
             except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
@@ -383,7 +382,7 @@ def _run(args: argparse.Namespace) -> int:
         run_dir = Path(args.out) if args.out else (
             Path("runs") / f"{run.task.replace('/', '_')}_{run.student.name}_lcm{args.steps}_seed{run.distill.seed}")
         check_writable(run_dir)
-        with exclusive(run_dir):  # held before the check, so two runs into one --out cannot both pass it
+        with run_lock(run_dir):  # held before the check, so two runs into one --out cannot both pass it
             if RunLayout(run_dir).run_spec.exists():
                 raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
             summary = distill(run, run_dir)

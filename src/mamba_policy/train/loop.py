@@ -338,6 +338,14 @@ def _is_main_rank() -> bool:
     return os.environ.get("RANK", "0") in ("", "0")
 
 
+def run_lock(run_dir: Path, what: str = "--out", reentrant: bool = False):
+    """The run directory's lock, taken by the process that writes (the others of an ``accelerate launch``
+    write nothing, and wait for it at the process group's start)."""
+    if not _is_main_rank():
+        return contextlib.nullcontext()
+    return exclusive(Path(run_dir), what, reentrant=reentrant)
+
+
 def _same_spec(layout: RunLayout, run) -> bool:
     try:
         return json.loads(layout.run_spec.read_text()) == json.loads(json.dumps(dataclasses.asdict(run)))
@@ -404,7 +412,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     check_run_config(run)
     check_writable(Path(run_dir))
     main = _is_main_rank()
-    with exclusive(Path(run_dir), reentrant=True) if main else contextlib.nullcontext():
+    with run_lock(Path(run_dir), reentrant=True):
         created = not Path(run_dir).exists()
         try:
             return _train(run, Path(run_dir), resume, stop_after_epochs)
