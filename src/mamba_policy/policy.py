@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+import math
 import os
 import shutil
 from collections import deque
@@ -32,11 +33,15 @@ from .sampling import lcm_step, lcm_table, make_scheduler, renoise_draws
 
 OBS_KEYS = ("point_cloud", "agent_pos")
 CHECKPOINT_FORMAT = 1
+# an observation this many training ranges out that makes NaN is the observation's fault, not the weights'
+OVERFLOW_REACH = 1e4
 
 
 def _as_float_tensor(name: str, value: Any, device: torch.device) -> Tensor:
     if isinstance(value, np.ndarray):
-        value = torch.from_numpy(value)
+        if value.dtype.kind != "f":  # object, string, int arrays: torch's own message names no argument
+            raise ValueError(f"{name} must be a floating-point array, got dtype {value.dtype}")
+        value = torch.from_numpy(np.ascontiguousarray(value))  # negative strides (a flipped view) too
     elif not isinstance(value, Tensor):
         raise ValueError(f"{name} must be a torch.Tensor or numpy array, got {type(value).__name__}")
     if not value.is_floating_point():
@@ -227,6 +232,12 @@ class DiffusionPolicy(nn.Module):
         for name, t in (("point_cloud", pc), ("agent_pos", pos)):
             if not torch.isfinite(t).all():
                 raise ValueError(f"{name} contains NaN or inf")
+        fitted = (self.normalizer._get("point_cloud", "scale").shape[-1]
+                  if "point_cloud" in self.normalizer.keys else pc.shape[-1])
+        if pc.shape[-1] != fitted:
+            raise ValueError(f"point_cloud has {pc.shape[-1]} channels but this policy's normalizer was fitted on "
+                             f"{fitted}-channel clouds" + (" (xyz only): pass point_cloud[..., :3]"
+                                                          if fitted == 3 else ""))
         return {"point_cloud": pc, "agent_pos": pos}
 
     # ------------------------------------------------------------------ networks
@@ -282,15 +293,29 @@ class DiffusionPolicy(nn.Module):
         obs = self.check_obs(obs)
         B = obs["point_cloud"].shape[0]
         cond = self.encode_obs(obs)
+        if not torch.isfinite(cond).all():
+            self._refuse_non_finite(obs)
         x = self.initial_noise(B, noise, generator)
         table, renoise = self.sampling_table(), self.sampling_noise(x)
         for i, t in enumerate(self.noise_scheduler.timesteps.tolist()):
             x = self.sampling_step(self.model(x, torch.full((B,), t, device=self.device), cond), i, x, table, renoise)
         actions = self.normalizer.unnormalize("action", x)
         if not torch.isfinite(actions).all():
-            raise ValueError("the policy produced NaN or inf actions: its weights or normalizer are broken "
-                             "(DiffusionPolicy.from_pretrained checks a saved checkpoint)")
+            self._refuse_non_finite(obs)
         return actions
+
+    def _refuse_non_finite(self, obs: Mapping[str, Tensor]) -> None:
+        """NaN or inf inside the network from a finite observation: an observation far outside the
+        training range (|normalised| > OVERFLOW_REACH) overflowed it, and the message names that input and
+        how far out it is; otherwise the weights or normalizer are to blame."""
+        reach = {k: float(self.normalizer.normalize(k, obs[k][:, :self.config.n_obs_steps]).abs().max())
+                 for k in OBS_KEYS}
+        worst = max(reach, key=lambda k: reach[k])
+        if reach[worst] > OVERFLOW_REACH:
+            raise ValueError(f"the observation overflowed the policy: {worst} reaches {reach[worst]:.3g} after "
+                             f"normalisation, where the training data spans -1..1; check its units and range")
+        raise ValueError("the policy produced NaN or inf actions from a finite observation: its weights or "
+                         "normalizer are broken (DiffusionPolicy.from_pretrained checks a saved checkpoint)")
 
     def initial_noise(self, batch: int, noise: Tensor | None = None,
                       generator: torch.Generator | None = None) -> Tensor:
@@ -386,6 +411,9 @@ class DiffusionPolicy(nn.Module):
         from safetensors import SafetensorError
         from safetensors.torch import load_file
 
+        if not isinstance(directory, (str, os.PathLike)):
+            raise ValueError(f"directory must be the path of a checkpoint folder, got {type(directory).__name__}")
+        device = _check_device(map_location)
         root = Path(directory)
         for name in ("config.json", "model.safetensors", "normalizer.safetensors"):
             if not (root / name).is_file():
@@ -398,11 +426,15 @@ class DiffusionPolicy(nn.Module):
                 raise ValueError(f"unknown format_version {version!r} (this version reads {CHECKPOINT_FORMAT})")
             config = PolicyConfig.from_dict(meta["policy"])
             check_policy_config(config)
+        except RecursionError:
+            raise ValueError(f"{where} is not a valid policy config: nested too deeply") from None
         except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError, ValueError) as err:
             raise ValueError(f"{where} is not a valid policy config: {_one_line(err)}") from None
+        for name in ("normalizer.safetensors", "model.safetensors"):
+            check_safetensors(root / name)
         try:
             tensors = load_file(str(root / "normalizer.safetensors"))
-            state = load_file(str(root / "model.safetensors"), device=str(map_location))
+            state = load_file(str(root / "model.safetensors"), device=str(device))
         except (SafetensorError, OSError) as err:
             raise ValueError(f"{root}: cannot read safetensors file: {err}") from None
         normalizer = LinearNormalizer.from_tensors(tensors, where=str(root / "normalizer.safetensors"))
@@ -411,7 +443,7 @@ class DiffusionPolicy(nn.Module):
         policy = cls(config, normalizer, fast=fast)
         check_state(policy, state, root / "model.safetensors")
         policy.load_state_dict(state, strict=False)
-        return policy.to(map_location)
+        return policy.to(device)
 
 
 def check_state(policy: nn.Module, state: Mapping[str, Tensor], where: Path | str) -> None:
@@ -429,6 +461,75 @@ def check_state(policy: nn.Module, state: Mapping[str, Tensor], where: Path | st
                              f"{tuple(want.shape)}")
         if got.is_floating_point() and not torch.isfinite(got).all():
             raise ValueError(f"{where}: tensor {name} contains NaN or inf")
+
+
+def _check_device(map_location: Any) -> torch.device:
+    """``map_location`` as a device this machine has, or a ValueError naming it (torch's own errors about
+    pinned memory or a missing driver say nothing about the argument)."""
+    try:
+        device = torch.device(map_location)
+    except (TypeError, RuntimeError, ValueError):
+        raise ValueError(f"map_location {map_location!r} is not a device (e.g. 'cpu', 'cuda', 'cuda:1')") from None
+    if device.type == "cpu":
+        return device
+    backend = getattr(torch, device.type, None)
+    available = bool(backend is not None and getattr(backend, "is_available", lambda: False)())
+    count = backend.device_count() if available and hasattr(backend, "device_count") else int(available)
+    if not available:
+        raise ValueError(f"map_location {str(map_location)!r}: this machine has no {device.type} device "
+                         f"(torch.{device.type}.is_available() is False); use 'cpu'")
+    if device.index is not None and device.index >= count:
+        raise ValueError(f"map_location {str(map_location)!r}: this machine has {count} {device.type} device(s)")
+    return device
+
+
+# safetensors' dtype names and their sizes in bytes
+_SAFETENSORS_BYTES = {"BOOL": 1, "U8": 1, "I8": 1, "F8_E5M2": 1, "F8_E4M3": 1, "I16": 2, "U16": 2, "F16": 2,
+                      "BF16": 2, "I32": 4, "U32": 4, "F32": 4, "I64": 8, "U64": 8, "F64": 8}
+MAX_SAFETENSORS_HEADER = 100_000_000  # the safetensors format's own limit
+
+
+def check_safetensors(path: str | os.PathLike) -> None:
+    """Check a safetensors file's header against the file's size before any tensor is read: a header
+    length, shape or offset that claims more bytes than the file has is named here instead of being
+    read until memory runs out."""
+    path = Path(path)
+    bad = f"{path}: cannot read safetensors file: "
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        head = f.read(8)
+        if len(head) < 8:
+            raise ValueError(f"{bad}not a safetensors file ({size} bytes, shorter than its 8-byte header length)")
+        n = int.from_bytes(head, "little")
+        if n > min(size - 8, MAX_SAFETENSORS_HEADER):
+            raise ValueError(f"{bad}the header claims {n} bytes but the file has {size - 8} after its length "
+                             f"(a truncated or damaged file)")
+        raw = f.read(n)
+    try:
+        header = json.loads(raw)
+    except RecursionError:
+        raise ValueError(f"{bad}the safetensors header is nested too deeply") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise ValueError(f"{bad}the safetensors header is not JSON: {_one_line(err)}") from None
+    if not isinstance(header, dict):
+        raise ValueError(f"{bad}the safetensors header is a {type(header).__name__}, not a table of tensors")
+    data = size - 8 - n
+    for name, entry in header.items():
+        if name == "__metadata__":
+            continue
+        try:
+            dtype, shape, (begin, end) = entry["dtype"], entry["shape"], entry["data_offsets"]
+            width = _SAFETENSORS_BYTES[dtype]
+            if not all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in (*shape, begin, end)):
+                raise TypeError
+        except (TypeError, KeyError, ValueError):
+            raise ValueError(f"{bad}tensor {name!r} has a malformed header entry {str(entry)[:200]}") from None
+        if not begin <= end <= data:
+            raise ValueError(f"{bad}tensor {name!r} claims bytes {begin}..{end} but the file holds {data} bytes "
+                             f"of tensor data (a truncated or damaged file)")
+        if end - begin != math.prod(shape) * width:
+            raise ValueError(f"{bad}tensor {name!r} of shape {shape} ({dtype}) needs "
+                             f"{math.prod(shape) * width} bytes but its offsets give {end - begin}")
 
 
 def _one_line(err: BaseException) -> str:
