@@ -239,3 +239,23 @@ def test_distill_resume_of_a_damaged_run_json(cli, tmp_path, damage):
     run.mkdir()
     (run / "run.json").write_text(damage)
     cli(["distill", "--resume", run], "run.json", "damaged", watch=tmp_path)
+
+
+def test_distill_resume_of_a_run_without_a_checkpoint_starts_it_over(checkpoint, demos, tmp_path, capsys):
+    import dataclasses
+
+    from mamba_policy.cli import main
+    from mamba_policy.train.distill import make_run
+
+    out = tmp_path / "student"
+    out.mkdir()
+    run = make_run(checkpoint, 1, ["max_steps=1", *SMALL_DISTILL], str(demos))
+    (out / "run.json").write_text(json.dumps(dataclasses.asdict(run)))
+    (out / "log.jsonl").write_text('{"step": 7, "loss": 1.0}\n{"step": 8, "lo')  # a killed run's half line
+    assert main(["distill", "--resume", str(out)]) == 0
+    assert steps_in_log(out) == [1]
+    other = dataclasses.replace(run, data=str(tmp_path / "elsewhere.zarr"))
+    (out / "run.json").write_text(json.dumps(dataclasses.asdict(other)))
+    with pytest.raises(ValueError, match="already holds a run"):
+        from mamba_policy.train.distill import distill
+        distill(run, out)

@@ -37,7 +37,7 @@ from ..layout import RunLayout
 from ..sampling import consistency_scalings
 from .config import LR_SCHEDULERS, default_data_path
 from .loop import (RunClock, _Logger, _is_main_rank, checkpoint_due, failed_write, log_step, make_ema,
-                   make_optimizer, record_eval, run_lock, sr_k, trim_log)
+                   make_optimizer, record_eval, run_lock, sr_k, start_fresh, trim_log)
 from .state import Progress, load_training_state, save_checkpoint
 
 
@@ -223,10 +223,11 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
     main = _is_main_rank()
     with run_lock(Path(run_dir), reentrant=True):
         created = not Path(run_dir).exists()
+        ours = not resume and not RunLayout(run_dir).run_spec.exists()
         try:
             return _distill(run, Path(run_dir), resume, stop_after_epochs)
         except Exception as err:
-            failed = failed_write(err, RunLayout(run_dir), created, "distill") if main else None
+            failed = failed_write(err, RunLayout(run_dir), ours, created, "distill") if main else None
             if failed is None:
                 raise
             raise failed from None
@@ -268,8 +269,7 @@ def _distill(run: DistillRun, run_dir: Path, resume: bool, stop_after_epochs: in
         total_steps = min(total_steps, cfg.max_steps)
     if total_steps <= 0:
         raise ValueError(f"{run.data}: no training windows ({n_windows}), nothing to distil on")
-    if not resume and layout.run_spec.exists():
-        raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
+    start_fresh(layout, run, resume)
     run_dir.mkdir(parents=True, exist_ok=True)
     if not resume:
         atomic_write_text(layout.run_spec, json.dumps(dataclasses.asdict(run), indent=2))

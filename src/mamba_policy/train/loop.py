@@ -368,10 +368,11 @@ def start_fresh(layout: RunLayout, run, resume: bool) -> None:
         shutil.rmtree(path, ignore_errors=True)
 
 
-def failed_write(err: BaseException, layout: RunLayout, created: bool, command: str = "train"
+def failed_write(err: BaseException, layout: RunLayout, ours: bool, created: bool, command: str = "train"
                  ) -> OSError | None:
-    """A write the disk refused, as one error that says what is kept and how to go on; before the first
-    checkpoint what the run wrote is taken away (and the directory, if the run made it). None: not a
+    """A write the disk refused, as one error that says what is kept and how to go on. Before the first
+    checkpoint a new run's files (``ours``: the directory held no run when it started) are taken away, and
+    the directory if the run made it; a run started over by ``--resume`` keeps its run.json. None: not a
     failed write."""
     import shutil
 
@@ -388,6 +389,9 @@ def failed_write(err: BaseException, layout: RunLayout, created: bool, command: 
             step = ""
         return WriteFailed(f"{what}; the last checkpoint {layout.last}{step} is kept: free space and continue "
                            f"with `mamba-policy {command} --resume {layout.root}`")
+    if not ours:
+        return WriteFailed(f"{what}; {layout.root} has no checkpoint yet: free space and start it again with "
+                           f"`mamba-policy {command} --resume {layout.root}`")
     for path in (layout.run_spec, layout.log, layout.summary):
         path.unlink(missing_ok=True)
     for path in (layout.tensorboard, layout.checkpoints):
@@ -414,10 +418,11 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     main = _is_main_rank()
     with run_lock(Path(run_dir), reentrant=True):
         created = not Path(run_dir).exists()
+        ours = not resume and not RunLayout(run_dir).run_spec.exists()
         try:
             return _train(run, Path(run_dir), resume, stop_after_epochs)
         except Exception as err:
-            failed = failed_write(err, RunLayout(run_dir), created) if main else None
+            failed = failed_write(err, RunLayout(run_dir), ours, created) if main else None
             if failed is None:
                 raise
             raise failed from None
