@@ -26,6 +26,8 @@ import torch
 from .fileio import atomic_write_text, check_writable, package_versions
 
 POLICY_KEYS = ("point_cloud", "agent_pos")
+# documented ranges of eval's numeric options (--help shows them); refused before any work
+MAX_EPISODES, MAX_ENVS, MAX_POINTS, MAX_STEPS, MAX_SEED = 100_000, 256, 100_000, 1000, 2**32 - 1
 
 
 def eval_seed(base_seed: int, index: int) -> int:
@@ -298,11 +300,14 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
     existing ``eval_info.json`` there is an error, found before the rollouts."""
     from .policy import DiffusionPolicy
 
-    for name, value, low in (("--episodes", episodes, 1), ("--envs", envs, 1), ("--video-episodes", video_episodes, 0),
-                             ("--points", 1 if num_points is None else num_points, 1),
-                             ("--steps", 1 if steps is None else steps, 1)):
-        if isinstance(value, bool) or not isinstance(value, int) or value < low:
-            raise ValueError(f"{name} must be an integer ≥ {low}, got {value!r}")
+    from .cli import check_int
+
+    for name, value, low, high in (("--episodes", episodes, 1, MAX_EPISODES), ("--envs", envs, 1, MAX_ENVS),
+                                   ("--video-episodes", video_episodes, 0, MAX_EPISODES),
+                                   ("--points", 1 if num_points is None else num_points, 1, MAX_POINTS),
+                                   ("--steps", 1 if steps is None else steps, 1, MAX_STEPS),
+                                   ("--seed", seed, 0, MAX_SEED)):
+        check_int(name, value, low, high)
     out_dir = Path(out) if out else Path(checkpoint) / "eval"
     check_writable(out_dir)
     if not overwrite and (out_dir / "eval_info.json").exists():
@@ -365,15 +370,15 @@ def add_cli(sub) -> None:
         "eval_info.json with per-episode results and the success rate with its Wilson 95%% interval.",
     )
     p.add_argument("checkpoint", help="checkpoint directory, e.g. runs/<run>/checkpoints/last")
-    p.add_argument("--episodes", type=int, default=20, help="number of episodes (default 20)")
-    p.add_argument("--envs", type=int, default=1, help="parallel environment processes (default 1)")
-    p.add_argument("--seed", type=int, default=0, help="evaluation seed; episode i's variation depends on it")
+    p.add_argument("--episodes", type=int, default=20, help=f"number of episodes, 1..{MAX_EPISODES} (default 20)")
+    p.add_argument("--envs", type=int, default=1, help=f"parallel environment processes, 1..{MAX_ENVS} (default 1)")
+    p.add_argument("--seed", type=int, default=0, help=f"evaluation seed, 0..{MAX_SEED}; episode i's variation depends on it")
     p.add_argument("--video", action="store_true", help="also write mp4 videos and a PNG strip")
-    p.add_argument("--video-episodes", type=int, default=3, help="how many episodes to record (default 3)")
+    p.add_argument("--video-episodes", type=int, default=3, help="how many episodes to record, 0..--episodes (default 3)")
     p.add_argument("--out", help="output folder (default: CHECKPOINT/eval)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier eval_info.json in the output folder")
     p.add_argument("--task", help="task id (default: the checkpoint's)")
-    p.add_argument("--points", type=int, help="points per cloud (default: the checkpoint's)")
+    p.add_argument("--points", type=int, help=f"points per cloud, 1..{MAX_POINTS} (default: the checkpoint's)")
     p.add_argument("--inference", choices=("torch", "onnx", "openvino"), default="torch",
                    help="sampler: torch (FastSampler), onnx (denoiser steps in onnxruntime; the onnx extra) or "
                         "openvino (the same graph in OpenVINO; the openvino extra, fastest on Intel CPUs); the "
@@ -381,7 +386,8 @@ def add_cli(sub) -> None:
     p.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
                    help="fp32 (default), or int8 weights with --inference openvino (the int8 extra): faster "
                         "chunks, actions no longer equal to fp32's; compare success rates of both")
-    p.add_argument("--steps", type=int, metavar="K", help="denoising steps (default: the checkpoint's, 10 for DDIM)")
+    p.add_argument("--steps", type=int, metavar="K", help=f"denoising steps, 1..{MAX_STEPS} and at most the checkpoint's training timesteps "
+                   "(default: the checkpoint's, 10 for DDIM)")
     p.add_argument("--spacing", choices=("leading", "trailing"),
                    help="DDIM timestep spacing (default: the checkpoint's): leading runs 1 step at t = 0, "
                         "trailing at t = 99")

@@ -92,7 +92,7 @@ def load_sweep(sweep_dir: str | os.PathLike) -> tuple[dict, list[CellResult], li
     if not root.is_dir():
         raise FileNotFoundError(f"no sweep folder {root}")
     sweep = SweepLayout(root)
-    exp = json.loads(sweep.spec.read_text())["experiment"] if sweep.spec.is_file() else {}
+    exp = _read_record(sweep.spec, lambda r: r["experiment"]) if sweep.spec.is_file() else {}
     # the experiment's label names a method; a cell's record keeps the one it ran under, which may be older
     named = {m["name"]: m["label"] for m in exp.get("methods", []) if m.get("label")}
     done, unfinished = [], []
@@ -100,20 +100,36 @@ def load_sweep(sweep_dir: str | os.PathLike) -> tuple[dict, list[CellResult], li
         if not cell.cell_done.is_file():
             unfinished.append(cell.root.name)
             continue
-        rec = json.loads(cell.cell_done.read_text())
-        c, s = rec["cell"], rec["summary"]
-        done.append(CellResult(c["task"], c["method"], named.get(c["method"]) or c.get("label") or c["method"],
-                               int(c["seed"]),
-                               {k: float(s[k]) if s.get("eval_history") else None for k in KS},
-                               s.get("eval_history", []), int(s["steps"]),
-                               int(s["epochs"]), float(s.get("train_seconds", 0.0)), rec.get("final_eval"),
-                               float(s.get("train_cpu_seconds", 0.0)),
-                               {k: s[k] for k in ("max_minutes", "budget_clock")} if s.get("max_minutes") else None,
-                               s.get("machine"), c.get("preset")))
+        done.append(_read_record(cell.cell_done, lambda rec: _cell_result(rec, named)))
     if not done and not unfinished:
         raise FileNotFoundError(f"{root} holds no sweep cells (no */{RunLayout.CELL_SPEC}); "
                                 "run `mamba-policy sweep` first")
     return exp, done, unfinished
+
+
+def _read_record(path: Path, parse):
+    """``parse`` of the JSON in ``path``, or one line naming the file: a damaged or hand-edited record
+    (truncated, not JSON, a key missing, a value of the wrong type) is the file's problem, not a bug."""
+    try:
+        return parse(json.loads(path.read_text()))
+    except RecursionError:
+        raise ValueError(f"{path} is damaged: nested too deeply") from None
+    except KeyError as err:
+        raise ValueError(f"{path} is damaged: it lacks the key {err}") from None
+    except (UnicodeDecodeError, json.JSONDecodeError, TypeError, ValueError, AttributeError) as err:
+        raise ValueError(f"{path} is damaged: {' '.join(str(err).split())[:200] or type(err).__name__}") from None
+
+
+def _cell_result(rec: dict, named: dict) -> CellResult:
+    c, s = rec["cell"], rec["summary"]
+    return CellResult(c["task"], c["method"], named.get(c["method"]) or c.get("label") or c["method"],
+                      int(c["seed"]),
+                      {k: float(s[k]) if s.get("eval_history") else None for k in KS},
+                      s.get("eval_history", []), int(s["steps"]),
+                      int(s["epochs"]), float(s.get("train_seconds", 0.0)), rec.get("final_eval"),
+                      float(s.get("train_cpu_seconds", 0.0)),
+                      {k: s[k] for k in ("max_minutes", "budget_clock")} if s.get("max_minutes") else None,
+                      s.get("machine"), c.get("preset"))
 
 
 def _order(exp: dict, cells: list[CellResult]) -> tuple[list[str], list[str]]:

@@ -19,6 +19,8 @@ if TYPE_CHECKING:
 
 # Viewpoint for MetaWorld clouds: roughly from corner2, front right of the table, looking down.
 VIEW = {"elev": 32.0, "azim": -35.0}
+# documented ranges of show's numeric options (--help shows them)
+MAX_FRAMES, MAX_POINTS, MAX_SEED = 64, 100_000, 2**32 - 1
 
 
 def _figure(width: float, height: float):  # noqa: ANN202 - matplotlib.figure.Figure
@@ -135,7 +137,10 @@ def show_real(path: str | Path, out: str | Path, episode: int = 0, step: int = 0
     if "depth" not in buf.data:
         raise ValueError(f"{path} keeps no raw depth (data/depth) to draw the cloud over")
     span = buf.episode_slice(episode)
-    t = span.start + min(max(step, 0), span.stop - span.start - 1)
+    length = span.stop - span.start
+    if not 0 <= step < length:
+        raise ValueError(f"--step {step} is outside episode {episode} of {path}, which has steps 0..{length - 1}")
+    t = span.start + step
     depth = buf.data["depth"][t] * camera.intrinsics.depth_scale
     T = buf.data["extrinsics"][t] if "extrinsics" in buf.data else camera.extrinsics
     cloud = buf.data["point_cloud"][t]
@@ -244,18 +249,24 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("path", nargs="?", help="demo file (zarr directory) written by `mamba-policy collect`")
     p.add_argument("--episode", type=int, default=0, help="episode index, negative from the end (default 0)")
-    p.add_argument("--frames", type=int, default=4, help="frames to draw, evenly spaced (default 4)")
-    p.add_argument("--step", type=int, default=0, help="real data: the step of the episode to draw (default 0)")
+    p.add_argument("--frames", type=int, default=4, help=f"frames to draw, evenly spaced, 1..{MAX_FRAMES} (default 4)")
+    p.add_argument("--step", type=int, default=0, help="real data: the step of the episode to draw, 0..its length−1 (default 0)")
     p.add_argument("--task", help="instead of a file: render this task, e.g. metaworld/assembly")
-    p.add_argument("--seed", type=int, default=0, help="with --task: variation seed (default 0)")
-    p.add_argument("--points", type=int, default=512, help="with --task: points after FPS (default 512)")
+    p.add_argument("--seed", type=int, default=0, help=f"with --task: variation seed, 0..{MAX_SEED} (default 0)")
+    p.add_argument("--points", type=int, default=512, help=f"with --task: points after FPS, 1..{MAX_POINTS} (default 512)")
     p.add_argument("--out", required=True, help="PNG file to write")
     p.set_defaults(func=_run_cli)
 
 
 def _run_cli(args: argparse.Namespace) -> int:
+    from .cli import check_int
+
     if (args.path is None) == (args.task is None):
         raise ValueError("give either a demo file PATH or --task TASK")
+    check_int("--frames", args.frames, 1, MAX_FRAMES)
+    check_int("--step", args.step, 0, 2**62)
+    check_int("--seed", args.seed, 0, MAX_SEED)
+    check_int("--points", args.points, 1, MAX_POINTS)
     if args.task is not None:
         out = show_task(args.task, args.out, seed=args.seed, points=args.points)
     elif _is_real(args.path):

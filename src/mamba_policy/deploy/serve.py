@@ -34,7 +34,15 @@ def _tls(cert: str | None, key: str | None):
     return ctx
 
 
+MAX_THREADS = 1024  # --threads range: 1..MAX_THREADS
+
+
 def _run(args: argparse.Namespace) -> int:
+    from ..cli import check_int
+
+    check_int("--port", args.port, 0, 65535)
+    if args.threads is not None:
+        check_int("--threads", args.threads, 1, MAX_THREADS)
     try:
         ssl_context = _tls(args.tls_cert, args.tls_key)
     except (ValueError, OSError) as err:  # ssl.SSLError is an OSError
@@ -98,11 +106,11 @@ def add_cli(sub) -> None:
     )
     p.add_argument("checkpoint", help="checkpoint directory, e.g. runs/<run>/checkpoints/last")
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1: this machine only)")
-    p.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0 picks a free one)")
+    p.add_argument("--port", type=int, default=8765, help="TCP port, 0..65535 (default 8765; 0 picks a free one)")
     p.add_argument("--inference", choices=("torch", "onnx", "openvino"), default="torch",
                    help="sampler (as in `eval --inference`)")
     p.add_argument("--precision", choices=("fp32", "int8"), default="fp32", help="int8 needs --inference openvino")
-    p.add_argument("--threads", type=int, help="CPU threads for inference (default: the library's)")
+    p.add_argument("--threads", type=int, help=f"CPU threads for inference, 1..{MAX_THREADS} (default: the library's)")
     p.add_argument("--steps", type=int, metavar="K", help="denoising steps per chunk (default: the checkpoint's)")
     p.add_argument("--spacing", choices=("leading", "trailing"),
                    help="DDIM timestep spacing (default: the checkpoint's; trailing runs 1 step at t = 99)")
