@@ -19,6 +19,11 @@ def replace_dir(tmp: Path, target: Path) -> None:
     """Move the finished directory ``tmp`` to ``target``; an old target is moved aside first and deleted
     only after the swap (and put back if the swap fails)."""
     tmp, target = Path(tmp), Path(target)
+    if target.is_symlink():  # written through: the link stays a link, what it points to is replaced
+        link, target = target, Path(os.path.realpath(target))
+        if target.exists() and os.stat(tmp).st_dev != os.stat(target).st_dev:
+            raise OSError(f"{link} links to {target} on another file system, where it cannot be replaced "
+                          f"atomically; write to {target} directly")
     if not target.exists():
         os.replace(tmp, target)
         return

@@ -174,3 +174,17 @@ def test_missing_and_truncated_chunks_name_the_array_and_the_chunk(tmp_path, fmt
         ReplayBuffer.load(path)
     chunk.write_bytes(good)
     assert np.array_equal(ReplayBuffer.load(path).data["action"], data["action"])
+
+
+def test_overwriting_through_a_symlink_keeps_the_link_and_leaves_nothing_behind(tmp_path):
+    import os
+
+    from mamba_policy.data.replay_buffer import ReplayBuffer, write_zarr
+
+    data = {"state": np.ones((5, 3), np.float32), "action": np.zeros((5, 2), np.float32)}
+    write_zarr(tmp_path / "real.zarr", data, [5], {"version": 1})
+    os.symlink(tmp_path / "real.zarr", tmp_path / "link.zarr")
+    write_zarr(tmp_path / "link.zarr", {k: v + 2 for k, v in data.items()}, [5], {"version": 2}, overwrite=True)
+    assert (tmp_path / "link.zarr").is_symlink() and sorted(os.listdir(tmp_path)) == ["link.zarr", "real.zarr"]
+    buf = ReplayBuffer.load(tmp_path / "real.zarr")
+    assert buf.attrs["version"] == 2 and float(np.asarray(buf.data["state"])[0, 0]) == 3.0

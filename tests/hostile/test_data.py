@@ -110,7 +110,7 @@ def test_show_and_train_on_a_truncated_chunk_fail_the_same_way_20_times(copy_of,
     data = copy_of(demos)
     truncate(data / "data" / "point_cloud" / "c" / "1" / "0" / "0")
     jobs = [["show", str(data), "--out", str(tmp_path / "x.png")]] * 20
-    jobs += [train_args(data, tmp_path / "run")] * 20
+    jobs += [train_args(data, tmp_path / f"run{i}") for i in range(20)]  # one run directory each (a lock)
     with ThreadPoolExecutor(2) as pool:
         results = list(pool.map(lambda a: _run([str(x) for x in a]), jobs))
     for res in results:
@@ -118,4 +118,4 @@ def test_show_and_train_on_a_truncated_chunk_fail_the_same_way_20_times(copy_of,
         assert "Traceback" not in res.stderr
         assert "array data/point_cloud chunk c/1/0/0 (steps 100-199) is truncated" in res.stderr
     assert len({r.stderr.split("error: ", 1)[1] for r in results}) == 1
-    assert not (tmp_path / "run").exists() and not (tmp_path / "x.png").exists()
+    assert not list(tmp_path.glob("run*")) and not (tmp_path / "x.png").exists()
