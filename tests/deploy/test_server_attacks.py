@@ -8,6 +8,7 @@ this machine is shared.
 
 import base64
 import math
+import multiprocessing
 import os
 import socket
 import statistics
@@ -152,20 +153,25 @@ class Good:
         return now
 
 
-def _under_attack(good, attack, seconds: float) -> list[float]:
-    """Run ``attack(stop_event)`` in two threads for ``seconds`` while the good client measures."""
-    stop = threading.Event()
-    threads = [threading.Thread(target=attack, args=(stop,), daemon=True) for _ in range(2)]
-    [t.start() for t in threads]
+def _under_attack_from_processes(good, attack, seconds: float, n: int = 2) -> tuple[list[float], list]:
+    """Run ``attack(stop_event) -> list`` in ``n`` processes of its own while the good client measures;
+    returns the round trips and what the attackers collected. A remote attacker shares neither the
+    server's interpreter lock nor its CPU: on this 2-core machine one attacking process at full speed
+    leaves the server a core, as a second machine would leave it both."""
+    ctx = multiprocessing.get_context("fork")
+    stop, results = ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=lambda: results.put(attack(stop)), daemon=True) for _ in range(n)]
+    [p.start() for p in procs]
     rtts, end = [], time.monotonic() + seconds
     try:
         while time.monotonic() < end:
             rtts.append(Good.median_rtt(good, 1))
     finally:
         stop.set()
-        [t.join(10) for t in threads]
-    assert not any(t.is_alive() for t in threads)
-    return rtts
+        got = [results.get(timeout=20) for _ in procs]
+        [p.join(10) for p in procs]
+    assert not any(p.is_alive() for p in procs)
+    return rtts, [x for part in got for x in part]
 
 
 # ------------------------------------------------------------------ malformed messages
@@ -330,9 +336,9 @@ def test_large_complex_messages_before_hello_do_not_delay_others(target):
     # the largest a stranger may send, as costly to take apart as it is allowed to be
     body = msgpack.packb([[b"x" * 200] * 15] * 15) + b"\x00"
     big = RawWS.frame(body[:PRE_HELLO_BYTES - 16])
-    bursts = []
 
     def attack(stop):
+        bursts = []
         while not stop.is_set():
             try:
                 ws = RawWS(server.port)
@@ -343,8 +349,9 @@ def test_large_complex_messages_before_hello_do_not_delay_others(target):
                 ws.close()
             except OSError:
                 pass
+        return bursts
 
-    rtts = _under_attack(good, attack, 3.0)
+    rtts, bursts = _under_attack_from_processes(good, attack, 3.0, n=1)
     assert len(bursts) >= 4 and all(code == 1008 for _, code in bursts), bursts[:5]
     assert all(n <= PRE_HELLO_MESSAGES + 2 for n, _ in bursts)
     assert statistics.median(rtts) <= max(FACTOR * baseline, baseline + SLACK_S), (rtts, baseline)
