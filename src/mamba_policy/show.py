@@ -249,11 +249,11 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("path", nargs="?", help="demo file (zarr directory) written by `mamba-policy collect`")
     p.add_argument("--episode", type=int, default=0, help="episode index, negative from the end (default 0)")
-    p.add_argument("--frames", type=int, default=4, help=f"frames to draw, evenly spaced, 1..{MAX_FRAMES} (default 4)")
-    p.add_argument("--step", type=int, default=0, help="real data: the step of the episode to draw, 0..its length−1 (default 0)")
+    p.add_argument("--frames", type=int, help=f"demonstrations: frames to draw, evenly spaced, 1..{MAX_FRAMES} (default 4)")
+    p.add_argument("--step", type=int, help="real data: the step of the episode to draw, 0..its length−1 (default 0)")
     p.add_argument("--task", help="instead of a file: render this task, e.g. metaworld/assembly")
-    p.add_argument("--seed", type=int, default=0, help=f"with --task: variation seed, 0..{MAX_SEED} (default 0)")
-    p.add_argument("--points", type=int, default=512, help=f"with --task: points after FPS, 1..{MAX_POINTS} (default 512)")
+    p.add_argument("--seed", type=int, help=f"with --task: variation seed, 0..{MAX_SEED} (default 0)")
+    p.add_argument("--points", type=int, help=f"with --task: points after FPS, 1..{MAX_POINTS} (default 512)")
     p.add_argument("--out", required=True, help="PNG file to write")
     p.set_defaults(func=_run_cli)
 
@@ -263,16 +263,25 @@ def _run_cli(args: argparse.Namespace) -> int:
 
     if (args.path is None) == (args.task is None):
         raise ValueError("give either a demo file PATH or --task TASK")
-    check_int("--frames", args.frames, 1, MAX_FRAMES)
-    check_int("--step", args.step, 0, 2**62)
-    check_int("--seed", args.seed, 0, MAX_SEED)
-    check_int("--points", args.points, 1, MAX_POINTS)
-    if args.task is not None:
-        out = show_task(args.task, args.out, seed=args.seed, points=args.points)
-    elif _is_real(args.path):
-        out = show_real(args.path, args.out, episode=args.episode, step=args.step)
+    mode = "task" if args.task is not None else "real" if _is_real(args.path) else "demos"
+    # an option the chosen view would ignore is refused: a user who asks for step 500 must not get step 0
+    used = {"task": ("--seed", "--points"), "real": ("--step",), "demos": ("--frames",)}[mode]
+    what = {"task": "--task", "real": "recorded data", "demos": "a demonstration file"}[mode]
+    for name in ("--frames", "--step", "--seed", "--points"):
+        if getattr(args, name[2:]) is not None and name not in used:
+            raise ValueError(f"{name} does not apply to {what} (it takes {', '.join(used)})")
+    frames, step = 4 if args.frames is None else args.frames, 0 if args.step is None else args.step
+    seed, points = 0 if args.seed is None else args.seed, 512 if args.points is None else args.points
+    check_int("--frames", frames, 1, MAX_FRAMES)
+    check_int("--step", step, 0, 2**62)
+    check_int("--seed", seed, 0, MAX_SEED)
+    check_int("--points", points, 1, MAX_POINTS)
+    if mode == "task":
+        out = show_task(args.task, args.out, seed=seed, points=points)
+    elif mode == "real":
+        out = show_real(args.path, args.out, episode=args.episode, step=step)
     else:
-        out = show_episode(args.path, args.out, episode=args.episode, frames=args.frames)
+        out = show_episode(args.path, args.out, episode=args.episode, frames=frames)
     print(f"wrote {out}")
     return 0
 

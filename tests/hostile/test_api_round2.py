@@ -47,6 +47,15 @@ def test_show_refuses_out_of_range_numbers(cli, demos, tmp_path, args, named):
     assert not (tmp_path / "x.png").exists()
 
 
+@pytest.mark.parametrize("args,named", [(["--step", "99999999"], "--step"), (["--step", "5"], "--step"),
+                                        (["--seed", "3"], "--seed"), (["--points", "64"], "--points")])
+def test_show_refuses_an_option_the_view_would_ignore(cli, demos, tmp_path, args, named):
+    """A demonstration file is drawn as --frames evenly spaced steps: asking it for step 99999999 (or a
+    task's seed) must not quietly draw something else."""
+    line = cli(["show", demos, "--out", tmp_path / "x.png", *args], named, "does not apply", watch=tmp_path)
+    assert "--frames" in line and not (tmp_path / "x.png").exists()
+
+
 @pytest.mark.parametrize("args,named", [
     (["--port", "65536"], "--port"), (["--port", "-1"], "--port"), (["--threads", "0"], "--threads"),
     (["--threads", "-3"], "--threads"),
