@@ -39,8 +39,8 @@ def make_scheduler(c):
                          f"got {c.timestep_spacing!r}")
     limit = c.lcm_grid_steps if c.sampler == "lcm" else c.num_train_timesteps
     if isinstance(steps, bool) or not isinstance(steps, int) or not 1 <= steps <= limit:
-        raise ValueError(f"policy.num_inference_steps must be an integer in [1, {limit}] for the {c.sampler} "
-                         f"sampler, got {steps!r}")
+        raise ValueError(f"policy.num_inference_steps (--steps) must be an integer in [1, {limit}] for the "
+                         f"{c.sampler} sampler of this policy, got {steps!r}")
     common = dict(num_train_timesteps=c.num_train_timesteps, beta_schedule=c.beta_schedule,
                   clip_sample=c.clip_sample, set_alpha_to_one=True, steps_offset=0, prediction_type=c.prediction_type)
     if c.sampler == "lcm":

@@ -38,6 +38,12 @@ def test_eval_refuses_out_of_range_numbers_at_once(cli, checkpoint, tmp_path, ar
     assert ".." in line  # the documented range is in the message
 
 
+def test_eval_refuses_more_steps_than_the_checkpoint_was_trained_with(cli, checkpoint, tmp_path):
+    """500 is inside --steps' own range but beyond the checkpoint's 100 diffusion timesteps."""
+    line = cli(["eval", checkpoint, "--out", tmp_path / "eval", "--steps", "500"], "--steps", "500", watch=tmp_path)
+    assert "[1, 100]" in line
+
+
 @pytest.mark.parametrize("args,named", [
     (["--frames", "0"], "--frames"), (["--frames", "1000000"], "--frames"), (["--step", "-1"], "--step"),
     (["--seed", "-5"], "--seed"), (["--points", "0"], "--points"),
