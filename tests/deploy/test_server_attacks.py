@@ -349,6 +349,7 @@ def test_large_complex_messages_before_hello_do_not_delay_others(target):
                 ws.close()
             except OSError:
                 pass
+            time.sleep(0.01)  # ~1 MB a connection, ~60 MB/s: a flood, but one this test's CPU can afford
         return bursts
 
     rtts, bursts = _under_attack_from_processes(good, attack, 3.0, n=1)

@@ -119,10 +119,12 @@ class SimRobot:
         return self._hold_action()
 
     def stop(self) -> None:
+        """Marks the arm stopped and the episode over; it steps nothing, because the safety watchdog may call
+        it from its own thread, and the simulator (its renderer's GL context above all) belongs to the
+        control loop's. Later commands from the loop step the hold action."""
         if not self.done:
             self.safety_stopped = True
         self.stopped = True
-        self.hold()
         self.done = True
 
     def close(self) -> None:
