@@ -86,7 +86,6 @@ def draw_curves(groups: dict, stats: dict, tasks, methods, labels, path: Path) -
                  "◇ final EMA checkpoint, mean over seeds with the pooled 95% interval", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
-    plt.close(fig)
 
 
 def draw_bars(groups, stats: dict, tasks, methods, labels, metric: str, path: Path) -> None:
@@ -132,7 +131,6 @@ def draw_bars(groups, stats: dict, tasks, methods, labels, metric: str, path: Pa
     fig.suptitle("Per task: the paper's metric against the final checkpoint (dots: seeds)", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
-    plt.close(fig)
 
 
 def draw_offline_actions(arrays: dict, path: Path, title: str = "", max_dims: int = 12) -> Path:
@@ -169,7 +167,6 @@ def draw_offline_actions(arrays: dict, path: Path, title: str = "", max_dims: in
                  f"(x: step)", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
-    plt.close(fig)
     return path
 
 
@@ -196,12 +193,17 @@ def draw_offline_errors(metrics: dict, path: Path, title: str = "") -> Path:
                  f"({metrics['windows']} chunks)", fontsize=9)
     fig.tight_layout()
     _save(fig, path)
-    plt.close(fig)
     return path
 
 
 
 def _save(fig, path: Path) -> None:
+    """Write the figure atomically (a reader never sees half a PNG), then free it."""
+    import matplotlib.pyplot as plt
+
     tmp = path.with_name(f".{path.name}.tmp")
-    fig.savefig(tmp, dpi=110, format="png")
-    os.replace(tmp, path)
+    try:
+        fig.savefig(tmp, dpi=110, format="png")
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)

@@ -250,13 +250,20 @@ def _steps(client, obs, n, seed=7):
     return [client.infer_blocking({k: v[i:i + 1] for k, v in obs.items()}, i)["actions"] for i in range(n)]
 
 
+def _reference_steps(url, obs, n):
+    """What an undisturbed session of its own computes for these observations."""
+    reference = PolicyClient(url)
+    reference.connect()
+    try:
+        return _steps(reference, obs, n)
+    finally:
+        reference.close()
+
+
 def test_a_hello_naming_another_connections_session_does_not_touch_it(served):
     service, url, _ = served
     obs = observation(seed=3)
-    reference = PolicyClient(url)
-    reference.connect()
-    expected = _steps(reference, obs, 2)
-    reference.close()
+    expected = _reference_steps(url, obs, 2)
     victim = PolicyClient(url)
     victim.connect()
     first = _steps(victim, obs, 1)
@@ -288,10 +295,7 @@ def _cut(client):
 def test_a_session_resumes_after_a_lost_link_only_with_its_token(served):
     service, url, _ = served
     obs = observation(seed=4)
-    reference = PolicyClient(url)
-    reference.connect()
-    expected = _steps(reference, obs, 2)
-    reference.close()
+    expected = _reference_steps(url, obs, 2)
     client = PolicyClient(url)
     client.connect()
     sid, token = client.session_id, client.resume_token

@@ -36,7 +36,7 @@ from ..fileio import atomic_write_text, check_writable, recover_leftovers
 from ..layout import RunLayout
 from ..sampling import consistency_scalings
 from .config import LR_SCHEDULERS, default_data_path
-from .loop import (RunClock, _Logger, _is_main_rank, checkpoint_due, failed_write, log_step, make_ema,
+from .loop import (RunClock, _Logger, checkpoint_due, guarded_run, log_step, make_ema,
                    make_optimizer, record_eval, run_lock, sr_k, start_fresh, trim_log)
 from .state import Progress, load_training_state, save_checkpoint
 
@@ -219,18 +219,8 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
 
     Locked and failing like ``train``: one job per run directory; a refused write keeps the last checkpoint."""
     check_distill_config(run.distill)
-    check_writable(Path(run_dir))
-    main = _is_main_rank()
-    with run_lock(Path(run_dir), reentrant=True):
-        created = not Path(run_dir).exists()
-        ours = not resume and not RunLayout(run_dir).run_spec.exists()
-        try:
-            return _distill(run, Path(run_dir), resume, stop_after_epochs)
-        except Exception as err:
-            failed = failed_write(err, RunLayout(run_dir), ours, created, "distill") if main else None
-            if failed is None:
-                raise
-            raise failed from None
+    return guarded_run(Path(run_dir), resume, lambda: _distill(run, Path(run_dir), resume, stop_after_epochs),
+                       "distill")
 
 
 def _distill(run: DistillRun, run_dir: Path, resume: bool, stop_after_epochs: int | None) -> dict:

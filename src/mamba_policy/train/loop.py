@@ -15,7 +15,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -414,15 +414,21 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     The run directory is locked for the whole run (a second job into it is refused, naming this one's pid);
     a write the disk refuses ends it with the last checkpoint kept, resumable."""
     check_run_config(run)
-    check_writable(Path(run_dir))
+    return guarded_run(Path(run_dir), resume, lambda: _train(run, Path(run_dir), resume, stop_after_epochs))
+
+
+def guarded_run(run_dir: Path, resume: bool, body: Callable[[], dict], command: str = "train") -> dict:
+    """``body()`` as one job of a run directory: under its lock, and a write the disk refuses ends it with
+    the last checkpoint kept (``failed_write``), shared by ``train`` and ``distill``."""
+    check_writable(run_dir)
     main = _is_main_rank()
-    with run_lock(Path(run_dir), reentrant=True):
-        created = not Path(run_dir).exists()
+    with run_lock(run_dir, reentrant=True):
+        created = not run_dir.exists()
         ours = not resume and not RunLayout(run_dir).run_spec.exists()
         try:
-            return _train(run, Path(run_dir), resume, stop_after_epochs)
+            return body()
         except Exception as err:
-            failed = failed_write(err, RunLayout(run_dir), ours, created) if main else None
+            failed = failed_write(err, RunLayout(run_dir), ours, created, command) if main else None
             if failed is None:
                 raise
             raise failed from None
