@@ -9,7 +9,7 @@ during backward, the paper's kind of number; on a CPU: the growth of the residen
 ``--paper-widths`` also measures the memory of each policy at its preset's own widths and the paper's batch
 of 128 (no training there: the sweep's cells may be CPU-sized), drawn dashed.
 
-    MUJOCO_GL=egl python benchmarks/horizon_figure.py sweeps/horizon-cpu --out docs/results/horizon-cpu
+    MUJOCO_GL=egl python benchmarks/horizon_figure.py sweeps/horizon-cpu --out results/horizon-cpu
 """
 
 from __future__ import annotations
