@@ -127,6 +127,24 @@ def draw(table: dict, memory: dict, wide: dict, path: Path, device: str) -> None
     plt.close(fig)
 
 
+def table_lines(table: dict, memory: dict, wide: dict) -> list[str]:
+    """The markdown table of success and memory per policy and T (``memory``/``wide``: preset -> T -> the
+    measurement of :func:`training_memory`); docs/results.md quotes it, and a test rebuilds it from the cells."""
+    lines = ["| policy | T | seeds | final success, mean ± std | pooled [95% CI] | SR_1, mean ± std | "
+             "train-step peak MB" + (" | at the preset's widths, batch 128 |" if wide else " |"),
+             "|---|---|---|---|---|---|---|" + ("---|" if wide else "")]
+    pm = (lambda a, b: "–" if a is None else f"{100 * a:.1f} ± {100 * b:.1f}")  # noqa: E731
+    for preset, by_t in sorted(table.items()):
+        for t, r in sorted(by_t.items()):
+            p, m = r["pooled"], memory[preset][t]
+            extra = f" {wide[preset][t]['train_peak_mem_mb']:.0f} |" if wide else ""
+            lines.append(f"| `{preset}` | {t} | {', '.join(map(str, r['seeds']))} | {pm(r['final_mean'], r['final_std'])} "
+                         f"| {p[0]}/{p[1]} [{100 * p[2]:.1f}, {100 * p[3]:.1f}] | {pm(r['sr1_mean'], r['sr1_std'])} "
+                         f"| {m['train_peak_mem_mb']:.0f} |{extra}" if p else
+                         f"| `{preset}` | {t} | – | – | – | – | {m['train_peak_mem_mb']:.0f} |{extra}")
+    return lines
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("sweep", type=Path, help="a `horizon` sweep folder")
@@ -146,18 +164,7 @@ def main() -> None:
                  for t, row in by_t.items()} for p, by_t in table.items()} if args.paper_widths else {})
     args.out.mkdir(parents=True, exist_ok=True)
     draw(table, memory, wide, args.out / "horizon.png", device)
-    lines = ["| policy | T | seeds | final success, mean ± std | pooled [95% CI] | SR_1, mean ± std | "
-             "train-step peak MB" + (" | at the preset's widths, batch 128 |" if wide else " |"),
-             "|---|---|---|---|---|---|---|" + ("---|" if wide else "")]
-    for preset, by_t in sorted(table.items()):
-        for t, r in sorted(by_t.items()):
-            p, m = r["pooled"], memory[preset][t]
-            pm = (lambda a, b: "–" if a is None else f"{100 * a:.1f} ± {100 * b:.1f}")
-            extra = f" {wide[preset][t]['train_peak_mem_mb']:.0f} |" if wide else ""
-            lines.append(f"| `{preset}` | {t} | {', '.join(map(str, r['seeds']))} | {pm(r['final_mean'], r['final_std'])} "
-                         f"| {p[0]}/{p[1]} [{100 * p[2]:.1f}, {100 * p[3]:.1f}] | {pm(r['sr1_mean'], r['sr1_std'])} "
-                         f"| {m['train_peak_mem_mb']:.0f} |{extra}" if p else
-                         f"| `{preset}` | {t} | – | – | – | – | {m['train_peak_mem_mb']:.0f} |{extra}")
+    lines = table_lines(table, memory, wide)
     batch = next(iter(next(iter(memory.values())).values()))["batch"]
     lines += ["", f"Memory: {next(iter(next(iter(memory.values())).values()))['memory_kind']}, batch {batch}, "
               f"{device}, {args.threads} torch thread(s)."]
