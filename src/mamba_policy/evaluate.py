@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 import time
@@ -24,6 +23,7 @@ import numpy as np
 import torch
 
 from .fileio import atomic_write_text, check_writable, package_versions
+from .stats import wilson_interval
 
 POLICY_KEYS = ("point_cloud", "agent_pos")
 # documented ranges of eval's numeric options (--help shows them); refused before any work
@@ -33,17 +33,6 @@ MAX_EPISODES, MAX_ENVS, MAX_POINTS, MAX_STEPS, MAX_SEED = 100_000, 256, 100_000,
 def eval_seed(base_seed: int, index: int) -> int:
     """Simulator seed of evaluation episode ``index``: a stream apart from the demo seeds."""
     return int(np.random.SeedSequence([10**6 + int(base_seed), int(index)]).generate_state(1, np.uint32)[0])
-
-
-def wilson_interval(successes: float, n: int, z: float = 1.96) -> tuple[float, float]:
-    """95% Wilson score interval of a success rate (sound at 0% and 100%, unlike the normal one)."""
-    if n == 0:
-        return (0.0, 1.0)
-    p = successes / n
-    denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
-    half = z / denom * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return (max(0.0, centre - half), min(1.0, centre + half))
 
 
 # ------------------------------------------------------------------------------------------------ envs
