@@ -30,6 +30,7 @@ class PolicyConfig:
 
     name: str = "mamba_policy"
     description: str = ""
+    type: str = "diffusion"  # the policy family (mamba_policy.policies.FAMILIES); absent in older checkpoints
     # horizon T, observation steps To, executed action steps Ta (actions [To-1, To-1+Ta) of the horizon)
     horizon: int = 4
     n_obs_steps: int = 2
@@ -64,8 +65,18 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "PolicyConfig":
-        merged = OmegaConf.merge(OmegaConf.structured(cls), OmegaConf.create(data))
+        """A config of the family ``data`` names (its ``type``), checked against that family's dataclass."""
+        merged = OmegaConf.merge(OmegaConf.structured(cls.schema_for(data)), OmegaConf.create(data))
         return OmegaConf.to_object(merged)
+
+    @staticmethod
+    def schema_for(node: Any) -> type:
+        """The config dataclass of the family a preset or config.json names in ``type`` (diffusion when
+        absent), looked up in the policy registry by name, as the other preset kinds' schemas are."""
+        family = node.get("type", "diffusion") if hasattr(node, "get") else "diffusion"
+        if family == "diffusion":
+            return PolicyConfig
+        return importlib.import_module("mamba_policy.policies").config_class(str(family))
 
 
 @dataclass(frozen=True)
@@ -212,6 +223,9 @@ def load_preset(kind: str, name_or_path: str | os.PathLike, overrides: list[str]
     node = _preset_node(kind, name_or_path)
     if k.named and not _is_file_source(kind, name_or_path):
         node.setdefault("name", str(name_or_path))
+    pick = getattr(schema, "schema_for", None)  # a kind whose presets choose their own dataclass
+    if pick is not None:
+        schema = pick(node)
     prepare = getattr(schema, "prepare_preset", None)
     if prepare is not None:
         node = prepare(node)
@@ -228,6 +242,8 @@ def load_policy_config(preset: str | Path, overrides: list[str] | tuple[str, ...
                        task: str | None = None) -> PolicyConfig:
     """A preset name (or a YAML file path), then ``key=value`` overrides, then the task's shapes."""
     config: PolicyConfig = load_preset("policy", preset, overrides)
+    if type(config) is not PolicyConfig.schema_for({"type": config.type}):  # an override changed the family
+        config = PolicyConfig.from_dict(config.to_dict())
     if task is not None:
         from .tasks import get_task
 

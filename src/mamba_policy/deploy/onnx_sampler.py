@@ -1,8 +1,8 @@
 """The denoiser step of the fast sampler as an ONNX Runtime graph.
 
 At batch 1 the eager policy spends most of a chunk in per-operator overhead, not arithmetic: a few hundred
-small PyTorch ops per denoiser call. :class:`FastSampler` computes the encoder and every step's FiLM table in
-PyTorch once per chunk; the ten denoiser calls then run as one traced static graph in onnxruntime, which
+small PyTorch ops per denoiser call. The policy computes the encoder and every step's FiLM table in PyTorch
+once per chunk (``Policy.precompute``); the ten denoiser calls (``Policy.step``) then run as one traced static graph in onnxruntime, which
 has a fraction of that overhead and fuses LayerNorm, GELU and MatMul+Add. (Tracing the whole ten-step loop
 into one graph runs no faster and takes minutes to export; one step exports in seconds.) Shapes are fixed
 at export (batch, horizon); a sampler keeps one session per batch size it has seen.
@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .fast import FastSampler
+from .fast import Backend
 
 OPSET = 17
 
@@ -35,15 +35,14 @@ def _require_onnxruntime():
 
 
 class _StepGraph(nn.Module):
-    """What gets traced: (x, one row of the FiLM table) → the denoiser's output."""
+    """What gets traced: the policy's denoiser step, (x, one row of its conditioning) → the output."""
 
-    def __init__(self, sampler) -> None:
+    def __init__(self, policy) -> None:
         super().__init__()
-        self.model = sampler.policy.model  # registers the weights
-        self.sampler = sampler
+        self.policy = policy  # registers the weights
 
     def forward(self, x: Tensor, film: Tensor) -> Tensor:
-        return FastSampler.denoise_step(self.sampler, x, film)
+        return self.policy.step(x, film)
 
 
 def export_onnx(policy, path: str | os.PathLike, batch: int = 1) -> Path:
@@ -53,9 +52,8 @@ def export_onnx(policy, path: str | os.PathLike, batch: int = 1) -> Path:
     c = policy.config
     if policy.device.type != "cpu":
         raise ValueError("export from a CPU policy (policy.to('cpu')); the graph runs on onnxruntime's CPU provider")
-    sampler = FastSampler(policy)
     x = torch.zeros(batch, c.horizon, c.action_dim)
-    film = torch.zeros(batch, sum(2 * f.channels for f in sampler.films))
+    film = torch.zeros(batch, policy.cond_width)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(path.name + ".partial")
@@ -64,7 +62,7 @@ def export_onnx(policy, path: str | os.PathLike, batch: int = 1) -> Path:
     try:
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the TorchScript exporter announces its deprecation and tracer notes
-            torch.onnx.export(_StepGraph(sampler), (x, film), str(partial), dynamo=False, opset_version=OPSET,
+            torch.onnx.export(_StepGraph(policy), (x, film), str(partial), dynamo=False, opset_version=OPSET,
                               input_names=["x", "film"], output_names=["out"])
         os.replace(partial, path)
     finally:
@@ -73,8 +71,8 @@ def export_onnx(policy, path: str | os.PathLike, batch: int = 1) -> Path:
     return path
 
 
-class ExportedStepSampler(FastSampler):
-    """A FastSampler whose denoiser steps run in a runtime that loads the exported step graph (encoder and
+class ExportedStepSampler(Backend):
+    """A backend whose denoiser steps run in a runtime that loads the exported step graph (encoder and
     FiLM table stay in PyTorch). One graph per batch size; subclasses say how to load and run one."""
 
     def __init__(self, policy, threads: int | None = None, cache_dir: str | os.PathLike | None = None) -> None:
@@ -101,7 +99,7 @@ class ExportedStepSampler(FastSampler):
     def _run(self, session: Any, x, film):
         raise NotImplementedError
 
-    def denoise_step(self, x: Tensor, film: Tensor) -> Tensor:
+    def step(self, x: Tensor, film: Tensor) -> Tensor:
         out = self._run(self.session(x.shape[0]), x.contiguous().numpy(), film.contiguous().numpy())
         return torch.from_numpy(out)
 

@@ -84,6 +84,36 @@ class ConditionalUnet1D(nn.Module):
             x = up(x)
         return self.final_conv(x)
 
+    @property
+    def film_width(self) -> int:
+        """Width of one row of :meth:`film_table`: every residual block's scale and bias."""
+        return sum(2 * blk.film.channels for blk in self.residual_blocks())
+
+    def film_table(self, timesteps: Tensor, global_cond: Tensor) -> Tensor:
+        """Every residual block's FiLM (scale ‖ bias) at each of S timesteps for a fixed condition:
+        (S, B, film_width), one matmul per block. Sampling calls the denoiser S times with one condition,
+        so this is computed once per chunk and each call runs only the convolution and mixer path."""
+        S, B = len(timesteps), global_cond.shape[0]
+        t_emb = self.diffusion_step_encoder(torch.as_tensor(timesteps, device=global_cond.device))
+        cond = torch.cat([t_emb[:, None].expand(S, B, -1), global_cond[None].expand(S, B, -1)], dim=-1)
+        cond = cond.reshape(S * B, -1)
+        return torch.cat([blk.film.proj(cond) for blk in self.residual_blocks()], dim=-1).view(S, B, -1)
+
+    def denoise(self, sample: Tensor, films: Tensor) -> Tensor:
+        """The denoiser given one row of :meth:`film_table`: sample (B, T, Da), films (B, film_width) → (B, T, Da);
+        equal to :meth:`forward` at that row's timestep and condition."""
+        per_block, k = [], 0
+        for c in self._film_channels():
+            per_block.append((films[:, k:k + c, None], films[:, k + c:k + 2 * c, None]))
+            k += 2 * c
+        return self.forward_with_cond(sample.transpose(1, 2), per_block).transpose(1, 2)
+
+    def _film_channels(self) -> tuple[int, ...]:
+        channels = self.__dict__.get("_film_channels_cache")  # fixed by the architecture; a plain attribute
+        if channels is None:
+            channels = self.__dict__["_film_channels_cache"] = tuple(b.film.channels for b in self.residual_blocks())
+        return channels
+
     def residual_blocks(self) -> list[nn.Module]:
         """The residual blocks in the order the body runs them."""
         blocks = [b for *bs, _ in self.down_modules for b in bs]

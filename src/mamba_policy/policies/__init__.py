@@ -18,7 +18,7 @@ if TYPE_CHECKING:
 
 # family name -> "module:Class" (imported on first use, so loading one family never imports another)
 FAMILIES: dict[str, str] = {
-    "diffusion": "mamba_policy.policy:DiffusionPolicy",
+    "diffusion": "mamba_policy.policies.diffusion:DiffusionPolicy",
 }
 
 
@@ -37,7 +37,20 @@ def make_policy(config: "PolicyConfig", normalizer: Any = None, fast: bool = Tru
 
 def load_policy(directory: str | os.PathLike, map_location: Any = "cpu", fast: bool = True) -> "Policy":
     """The policy saved in checkpoint folder ``directory``, of whichever family it records."""
-    return policy_class("diffusion").from_pretrained(directory, map_location=map_location, fast=fast)
+    from .base import Policy
+
+    return Policy.from_pretrained(directory, map_location=map_location, fast=fast)
 
 
-__all__ = ["FAMILIES", "policy_class", "make_policy", "load_policy"]
+def check_policy_config(config: "PolicyConfig") -> None:
+    """Raise ValueError naming the setting when ``config`` cannot make a working policy of its family; run
+    before any work (collecting, loading data), so a bad override is not found an hour later."""
+    policy_class(getattr(config, "type", "diffusion")).check_config(config)
+
+
+def config_class(family: str) -> type:
+    """The config dataclass of ``family`` (its policy class's ``config_class``)."""
+    return policy_class(family).config_class
+
+
+__all__ = ["FAMILIES", "policy_class", "make_policy", "load_policy", "check_policy_config", "config_class"]
