@@ -23,6 +23,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from .fileio import check_writable, exclusive, package_versions, recover_leftovers
+from .sim.episode import Episode  # what the suites' demo runners return
 
 # Expert success is below 100 % on some tasks; give up after this many attempts per wanted demo (+10).
 ATTEMPTS_PER_DEMO = 3
@@ -43,24 +44,6 @@ def dataset_target(out: str | Path) -> Path:
 def episode_seed(base_seed: int, attempt: int) -> int:
     """Seed of attempt `attempt`: independent streams for different base seeds (no overlap of seed+i)."""
     return int(np.random.SeedSequence([int(base_seed), int(attempt)]).generate_state(1, np.uint32)[0])
-
-
-@dataclass
-class Episode:
-    """One expert rollout: observations before each action, and the action taken."""
-
-    seed: int
-    point_cloud: np.ndarray  # (L, P, 3|6)
-    state: np.ndarray  # (L, 9) MetaWorld, (L, 24) Adroit
-    full_state: np.ndarray  # (L, 39) MetaWorld, the suite's observation vector for Adroit
-    action: np.ndarray  # (L, action_dim)
-    success_steps: int  # steps on which info["success"] was true
-    success: bool = False  # the suite's keep rule (see the module docstring)
-    seconds: float = 0.0  # wall time of the episode, expert included
-
-    @property
-    def length(self) -> int:
-        return int(self.action.shape[0])
 
 
 @dataclass(frozen=True)
@@ -270,7 +253,7 @@ def collect_demos(
     policy trained on the file uses the same noise (it is in the file's attributes). Raises ValueError for
     bad arguments or an existing `out` (without `overwrite`), CollectError when the expert fails too often.
     """
-    from .real.sources import DepthNoise
+    from .geometry.noise import DepthNoise
     from .data.replay_buffer import check_replaceable
 
     t0 = time.perf_counter()
@@ -373,7 +356,7 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
 
 def parse_camera_noise(text: str | None) -> Any:
     """``None``, ``"default"`` or ``"key=value,..."`` -> a DepthNoise (ValueError naming a bad field)."""
-    from .real.sources import DepthNoise
+    from .geometry.noise import DepthNoise
 
     if text is None:
         return None

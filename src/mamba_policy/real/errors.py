@@ -5,24 +5,10 @@ one line."""
 from __future__ import annotations
 
 
-class RealDataError(ValueError):
-    """Something about a recording or a camera description is wrong; nothing was written."""
-
-
-class IntrinsicsMismatchError(RealDataError):
-    """The intrinsics do not fit the frames (size, principal point outside the image, CameraInfo disagrees)."""
-
-
-class TooFewPointsError(RealDataError):
-    """Fewer points than the cloud needs survived near/far and the crop box (with ``too_few="error"``)."""
-
-
-class EmptyCropError(TooFewPointsError):
-    """No point of a frame lies inside the crop box: the crop or the extrinsics are wrong."""
-
-
-class WrongEncodingError(RealDataError):
-    """A depth frame is not in an encoding we can read as depth (e.g. rgb8 where 16UC1 was expected)."""
+# the errors of camera geometry live below both the simulators and this package
+from ..geometry.errors import (  # noqa: F401 - re-exported: one class per error everywhere
+    EmptyCropError, IntrinsicsMismatchError, RealDataError, TooFewPointsError, WrongEncodingError,
+)
 
 
 class MissingTopicError(RealDataError):

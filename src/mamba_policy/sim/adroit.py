@@ -25,9 +25,7 @@ height, pen goal orientation) from the env's seeded generator.
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import io
-import time
 import warnings
 from dataclasses import dataclass
 from functools import partial
@@ -35,7 +33,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .pointcloud import CameraSpec, CropBox, camera_kwargs_from_attrs, FpsMethod, PointCloudCamera, ensure_gl_backend
+from ..geometry.points import CropBox, FpsMethod
+from .pointcloud import CameraSpec, PointCloudCamera, camera_kwargs_from_attrs, ensure_gl_backend
 from .render import RenderedEnv
 
 ensure_gl_backend()  # before gymnasium imports mujoco anywhere below
@@ -309,7 +308,7 @@ class AdroitEnv(RenderedEnv, gym.Env):
         }
 
 
-# -- the suite interface of `sim.suites` ----------------------------------------------------------------------
+# -- the suite interface of `sim.suites` (the demo runner is the expert's: `sim.adroit_expert`) -------------
 EVAL_ENV_KWARGS: dict[str, Any] = {}  # success is judged at the episode's end: run it to the end
 
 
@@ -317,74 +316,6 @@ def crop_for(task_id: str) -> CropBox:
     """The world-frame crop box used for a task (the same for all three)."""
     task_name(task_id)
     return DEFAULT_CROP
-
-
-class DemoRunner:
-    """The planner expert of `sim.adroit_expert` on a seeded env: one demonstration episode per :meth:`run`.
-
-    Episodes always run their full length (the success rule looks at the last two steps) and are kept
-    when the env's end-of-episode success holds.
-    """
-
-    def __init__(self, settings: Any) -> None:  # a collect.CollectSettings
-        from .adroit_expert import AdroitExpert
-
-        self.settings = settings
-        self.env = AdroitEnv(
-            settings.task, settings.points, use_rgb=settings.use_rgb, fps=settings.fps,
-            observe_point_cloud=settings.observe_point_cloud, render_mode=None,
-        )
-        self.expert = AdroitExpert(self.env)
-
-    def run(self, seed: int):  # noqa: ANN201 - a collect.Episode
-        """A full-length episode from ``reset(seed=seed)``."""
-        from ..collect import Episode
-
-        t0 = time.perf_counter()
-        env = self.env
-        obs, _ = env.reset(seed=seed)
-        self.expert.reset(seed)
-        pcs, states, fulls, actions = [], [], [], []
-        successes = 0
-        while True:
-            action = self.expert()
-            pcs.append(obs["point_cloud"])
-            states.append(obs["agent_pos"])
-            fulls.append(obs["full_state"])
-            actions.append(np.clip(action, -1.0, 1.0).astype(np.float32))
-            obs, _, terminated, truncated, info = env.step(action)
-            successes += int(info["success"])
-            if terminated or truncated:
-                break
-        return Episode(seed, np.stack(pcs), np.stack(states), np.stack(fulls), np.stack(actions), successes,
-                       bool(info["episode_success"]), time.perf_counter() - t0)
-
-    def close(self) -> None:
-        self.env.close()
-
-
-def keep_rule(settings: Any) -> str:  # noqa: ARG001 - the rule does not depend on the settings
-    """The keep rule in a few words, for collect's error message."""
-    return "success at the end"
-
-
-def demo_attrs(settings: Any, kept: list) -> dict[str, Any]:
-    """What an Adroit demo file records beyond the attributes every suite writes."""
-    from .adroit_expert import CONFIGS, describe
-
-    name = task_name(settings.task)
-    return {
-        "camera": {"name": CAMERA, "image_size": IMAGE_SIZE},
-        "crop_box": DEFAULT_CROP.to_list(),
-        "state": "24 hand joint positions (WRJ1 .. THJ0)",
-        "full_state": f"gymnasium-robotics {TASKS[name].env_id} observation vector",
-        "action_repeat": ACTION_REPEAT,
-        "expert": describe(name, CONFIGS[name]),
-        "expert_config": dataclasses.asdict(CONFIGS[name]),
-        "keep_rule": "goal achieved on both of the last two steps (env info['episode_success'])",
-        "episode_end": f"full episode ({TASKS[name].episode_steps} steps) or pen drop",
-        "expert_seconds_per_episode": float(np.mean([e.seconds for e in kept])),
-    }
 
 
 def env_kwargs_from_attrs(attrs: dict[str, Any]) -> dict[str, Any]:

@@ -23,12 +23,18 @@ still judged by the env's own rule.
 
 from __future__ import annotations
 
+import dataclasses
+import time
 from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import numpy as np
 
-from .adroit import ACTION_REPEAT, PEN_ORIENTATION_GOAL, AdroitEnv, pen_dropped, pen_orientation_similarity
+from .adroit import (
+    ACTION_REPEAT, CAMERA, DEFAULT_CROP, IMAGE_SIZE, PEN_ORIENTATION_GOAL, TASKS, AdroitEnv, pen_dropped,
+    pen_orientation_similarity, task_name,
+)
+from .episode import Episode
 
 
 @dataclass(frozen=True)
@@ -278,8 +284,6 @@ class MPPIPlanner(_SimPlanner):
 
     def __call__(self) -> np.ndarray:
         """Plan from the env's current state and return the action to take now, in [-1, 1]."""
-        import time
-
         t0 = time.perf_counter()
         c = self.config
         actions = np.clip(self.plan[None] + self._noise(), -1.0, 1.0)  # (K, H, nu)
@@ -341,8 +345,6 @@ class ShootingPlanner(_SimPlanner):
 
     def reset(self, seed: int) -> None:
         """Plan the episode from the env's current (just reset) state; the noise depends on `seed` only."""
-        import time
-
         t0 = time.perf_counter()
         self._seed(seed)
         c = self.config
@@ -421,3 +423,66 @@ def describe(task: str, c: MPPIConfig | ShootingConfig) -> str:
     return (f"MPPI on privileged MuJoCo state (mamba_policy.sim.adroit_expert, {COSTS[task].__name__}): "
             f"{c.samples} samples, horizon {c.horizon} policy steps, sigma {c.sigma}, temperature {c.temperature} "
             f"x cost spread, AR(1) noise {c.smoothing}, cost at {c.eval_points} points, action cost {c.action_cost}")
+
+
+# -- the demonstrations of `sim.suites` (Suite.demos): the expert drives the env, never the reverse ----------
+class DemoRunner:
+    """The planner expert on a seeded env: one demonstration episode per :meth:`run`.
+
+    Episodes always run their full length (the success rule looks at the last two steps) and are kept
+    when the env's end-of-episode success holds.
+    """
+
+    def __init__(self, settings: Any) -> None:  # a collect.CollectSettings
+        self.settings = settings
+        self.env = AdroitEnv(
+            settings.task, settings.points, use_rgb=settings.use_rgb, fps=settings.fps,
+            observe_point_cloud=settings.observe_point_cloud, render_mode=None,
+        )
+        self.expert = AdroitExpert(self.env)
+
+    def run(self, seed: int) -> Episode:
+        """A full-length episode from ``reset(seed=seed)``."""
+        t0 = time.perf_counter()
+        env = self.env
+        obs, _ = env.reset(seed=seed)
+        self.expert.reset(seed)
+        pcs, states, fulls, actions = [], [], [], []
+        successes = 0
+        while True:
+            action = self.expert()
+            pcs.append(obs["point_cloud"])
+            states.append(obs["agent_pos"])
+            fulls.append(obs["full_state"])
+            actions.append(np.clip(action, -1.0, 1.0).astype(np.float32))
+            obs, _, terminated, truncated, info = env.step(action)
+            successes += int(info["success"])
+            if terminated or truncated:
+                break
+        return Episode(seed, np.stack(pcs), np.stack(states), np.stack(fulls), np.stack(actions), successes,
+                       bool(info["episode_success"]), time.perf_counter() - t0)
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def keep_rule(settings: Any) -> str:  # noqa: ARG001 - the rule does not depend on the settings
+    """The keep rule in a few words, for collect's error message."""
+    return "success at the end"
+
+
+def demo_attrs(settings: Any, kept: list) -> dict[str, Any]:
+    """What an Adroit demo file records beyond the attributes every suite writes."""
+    name = task_name(settings.task)
+    return {
+        "camera": {"name": CAMERA, "image_size": IMAGE_SIZE},
+        "crop_box": DEFAULT_CROP.to_list(),
+        "state": "24 hand joint positions (WRJ1 .. THJ0)",
+        "full_state": f"gymnasium-robotics {TASKS[name].env_id} observation vector",
+        "action_repeat": ACTION_REPEAT,
+        "expert": describe(name, CONFIGS[name]),
+        "expert_config": dataclasses.asdict(CONFIGS[name]),
+        "keep_rule": "goal achieved on both of the last two steps (env info['episode_success'])",
+        "episode_end": f"full episode ({TASKS[name].episode_steps} steps) or pen drop",
+        "expert_seconds_per_episode": float(np.mean([e.seconds for e in kept])),
+    }

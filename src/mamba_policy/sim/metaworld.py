@@ -17,7 +17,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .pointcloud import CameraSpec, CropBox, camera_kwargs_from_attrs, FpsMethod, PointCloudCamera, ensure_gl_backend
+from ..geometry.noise import DepthNoise
+from ..geometry.points import CropBox, FpsMethod
+from ..tasks import METAWORLD_TASKS
+from .episode import Episode
+from .pointcloud import CameraSpec, PointCloudCamera, camera_kwargs_from_attrs, ensure_gl_backend
 from .render import RenderedEnv
 
 ensure_gl_backend()  # before gymnasium/metaworld import mujoco anywhere below
@@ -49,8 +53,6 @@ TASK_CROPS: dict[str, CropBox] = {"hand-insert": _RAISED_TABLE, "sweep-into": _R
 
 def task_name(task_id: str) -> str:
     """``metaworld/assembly`` -> ``assembly`` after checking that MetaWorld has the task."""
-    from ..tasks import METAWORLD_TASKS
-
     prefix = f"{SUITE}/"
     name = task_id[len(prefix):] if task_id.startswith(prefix) else task_id
     if name not in METAWORLD_TASKS:
@@ -138,8 +140,6 @@ class MetaWorldEnv(RenderedEnv, gym.Env):
         model.cam_pos[cam_id] = CAMERA_POS
         model.vis.quality.offsamples = 0  # no MSAA: faster on the CPU; depth is unchanged
         mujoco.mj_forward(model, self._mw.data)
-        from ..real.sources import DepthNoise
-
         # With a noise model the camera behaves like a real depth sensor (docs/real-data.md).
         self.camera_noise = DepthNoise.from_value(camera_noise)
         # A noisy sensor scatters table pixels above the crop's floor; the speckle filter drops them.
@@ -293,10 +293,8 @@ class DemoRunner:
         )
         self.expert = ScriptedExpert(settings.task)
 
-    def run(self, seed: int):  # noqa: ANN201 - a collect.Episode
+    def run(self, seed: int) -> Episode:
         """Roll the expert out from ``reset(seed=seed)`` until the stop rule or the episode's end."""
-        from ..collect import Episode
-
         t0 = time.perf_counter()
         env, s = self.env, self.settings
         obs, _ = env.reset(seed=seed)
@@ -346,8 +344,6 @@ def default_min_neighbours(noise: Any) -> int:
 
 
 def _noise_attrs(settings: Any) -> dict[str, Any]:
-    from ..real.sources import DepthNoise
-
     noise = DepthNoise.from_value(getattr(settings, "camera_noise", None))
     if noise is None:
         return {}

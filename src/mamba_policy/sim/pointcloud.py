@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from ..real.camera import CameraConfig, Intrinsics, mujoco_camera_pose
-from ..real.cloud import (  # noqa: F401 - re-exported: the sim's names for the shared geometry
-    _BUCKET_HEIGHT, CropBox, FpsMethod, PointCloudPaddingWarning, depth_to_cloud, farthest_point_sample,
+from ..geometry.camera import CameraConfig, Intrinsics, mujoco_camera_pose
+from ..geometry.cloud import depth_to_cloud
+from ..geometry.noise import DepthNoise
+from ..geometry.points import (  # noqa: F401 - re-exported: the sim's names for the shared geometry
+    CropBox, FpsMethod, PointCloudPaddingWarning, farthest_point_sample,
 )
 
 if TYPE_CHECKING:  # mujoco is imported lazily so `mamba-policy --help` stays fast
@@ -88,7 +90,7 @@ class CameraSpec:
     num_points: int = 512
     rgb: bool = False
     fps: FpsMethod = "bucket"
-    noise: Any = None  # a real.sources.DepthNoise: render like a real depth sensor (uint16, noisy, holes)
+    noise: DepthNoise | None = None  # render like a real depth sensor (uint16, noisy, holes)
     min_neighbours: int = 0  # the speckle filter of CameraConfig (0: off)
 
 
@@ -113,9 +115,9 @@ def ensure_gl_backend() -> None:
 class PointCloudCamera:
     """Owns a `mujoco.Renderer` for one camera and turns the current `MjData` into a point cloud.
 
-    The cloud comes from :func:`mamba_policy.real.cloud.depth_to_cloud`, the function real cameras use,
+    The cloud comes from :func:`mamba_policy.geometry.cloud.depth_to_cloud`, the function real cameras use,
     with the camera's pose read from `MjData` at every frame. With a noise model (``spec.noise``) the depth
-    is first turned into what a real sensor would give (:class:`mamba_policy.real.sources.DepthNoise`).
+    is first turned into what a real sensor would give (:class:`mamba_policy.geometry.noise.DepthNoise`).
     Call :meth:`close` (or use it as a context manager) to free the GL context; EGL complains at exit
     about renderers that were never closed.
     """

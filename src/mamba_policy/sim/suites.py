@@ -12,14 +12,18 @@ The suite module (``Suite.module``) provides:
 
 * ``make_env(task_id, **kw)`` and ``env_factory(task_id, **kw)`` (picklable, for AsyncVectorEnv);
 * ``task_name(task_id)``: the bare task name after checking the suite has it;
-* ``crop_for(task_id)`` (a :class:`~mamba_policy.sim.pointcloud.CropBox`) and ``CAMERA`` (its name);
+* ``crop_for(task_id)`` (a :class:`~mamba_policy.geometry.points.CropBox`) and ``CAMERA`` (its name);
 * ``EVAL_ENV_KWARGS``: what evaluation adds to ``make_env`` (e.g. end at the first success);
+* ``env_kwargs_from_attrs(attrs)``: env keywords reproducing a demo file's observations.
+
+The demonstrations module (``Suite.demos``, the suite module itself unless the expert has its own, which
+imports the env and is never imported by it) provides:
+
 * ``DemoRunner(settings)``: owns an env and the suite's expert; ``run(seed)`` gives one
-  :class:`~mamba_policy.collect.Episode`, ``close()`` frees the env;
+  :class:`~mamba_policy.sim.episode.Episode`, ``close()`` frees the env;
 * ``keep_rule(settings)``: the keep rule in a few words, for error messages;
 * ``demo_attrs(settings, kept)``: the suite's own attributes of a demo file (camera, crop, state, expert,
-  keep rule, ...), merged by `collect` between the common ones;
-* ``env_kwargs_from_attrs(attrs)``: env keywords reproducing a demo file's observations.
+  keep rule, ...), merged by `collect` between the common ones.
 """
 
 from __future__ import annotations
@@ -29,6 +33,8 @@ import importlib.util
 from dataclasses import dataclass
 from types import ModuleType
 from typing import Any, Callable
+
+from ..tasks import TASKS
 
 
 @dataclass(frozen=True)
@@ -40,6 +46,7 @@ class Suite:
     module: str  # dotted path of the suite's module, imported on first use
     requires: str | None  # import name of the simulator package (None: nothing beyond the library)
     missing_reason: str  # why this install cannot simulate the suite, when `requires` is absent
+    demos: str | None = None  # dotted path of the module with the expert's DemoRunner (None: `module`)
 
     # -- availability -----------------------------------------------------------------------------------
     def missing(self) -> str | None:
@@ -54,12 +61,14 @@ class Suite:
         """The suite's module (imports its simulator)."""
         return importlib.import_module(self.module)
 
+    def load_demos(self) -> ModuleType:
+        """The module of the suite's expert and demo runner (imports the simulator and the expert)."""
+        return importlib.import_module(self.demos or self.module)
+
     # -- tasks ------------------------------------------------------------------------------------------
     @property
     def tasks(self) -> tuple[str, ...]:
         """Every task id of the suite in `mamba_policy.tasks`."""
-        from ..tasks import TASKS
-
         return tuple(t for t, spec in TASKS.items() if spec.suite == self.name)
 
     def task_name(self, task_id: str) -> str:
@@ -100,15 +109,15 @@ class Suite:
 
     def demo_runner(self, settings: Any):  # noqa: ANN201 - the suite's DemoRunner
         """An env and the suite's expert, producing one demonstration episode per `run(seed)`."""
-        return self.load().DemoRunner(settings)
+        return self.load_demos().DemoRunner(settings)
 
     def keep_rule(self, settings: Any) -> str:
         """Which episodes collection keeps, in a few words."""
-        return self.load().keep_rule(settings)
+        return self.load_demos().keep_rule(settings)
 
     def demo_attrs(self, settings: Any, kept: list) -> dict[str, Any]:
         """The suite's own attributes of a demo file."""
-        return self.load().demo_attrs(settings, kept)
+        return self.load_demos().demo_attrs(settings, kept)
 
 
 SUITES: dict[str, Suite] = {
@@ -117,7 +126,8 @@ SUITES: dict[str, Suite] = {
         Suite("metaworld", "MetaWorld", "mamba_policy.sim.metaworld", "metaworld",
               "the metaworld package is not installed"),
         Suite("adroit", "Adroit", "mamba_policy.sim.adroit", "gymnasium_robotics",
-              "gymnasium-robotics is not installed (pip install 'mamba-policy[adroit]')"),
+              "gymnasium-robotics is not installed (pip install 'mamba-policy[adroit]')",
+              demos="mamba_policy.sim.adroit_expert"),
     )
 }
 
