@@ -255,7 +255,7 @@ def write_offline_report(result: dict[str, Any], out_dir: Path, title: str = "")
     import json
 
     from ..fileio import atomic_write_text
-    from ..report_plots import draw_offline_actions, draw_offline_errors
+    from ..report.plots import draw_offline_actions, draw_offline_errors
 
     out_dir.mkdir(parents=True, exist_ok=True)
     arrays = result.pop("_arrays", None)

@@ -1,6 +1,8 @@
 """The report's plots: success during training (against epochs, or against training minutes when the cells
 ran under a time budget) and the per-task bars of the paper's metric against the final checkpoint; for a
-run on recorded data, its held-out actions predicted against recorded and their error by chunk position."""
+run on recorded data, its held-out actions predicted against recorded and their error by chunk position.
+
+matplotlib is imported when a plot is drawn, not with the module: reading a sweep or a run does not need it."""
 
 from __future__ import annotations
 
@@ -9,6 +11,16 @@ import os
 from pathlib import Path
 
 import numpy as np
+
+
+def _pyplot():
+    """matplotlib's pyplot on the file-only Agg backend (no display is needed, or wanted, on a server)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def budget_minutes(cell, h: dict) -> float:
@@ -35,41 +47,23 @@ def _series(cells, timed: bool) -> tuple[list[float], list[list[float]]]:
     return xs, per
 
 
+def _grid(n: int) -> tuple[int, int]:
+    """Rows and columns of one panel per task, up to three a row."""
+    cols = min(3, n)
+    return math.ceil(n / cols), cols
+
+
 def draw_curves(groups: dict, stats: dict, tasks, methods, labels, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    cols = min(3, len(tasks))
-    rows = math.ceil(len(tasks) / cols)
+    plt = _pyplot()
+    rows, cols = _grid(len(tasks))
     fig, axes = plt.subplots(rows, cols, figsize=(max(6.5, 5.2 * cols), 3.8 * rows), squeeze=False)
     every = [c for cells in groups.values() for c in cells]
     timed = bool(every) and all(c.budget for c in every)
     for ax, task in zip(axes.flat, tasks):
         drawn = False
         for i, m in enumerate(methods):
-            cells = groups.get((task, m))
-            if not cells:
-                continue
-            color = f"C{i % 10}"
-            epochs, per = _series(cells, timed)
-            if epochs:
-                mean = np.array([np.mean(v) for v in per]) * 100
-                std = np.array([np.std(v) for v in per]) * 100
-                ax.plot(epochs, mean, "o-", ms=3, lw=1.6, color=color, label=f"{labels[m]} (n={len(cells)})")
-                ax.fill_between(epochs, np.clip(mean - std, 0, 100), np.clip(mean + std, 0, 100), color=color,
-                                alpha=0.18, lw=0)
-                drawn = True
-            g = stats[(task, m)]
-            if g.pooled:
-                x = (max(budget_minutes(c, {"step": c.steps}) for c in cells) if timed
-                     else max(c.epochs for c in cells))
-                lo, hi = g.pooled["ci95"]
-                y = 100 * g.final_mean
-                ax.errorbar([x], [y], yerr=[[max(0.0, y - 100 * lo)], [max(0.0, 100 * hi - y)]], fmt="D", mfc="white", color=color,
-                            capsize=3, label=f"{labels[m]}: final EMA" if not epochs else None)
-                drawn = True
+            if groups.get((task, m)):
+                drawn |= _curve(ax, groups[(task, m)], stats[(task, m)], labels[m], f"C{i % 10}", timed)
         ax.set_title(task)
         ax.set_xlabel(f"training minutes ({every[0].budget.get('budget_clock', 'wall')} clock)" if timed
                       else "epoch")
@@ -88,36 +82,39 @@ def draw_curves(groups: dict, stats: dict, tasks, methods, labels, path: Path) -
     _save(fig, path)
 
 
+def _curve(ax, cells, g, label: str, color: str, timed: bool) -> bool:
+    """One method's mean success over seeds with its ± std band, and its final checkpoint; whether it drew."""
+    drawn = False
+    epochs, per = _series(cells, timed)
+    if epochs:
+        mean = np.array([np.mean(v) for v in per]) * 100
+        std = np.array([np.std(v) for v in per]) * 100
+        ax.plot(epochs, mean, "o-", ms=3, lw=1.6, color=color, label=f"{label} (n={len(cells)})")
+        ax.fill_between(epochs, np.clip(mean - std, 0, 100), np.clip(mean + std, 0, 100), color=color,
+                        alpha=0.18, lw=0)
+        drawn = True
+    if g.pooled:
+        x = (max(budget_minutes(c, {"step": c.steps}) for c in cells) if timed
+             else max(c.epochs for c in cells))
+        lo, hi = g.pooled["ci95"]
+        y = 100 * g.final_mean
+        ax.errorbar([x], [y], yerr=[[max(0.0, y - 100 * lo)], [max(0.0, 100 * hi - y)]], fmt="D", mfc="white",
+                    color=color, capsize=3, label=f"{label}: final EMA" if not epochs else None)
+        drawn = True
+    return drawn
+
+
 def draw_bars(groups, stats: dict, tasks, methods, labels, metric: str, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    cols = min(3, len(tasks))
-    rows = math.ceil(len(tasks) / cols)
+    plt = _pyplot()
+    rows, cols = _grid(len(tasks))
     width = max(4.0, 1.1 * len(methods) + 1.5)
     fig, axes = plt.subplots(rows, cols, figsize=(width * cols, 3.8 * rows), squeeze=False)
     for ax, task in zip(axes.flat, tasks):
         present = [m for m in methods if (task, m) in stats]
-        x = np.arange(len(present))
         for j, m in enumerate(present):
-            g, cells = stats[(task, m)], groups[(task, m)]
-            if g.sr_mean[metric] is not None:
-                ax.bar(j - 0.2, 100 * g.sr_mean[metric], 0.38, yerr=100 * g.sr_std[metric], capsize=3, color="C0",
-                       label=f"{metric} ± std" if j == 0 else None)
-                ax.scatter(np.full(len(cells), j - 0.2), [100 * c.sr[metric] for c in cells], s=10, color="k",
-                           zorder=3)
-            if g.pooled:
-                lo, hi = g.pooled["ci95"]
-                y = 100 * g.final_mean
-                ax.bar(j + 0.2, y, 0.38, yerr=[[max(0.0, y - 100 * lo)], [max(0.0, 100 * hi - y)]], capsize=3,
-                       color="C1",
-                       label="final EMA, 95% CI" if j == 0 else None)
-                ax.scatter(np.full(len(g.final_rates), j + 0.2), np.array(g.final_rates) * 100, s=10, color="k",
-                           zorder=3)
-        ax.set_xticks(x, [labels[m] for m in present], rotation=20 if len(present) > 3 else 0, ha="right"
-                      if len(present) > 3 else "center", fontsize=8)
+            _bar_pair(ax, j, stats[(task, m)], groups[(task, m)], metric)
+        ax.set_xticks(np.arange(len(present)), [labels[m] for m in present], rotation=20 if len(present) > 3 else 0,
+                      ha="right" if len(present) > 3 else "center", fontsize=8)
         ax.set_xlim(-0.7, len(present) - 0.3)
         ax.set_ylim(0, 122)
         ax.set_yticks(range(0, 101, 20))
@@ -133,15 +130,25 @@ def draw_bars(groups, stats: dict, tasks, methods, labels, metric: str, path: Pa
     _save(fig, path)
 
 
+def _bar_pair(ax, j: int, g, cells, metric: str) -> None:
+    """At x = ``j``: the paper's metric (mean ± std, seeds as dots) left, the final checkpoint right."""
+    if g.sr_mean[metric] is not None:
+        ax.bar(j - 0.2, 100 * g.sr_mean[metric], 0.38, yerr=100 * g.sr_std[metric], capsize=3, color="C0",
+               label=f"{metric} ± std" if j == 0 else None)
+        ax.scatter(np.full(len(cells), j - 0.2), [100 * c.sr[metric] for c in cells], s=10, color="k", zorder=3)
+    if g.pooled:
+        lo, hi = g.pooled["ci95"]
+        y = 100 * g.final_mean
+        ax.bar(j + 0.2, y, 0.38, yerr=[[max(0.0, y - 100 * lo)], [max(0.0, 100 * hi - y)]], capsize=3, color="C1",
+               label="final EMA, 95% CI" if j == 0 else None)
+        ax.scatter(np.full(len(g.final_rates), j + 0.2), np.array(g.final_rates) * 100, s=10, color="k", zorder=3)
+
+
 def draw_offline_actions(arrays: dict, path: Path, title: str = "", max_dims: int = 12) -> Path:
     """Predicted against recorded actions over one held-out episode, a panel per action dimension: the
     recorded actions, the first action of each predicted chunk, and each chunk's last action at the step it
     is for (how far the plan drifts within a chunk)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     episode = int(arrays["episode"][0])
     rows = np.flatnonzero(arrays["episode"] == episode)
     steps, pred, target, mask = (arrays[k][rows] for k in ("step", "pred", "target", "mask"))
@@ -172,11 +179,7 @@ def draw_offline_actions(arrays: dict, path: Path, title: str = "", max_dims: in
 
 def draw_offline_errors(metrics: dict, path: Path, title: str = "") -> Path:
     """MSE and MAE of the held-out chunks by position in the chunk (action units)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     k = np.arange(len(metrics["mse_by_position"]))
     fig, ax = plt.subplots(1, 2, figsize=(8, 3))
     for a, key, name in ((ax[0], "mse_by_position", "MSE"), (ax[1], "mae_by_position", "MAE")):
@@ -196,11 +199,9 @@ def draw_offline_errors(metrics: dict, path: Path, title: str = "") -> Path:
     return path
 
 
-
 def _save(fig, path: Path) -> None:
     """Write the figure atomically (a reader never sees half a PNG), then free it."""
-    import matplotlib.pyplot as plt
-
+    plt = _pyplot()
     tmp = path.with_name(f".{path.name}.tmp")
     try:
         fig.savefig(tmp, dpi=110, format="png")
