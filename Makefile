@@ -38,9 +38,11 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
+# The import contracts of pyproject.toml ([tool.importlinter]: the package's layers) are checked first.
 # A single-node SLURM runs for the sweep tests (scripts/slurm-local.sh, needs root; started here and stopped after,
 # even when tests fail; one already running is left as it is). Where it cannot start they skip, except under CI.
 test: install
+	$(VENV)/bin/lint-imports --no-cache
 	bash scripts/run-tests.sh $(PY)
 
 quickstart: install
