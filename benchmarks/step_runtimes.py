@@ -109,15 +109,14 @@ def gemv_bandwidth(threads: int, blocks: int, tmp: Path) -> None:
 
 def denoiser_step(threads: int, blocks: int, tmp: Path) -> None:
     from mamba_policy.bench_measure import _make
-    from mamba_policy.deploy.fast import FastSampler
     from mamba_policy.deploy.onnx_sampler import export_onnx
 
     policy = _make("mamba_policy", "adroit/pen", 512, "cpu").eval()
-    sampler = FastSampler(policy)
-    films = sampler.film_table(torch.randn(1, policy.encoder.output_dim * policy.config.n_obs_steps)).detach()
+    feats = torch.randn(1, policy.encoder.output_dim * policy.config.n_obs_steps)
+    films = policy.model.film_table(policy.sampler.timesteps, feats).detach()  # the conditioning precompute makes
     x = torch.randn(1, policy.config.horizon, policy.config.action_dim)
     with torch.inference_mode():
-        row = {"torch (FastSampler)": _median_ms(lambda: sampler.denoise_step(x, films[0]), blocks)}
+        row = {"torch": _median_ms(lambda: policy.step(x, films[0]), blocks)}
     path = export_onnx(policy, tmp / "step.onnx")
     for name, fn in _runners(path, threads).items():
         row[name] = _median_ms(fn, blocks)
@@ -125,7 +124,7 @@ def denoiser_step(threads: int, blocks: int, tmp: Path) -> None:
     for name, ms in row.items():
         print(f"| {name} | {ms:.2f} |")
     if importlib.util.find_spec("openvino"):
-        openvino_profile(path, threads, weight_bytes_read(policy, lambda: sampler.denoise_step(x, films[0])))
+        openvino_profile(path, threads, weight_bytes_read(policy, lambda: policy.step(x, films[0])))
 
 
 def openvino_profile(path: Path, threads: int, step_bytes: int, calls: int = 30) -> None:

@@ -22,6 +22,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from .deploy.fast import make_sampler
 from .fileio import atomic_write_text, check_writable, package_versions
 from .stats import wilson_interval
 
@@ -120,14 +121,12 @@ class ChunkPolicy(Protocol):
     def act(self, obs: dict[str, np.ndarray], generators: list[torch.Generator]) -> np.ndarray: ...
 
 
-class DiffusionChunkPolicy:
-    """Adapter: a DiffusionPolicy as a batched chunk policy with one noise generator per episode."""
+class LearnedChunkPolicy:
+    """Adapter: a policy of any family as a batched chunk policy with one noise generator per episode."""
 
     def __init__(self, policy, inference: str = "torch", precision: str = "fp32") -> None:
         self.policy = policy.eval()
-        # in fp32 the same actions as predict_action_chunk (within 1e-4), less work per chunk
-        from .deploy.fast import make_sampler
-
+        # in fp32 the same actions as predict_action_chunk (within 1e-4)
         self.sampler = make_sampler(policy, inference, precision)
         c = policy.config
         self.n_obs_steps, self.n_action_steps = c.n_obs_steps, c.n_action_steps
@@ -139,6 +138,9 @@ class DiffusionChunkPolicy:
             chunk = self.sampler.predict_action_chunk(
                 {k: torch.from_numpy(np.ascontiguousarray(obs[k])) for k in POLICY_KEYS}, noise=noise)
         return chunk.cpu().numpy()
+
+
+DiffusionChunkPolicy = LearnedChunkPolicy  # the name earlier releases used
 
 
 @dataclass
@@ -178,8 +180,9 @@ class EvalResult:
 
 def rollout(policy: ChunkPolicy, task: str, episodes: int, *, envs: int = 1, seed: int = 0,
             num_points: int = 512, video_episodes: int = 0, progress: bool = True,
-            env_kwargs: dict | None = None) -> tuple[EvalResult, dict[int, list[np.ndarray]]]:
-    """Run ``episodes`` episodes in ``envs`` processes; returns the result and the recorded frames."""
+            env_kwargs: dict | None = None, viewer: Any = None) -> tuple[EvalResult, dict[int, list[np.ndarray]]]:
+    """Run ``episodes`` episodes in ``envs`` processes; returns the result and the recorded frames.
+    ``viewer`` (a :class:`mamba_policy.viz.rollout.RolloutRecorder`) gets each chunk and each episode's end."""
     from tqdm.auto import tqdm
 
     if episodes <= 0 or envs <= 0:
@@ -205,11 +208,14 @@ def rollout(policy: ChunkPolicy, task: str, episodes: int, *, envs: int = 1, see
         while any(e is not None for e in slot_ep):
             active = [i for i, e in enumerate(slot_ep) if e is not None]
             t_inf = time.perf_counter()
-            chunk = policy.act({k: obs[k][active] for k in POLICY_KEYS}, [gens[i] for i in active])
+            seen = {k: obs[k][active] for k in POLICY_KEYS}
+            chunk = policy.act(seen, [gens[i] for i in active])
             result.chunk_ms.append((time.perf_counter() - t_inf) * 1e3)
             actions = np.zeros(vec.action_space.shape, np.float32)
             actions[active] = chunk
             obs, _, term, trunc, info = vec.step(actions)
+            if viewer is not None:
+                viewer.chunk([slot_ep[i] for i in active], seen, chunk, info["steps"][active])
             done = [i for i in active if term[i] or trunc[i]]
             if not done:
                 continue
@@ -220,6 +226,8 @@ def rollout(policy: ChunkPolicy, task: str, episodes: int, *, envs: int = 1, see
                 e = slot_ep[i]
                 records[e] = {"index": e, "seed": seeds[e], "success": bool(info["episode_success"][i]),
                               "steps": int(info["steps"][i]), "reward": float(info["reward"][i])}
+                if viewer is not None:
+                    viewer.episode_end(records[e])
                 if video_episodes and e < video_episodes:
                     frames[e] = taken[i]
                 bar.update(1)
@@ -283,13 +291,15 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
                         video: bool = False, video_episodes: int = 3, out: str | os.PathLike | None = None,
                         task: str | None = None, num_points: int | None = None, progress: bool = True,
                         inference: str = "torch", precision: str = "fp32", steps: int | None = None,
-                        spacing: str | None = None, overwrite: bool = True) -> dict:
+                        spacing: str | None = None, overwrite: bool = True,
+                        rerun: str | os.PathLike | None = None) -> dict:
     """Evaluate a saved policy and write ``eval_info.json`` (and videos) next to it or into ``out``;
     ``steps``/``spacing`` override the checkpoint's sampling (None keeps it). With ``overwrite=False`` an
-    existing ``eval_info.json`` there is an error, found before the rollouts."""
-    from .policy import DiffusionPolicy
-
+    existing ``eval_info.json`` there is an error, found before the rollouts. ``rerun``: a ``.rrd`` file that
+    gets every episode's clouds, chunks and outcome (the viz extra)."""
     from .cli import check_int
+    from .nn.fast import enabled_paths
+    from .policies import load_policy
 
     for name, value, low, high in (("--episodes", episodes, 1, MAX_EPISODES), ("--envs", envs, 1, MAX_ENVS),
                                    ("--video-episodes", video_episodes, 0, MAX_EPISODES),
@@ -303,7 +313,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
         raise ValueError(f"{out_dir / 'eval_info.json'} already exists (an earlier evaluation); pass --overwrite "
                          f"to replace it or choose another --out")
 
-    policy = DiffusionPolicy.from_pretrained(checkpoint).set_sampling(steps, spacing)
+    policy = load_policy(checkpoint).set_sampling(steps, spacing)
     task = task or policy.config.task
     if task is None:
         recorded = _recorded_data(checkpoint)
@@ -312,11 +322,21 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
                              f"offline evaluation on held-out episodes is in the run directory's offline_eval/ "
                              f"(report.md); to roll it out in a simulator pass --task")
         raise ValueError(f"{checkpoint} does not say which task it was trained on; pass --task")
-    result, frames = rollout(DiffusionChunkPolicy(policy, inference, precision), task, episodes, envs=envs, seed=seed,
-                             num_points=num_points or policy.config.num_points,
-                             video_episodes=video_episodes if video else 0, progress=progress)
+    viewer = None
+    if rerun is not None:
+        from .viz.rollout import RolloutRecorder
+
+        viewer = RolloutRecorder(rerun, task, policy.config.n_obs_steps)
+    try:
+        result, frames = rollout(LearnedChunkPolicy(policy, inference, precision), task, episodes, envs=envs,
+                                 seed=seed, num_points=num_points or policy.config.num_points,
+                                 video_episodes=video_episodes if video else 0, progress=progress, viewer=viewer)
+    finally:
+        if viewer is not None:
+            viewer.close()
     info = {"task": task, "checkpoint": str(checkpoint), "seed": seed, "envs": envs, "inference": inference,
-            "precision": precision, "sampler": policy.config.sampler, "steps": policy.config.num_inference_steps,
+            "precision": precision, "policy_type": policy.config.type, "fast_paths": sorted(enabled_paths(policy)),
+            "sampler": policy.config.sampler, "steps": policy.config.num_inference_steps,
             "spacing": policy.config.timestep_spacing,
             "per_episode": result.per_episode, "aggregated": result.aggregated(),
             "versions": package_versions(), "command": " ".join(sys.argv)}
@@ -340,7 +360,7 @@ def _run(args: argparse.Namespace) -> int:
     info = evaluate_checkpoint(args.checkpoint, args.episodes, args.envs, args.seed, args.video,
                                args.video_episodes, args.out, args.task, args.points, inference=args.inference,
                                precision=args.precision, steps=args.steps, spacing=args.spacing,
-                               overwrite=args.overwrite)
+                               overwrite=args.overwrite, rerun=args.rerun)
     agg = info["aggregated"]
     lo, hi = agg["ci95"]
     print(f"{info['task']}: success {agg['success_rate']:.1%} over {agg['episodes']} episodes "
@@ -348,6 +368,8 @@ def _run(args: argparse.Namespace) -> int:
     print(f"wrote {info['path']}")
     for v in info.get("videos", []):
         print(f"wrote {v}")
+    if args.rerun:
+        print(f"wrote {args.rerun} (mamba-policy view {args.rerun} --serve shows it)")
     return 0
 
 
@@ -377,6 +399,8 @@ def add_cli(sub) -> None:
                         "chunks, actions no longer equal to fp32's; compare success rates of both")
     p.add_argument("--steps", type=int, metavar="K", help=f"denoising steps, 1..{MAX_STEPS} and at most the checkpoint's training timesteps "
                    "(default: the checkpoint's, 10 for DDIM)")
+    p.add_argument("--rerun", metavar="F.rrd", help="also record every episode (clouds, executed actions, each "
+                   "predicted chunk, outcome) for rerun's viewer; needs the viz extra")
     p.add_argument("--spacing", choices=("leading", "trailing"),
                    help="DDIM timestep spacing (default: the checkpoint's): leading runs 1 step at t = 0, "
                         "trailing at t = 99")

@@ -19,7 +19,8 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from .config import PolicyConfig
 from .nn.fast import fast_paths, plain_paths
-from .policy import DiffusionPolicy
+from .policies import make_policy
+from .policies.base import Policy
 
 
 # fast paths left on for the paper's counts: they change which ops the FLOP counter sees inside the mixers
@@ -27,7 +28,7 @@ from .policy import DiffusionPolicy
 SSM_KERNELS = ("depthwise_shifts", "scan_one_step", "scan_two_step", "scan_backward", "cuda_scan")
 
 
-def count_params(policy: DiffusionPolicy) -> dict[str, int]:
+def count_params(policy: Policy) -> dict[str, int]:
     denoiser = sum(p.numel() for p in policy.model.parameters())
     encoder = sum(p.numel() for p in policy.encoder.parameters())
     return {"denoiser": denoiser, "encoder": encoder, "total": denoiser + encoder}
@@ -39,7 +40,7 @@ def _flops(fn) -> int:
     return int(counter.get_total_flops())
 
 
-def count_flops(policy: DiffusionPolicy, batch: int = 1, num_points: int | None = None) -> dict[str, int]:
+def count_flops(policy: Policy, batch: int = 1, num_points: int | None = None) -> dict[str, int]:
     """FLOPs of one denoiser call and of the encoder for one observation history, at batch ``batch``."""
     c: PolicyConfig = policy.config
     dev = policy.device
@@ -68,10 +69,10 @@ def count_flops(policy: DiffusionPolicy, batch: int = 1, num_points: int | None 
     }
 
 
-def build_on_meta(config: PolicyConfig) -> DiffusionPolicy:
+def build_on_meta(config: PolicyConfig) -> Policy:
     """Build a policy without allocating weights (fast even for DP3's 255 M parameters)."""
     with torch.device("meta"):
-        return DiffusionPolicy(config)
+        return make_policy(config)
 
 
 class _WeightReads(TorchDispatchMode):
@@ -108,23 +109,21 @@ def _derived_weights(module: torch.nn.Module) -> list[torch.Tensor]:
     return [t for m in module.modules() for _, t in getattr(m, "_inference_cache", {}).values()]
 
 
-def chunk_weight_bytes(policy: DiffusionPolicy) -> dict[str, int]:
-    """Weight bytes one batch-1 action chunk of the fast sampler reads, and those of reading every denoiser
-    weight at every step (the naive figure)."""
-    from .deploy.fast import FastSampler
-
+def chunk_weight_bytes(policy: Policy) -> dict[str, int]:
+    """Weight bytes one batch-1 action chunk reads (the encoder, the conditioning of every step once, then
+    each denoiser step), and those of reading every denoiser weight at every step (the naive figure)."""
     c = policy.config
-    sampler = FastSampler(policy)
+    times = policy.sampler.timesteps
     dev = policy.device
     feats = torch.zeros(1, policy.encoder.output_dim * c.n_obs_steps, device=dev)
     pc = torch.zeros(c.n_obs_steps, c.num_points, 6 if c.use_pc_color else 3, device=dev)
     pos = torch.zeros(c.n_obs_steps, c.state_dim, device=dev)
-    films = sampler.film_table(feats)
+    films = policy.model.film_table(times, feats)
     x = torch.zeros(1, c.horizon, c.action_dim, device=dev)
-    steps = len(sampler.timesteps)
+    steps = len(times)
     encoder = weight_bytes_read(policy, lambda: policy.encoder(pc, pos))
-    film = weight_bytes_read(policy, lambda: sampler.film_table(feats))
-    step = weight_bytes_read(policy, lambda: sampler.denoise_step(x, films[0]))
+    film = weight_bytes_read(policy, lambda: policy.model.film_table(times, feats))
+    step = weight_bytes_read(policy, lambda: policy.step(x, films[0]))
     all_weights = sum(p.numel() * p.element_size() for p in policy.model.parameters())
     return {"encoder": encoder, "film_table": film, "per_step": step, "steps": steps,
             "per_chunk": encoder + film + steps * step, "per_chunk_all_weights": encoder + steps * all_weights}

@@ -144,10 +144,10 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
                    episodes: int = 50, envs: int = 2, overrides: list[str] = (), progress: bool = True,
                    steps: int | None = None, spacing: str | None = None) -> dict:
     from .data.replay_buffer import ReplayBuffer
-    from .evaluate import ConstantChunkPolicy, DiffusionChunkPolicy, rollout, wilson_interval
+    from .evaluate import ConstantChunkPolicy, LearnedChunkPolicy, rollout, wilson_interval
     from .fileio import atomic_write_text, package_versions
     from .model_stats import count_params
-    from .policy import DiffusionPolicy
+    from .policies import load_policy
     from .train import load_run_config, train
 
     t0 = time.perf_counter()
@@ -168,9 +168,9 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
     train_done = time.perf_counter()
 
     ckpt = Path(summary["checkpoint"])
-    ema_policy = DiffusionPolicy.from_pretrained(ckpt)
+    ema_policy = load_policy(ckpt)
     say(f"evaluating the EMA policy on {episodes} episodes ({envs} environment processes)")
-    result, frames = rollout(DiffusionChunkPolicy(ema_policy), task, episodes, envs=envs, seed=seed + 1000,
+    result, frames = rollout(LearnedChunkPolicy(ema_policy), task, episodes, envs=envs, seed=seed + 1000,
                              num_points=run.policy.num_points, progress=progress, video_episodes=1)
     media = episode_media(frames[0], result.per_episode[0], out)
     buffer = ReplayBuffer.load(run.data, keys=["action"])

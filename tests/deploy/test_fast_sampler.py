@@ -113,7 +113,7 @@ def test_fast_sampler_honours_every_step_count_and_spacing(steps, spacing):
     obs, noise = _obs_noise()
     eager = policy.predict_action_chunk(obs, noise=noise)
     torch.testing.assert_close(sampler.predict_action_chunk(obs, noise=noise), eager, atol=1e-4, rtol=0)
-    assert len(sampler.timesteps) == steps
+    assert len(sampler.policy.sampler.timesteps) == steps
 
 
 def test_step_count_and_spacing_change_the_actions():

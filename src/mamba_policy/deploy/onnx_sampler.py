@@ -21,7 +21,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from .fast import Backend
+from .backend import Backend
 
 OPSET = 17
 

@@ -27,7 +27,7 @@ import os
 import sys
 from pathlib import Path
 
-from .fast import check_precision
+from .backend import check_precision
 from .onnx_sampler import ExportedStepSampler
 
 

@@ -62,13 +62,13 @@ def _run(args: argparse.Namespace) -> int:
 
     import torch
 
-    from ..policy import DiffusionPolicy
+    from ..policies import load_policy
     from .server import PolicyServer, PolicyService
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     if args.threads:
         torch.set_num_threads(args.threads)
-    policy = DiffusionPolicy.from_pretrained(args.checkpoint).set_sampling(args.steps, args.spacing)
+    policy = load_policy(args.checkpoint).set_sampling(args.steps, args.spacing)
     meta = json.loads((Path(args.checkpoint) / "config.json").read_text())
     control_hz = args.control_hz if args.control_hz is not None else meta.get("control_hz")
     token = args.token or os.environ.get("MAMBA_POLICY_TOKEN") or None

@@ -10,6 +10,7 @@ from typing import Optional
 from omegaconf import OmegaConf
 
 from ..config import PolicyConfig, load_policy_config, load_preset
+from ..policies import check_policy_config
 from .budget import BUDGET_CLOCKS
 
 
@@ -113,8 +114,6 @@ def check_train_config(cfg: TrainConfig) -> None:
 
 def check_run_config(run: "RunConfig") -> None:
     """Both halves of a run, checked before it does anything."""
-    from ..policy import check_policy_config
-
     check_train_config(run.train)
     check_policy_config(run.policy)
 
