@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "mamba_policy.collect",
     "mamba_policy.expert",
     "mamba_policy.show",
+    "mamba_policy.viz.cli",
     "mamba_policy.real.cli",
     "mamba_policy.train",
     "mamba_policy.train.distill",

@@ -127,6 +127,7 @@ class RunnerConfig:
     start_frame_timeout: float = 2.0  # start(): how long to wait for a usable (fresh, finite) frame
     max_open_loop: float = 2.0       # seconds of actions a chunk may queue ahead: a long chunk, then silence,
                                      # never runs the robot open loop for longer than this
+    telemetry: Any = None            # hooks on_start/on_tick/on_chunk/on_end (mamba_policy.viz.telemetry.Telemetry)
 
     def __post_init__(self) -> None:
         if self.join not in ("ensemble", "crossfade"):
@@ -280,6 +281,8 @@ class Runner:
         if self.safety.counts["clock_fault"] > faults:
             raise StartError("the clock stepped backwards or read NaN while starting: the robot was not armed")
         self.safety.arm()
+        if c.telemetry is not None:
+            c.telemetry.on_start(self, info)
         return info
 
     # ------------------------------------------------------------------ one tick
@@ -310,6 +313,8 @@ class Runner:
             for t in [t for t in self.executed if t <= tick - self.n_obs_steps]:
                 del self.executed[t]
         self.stats[outcome] += 1
+        if self.config.telemetry is not None:
+            self.config.telemetry.on_tick(self, tick, outcome)
         return outcome
 
     def _link(self, tick: int) -> bool:
@@ -394,8 +399,12 @@ class Runner:
                 log.warning("refused a reply to request %s: %s", rid, why)
                 continue
             rtt = reply.get("rtt_s")
-            self._record_rtt(rtt if isinstance(rtt, float) and math.isfinite(rtt) and rtt >= 0 else now - sent_at)
+            rtt = rtt if isinstance(rtt, float) and math.isfinite(rtt) and rtt >= 0 else now - sent_at
+            self._record_rtt(rtt)
+            before = self.queue  # _merge makes a new queue: this is the plan the chunk replaces
             self._merge(actions, step, tick)
+            if self.config.telemetry is not None:
+                self.config.telemetry.on_chunk(self, step, tick, actions, rtt, before)
         if self._outstanding is not None and now - self._outstanding[1] > self.config.request_timeout:
             self.stats["timeouts"] += 1
             self._outstanding = None  # its reply, if it ever comes, is stale
@@ -510,6 +519,8 @@ class Runner:
                 self.safety.hold(ended)
             finally:
                 self.safety.stop(ended, kind)
+                if self.config.telemetry is not None:  # after the stop, so the log ends with it
+                    self.config.telemetry.on_end(self)
 
     def close(self) -> None:
         """Stop the robot, end the watchdog thread and close the connection."""

@@ -48,8 +48,20 @@ def read_recording(path: str | os.PathLike, timeline: str = "tick") -> dict[str,
         names = [n for n in batch.schema.names if n != "rerun.controls.RowId"]
         entity = out[chunk.entity_path]
         entity.path = chunk.entity_path
-        rows = [dict(zip(names, values)) for values in zip(*(batch.column(n).to_pylist() for n in names))]
+        rows = [dict(zip(names, values)) for values in zip(*(_values(batch.column(n)) for n in names))]
         (entity.static if chunk.is_static else entity.rows).extend(rows)
     for entity in out.values():
         entity.rows.sort(key=lambda r: (r.get(timeline) is None, r.get(timeline) or 0))
     return dict(out)
+
+
+def _values(column: Any) -> list[Any]:
+    """A column as Python values; durations (the ``time`` timeline) as float seconds, timestamps
+    (``log_time``) as integer nanoseconds, which datetime cannot hold."""
+    import pyarrow as pa
+
+    if pa.types.is_duration(column.type):
+        return [None if v is None else v / 1e9 for v in column.cast(pa.int64()).to_pylist()]
+    if pa.types.is_timestamp(column.type):
+        return column.cast(pa.int64()).to_pylist()
+    return column.to_pylist()
