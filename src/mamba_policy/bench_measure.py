@@ -6,30 +6,23 @@
 
 from __future__ import annotations
 
-import platform
 import statistics
 import time
 
 import torch
 
 from .allocator import honest_rss
+from .machine import cpu_name, machine_facts, matmul_gflops
+from .machine import sync as _sync
+from .train import make_ema, make_optimizer
 
 DEFAULT_POLICIES = ("mamba_policy", "mamba_policy_released", "dp3", "simple_dp3")
+# cpu_name, machine_facts and matmul_gflops live in the leaf module machine.py; named here for the bench
+__all__ = ["DEFAULT_POLICIES", "TrainStep", "action_error", "chunk_runner", "chunk_timer", "cpu_name",
+           "fast_backends", "machine_facts", "matmul_gflops", "read_bandwidth_gbs", "reduced_precision_modes"]
 
 
 # ------------------------------------------------------------------------------------------------ limits
-
-
-def matmul_gflops(n: int = 2048, repeats: int = 5, device: str = "cpu") -> float:
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
-    times = []
-    for _ in range(repeats + 1):
-        _sync(device)
-        t0 = time.perf_counter()
-        a @ b
-        _sync(device)
-        times.append(time.perf_counter() - t0)
-    return 2 * n**3 / min(times[1:]) / 1e9  # the best repeat: a limit, not a typical speed
 
 
 def read_bandwidth_gbs(nbytes: int, repeats: int = 5, device: str = "cpu", buf: torch.Tensor | None = None) -> float:
@@ -57,39 +50,6 @@ def _paired(times_ms: list[float], floors_ms: list[float]) -> tuple[float, float
     return statistics.median(floors_ms), statistics.median(t / f for t, f in zip(times_ms, floors_ms))
 
 
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def machine_facts(device="cpu") -> dict:
-    """What a run's times depend on, saved beside them: the same CPU name can hide chips of different speed
-    (with and without AMX, say), so the fp32 matmul rate on the run's own threads goes with it."""
-    device = str(device)
-    facts = {"device": torch.cuda.get_device_name() if device.startswith("cuda") else cpu_name(),
-             "torch": torch.__version__, "threads": torch.get_num_threads()}
-    if not device.startswith("cuda"):
-        facts["cpu_capability"] = torch.backends.cpu.get_cpu_capability()
-        try:
-            flags = next((line for line in open("/proc/cpuinfo") if line.startswith("flags")), "").split()
-            facts["amx"] = "amx_tile" in flags
-        except OSError:
-            pass
-    facts["fp32_matmul_gflops"] = round(matmul_gflops(1024, 5, device), 1)
-    return facts
-
-
-def _sync(device) -> None:
-    if str(device).startswith("cuda"):
-        torch.cuda.synchronize()
-
-
 # ------------------------------------------------------------------------------------------------ memory
 
 
@@ -115,11 +75,11 @@ def _rss_mb(field: str) -> float:
 
 def _make(preset: str, task: str, points: int, device: str, overrides=()):
     from .config import load_policy_config
-    from .policy import DiffusionPolicy
+    from .policies import make_policy
 
     cfg = load_policy_config(preset, [f"num_points={points}", *overrides], task=task)
     torch.manual_seed(0)
-    policy = DiffusionPolicy(cfg)
+    policy = make_policy(cfg)
     g = torch.Generator().manual_seed(0)
     policy.normalizer.fit({"point_cloud": torch.rand(1000, 3, generator=g), "agent_pos": torch.rand(1000, cfg.state_dim, generator=g),
                            "action": torch.rand(1000, cfg.action_dim, generator=g) * 2 - 1})
@@ -137,8 +97,6 @@ class TrainStep:
     """One optimizer step as in training: forward, backward, AdamW, EMA — each part timed."""
 
     def __init__(self, policy, batch: int, device: str) -> None:
-        from .train import make_ema, make_optimizer
-
         self.policy, self.device = policy.train(), device
         self.batch = _batch(policy.config, batch, device)
         self.opt = make_optimizer(policy.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)

@@ -172,7 +172,7 @@ def test_a_file_size_limit_before_the_first_checkpoint_leaves_no_half_written_ru
 def test_a_refused_log_line_is_taken_back_whole(tmp_path):
     from mamba_policy.fileio import WriteFailed
     from mamba_policy.layout import RunLayout
-    from mamba_policy.train.loop import _Logger
+    from mamba_policy.train.rundir import RunLog as _Logger
 
     layout = RunLayout(tmp_path)
     logger = _Logger(layout, True)
@@ -181,7 +181,7 @@ def test_a_refused_log_line_is_taken_back_whole(tmp_path):
     code = ("import resource, sys\n"
             f"sys.path.insert(0, {str(ROOT / 'src')!r})\n"
             "from mamba_policy.layout import RunLayout\n"
-            "from mamba_policy.train.loop import _Logger\n"
+            "from mamba_policy.train.rundir import RunLog as _Logger\n"
             f"logger = _Logger(RunLayout({str(tmp_path)!r}), True)\n"
             f"resource.setrlimit(resource.RLIMIT_FSIZE, ({size + 20}, {size + 20}))\n"
             "try:\n    logger.log(2, loss=0.25, note='x' * 200)\nexcept OSError as err:\n    print(type(err).__name__, err)\n")

@@ -9,9 +9,9 @@ the teacher takes one DDIM step to the previous grid point with the update it is
 (:meth:`DiffusionPolicy.ddim_update`). The student's consistency output f = c_skip(t)·x_t + c_out(t)·x̂0
 at the start is pulled (MSE) towards the target's at the end, where c_skip(0) = 1 makes f the identity.
 
-The run directory, log, resume and checkpoints are those of ``train`` (:class:`RunLayout`, its logger and
-:mod:`.state`); the result, ``checkpoints/last``, is an ordinary checkpoint (the target's weights) whose
-config samples with ``sampler="lcm"`` at ``--steps`` steps.
+:class:`Distiller` is training's :class:`~.loop.Trainer` with the loss and the policies replaced: the run
+directory, log, resume and checkpoints are those of ``train``; the result, ``checkpoints/last``, is an
+ordinary checkpoint (the target's weights) whose config samples with ``sampler="lcm"`` at ``--steps`` steps.
 """
 
 from __future__ import annotations
@@ -21,7 +21,6 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,13 +31,13 @@ import torch.nn.functional as F
 from omegaconf import OmegaConf
 
 from ..config import PolicyConfig
-from ..fileio import atomic_write_text, check_writable, recover_leftovers
 from ..layout import RunLayout
+from ..policies import load_policy, make_policy
 from ..sampling import consistency_scalings
+from .cli import add_run_options, print_summary, resume_run, settings_after_options, start_run
 from .config import LR_SCHEDULERS, default_data_path
-from .loop import (RunClock, _Logger, checkpoint_due, guarded_run, log_step, make_ema,
-                   make_optimizer, record_eval, run_lock, sr_k, start_fresh, trim_log)
-from .state import Progress, load_training_state, save_checkpoint
+from .loop import OneProcess, Trainer, make_ema, sr_k
+from .rundir import guarded_run
 
 
 @dataclass
@@ -185,7 +184,6 @@ def teacher_data(teacher_ckpt: Path, task: str, num_points: int) -> Path:
 def make_run(teacher_ckpt: str | os.PathLike, steps: int = 1, overrides: list[str] = (),
              data: str | None = None) -> DistillRun:
     from ..deploy.server import checkpoint_sha256
-    from ..policy import DiffusionPolicy
 
     bad = [o for o in overrides if "=" not in o]
     if bad:
@@ -196,7 +194,7 @@ def make_run(teacher_ckpt: str | os.PathLike, steps: int = 1, overrides: list[st
     except Exception as err:  # omegaconf's own error types
         raise ValueError(f"invalid distillation setting: {' '.join(str(err).split())}") from None
     check_distill_config(cfg)
-    teacher = DiffusionPolicy.from_pretrained(teacher_ckpt)
+    teacher = load_policy(teacher_ckpt)
     c = teacher.config
     if c.task is None:
         raise ValueError(f"{teacher_ckpt} does not say which task it was trained on")
@@ -219,127 +217,86 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
 
     Locked and failing like ``train``: one job per run directory; a refused write keeps the last checkpoint."""
     check_distill_config(run.distill)
-    return guarded_run(Path(run_dir), resume, lambda: _distill(run, Path(run_dir), resume, stop_after_epochs),
-                       "distill")
+    distiller = Distiller(run, Path(run_dir), resume, stop_after_epochs)
+    return guarded_run(Path(run_dir), resume, distiller.fit, "distill")
 
 
-def _distill(run: DistillRun, run_dir: Path, resume: bool, stop_after_epochs: int | None) -> dict:
-    from diffusers.optimization import get_scheduler
-    from tqdm.auto import tqdm
+class Distiller(Trainer):
+    """Consistency distillation as a :class:`~.loop.Trainer`: the run directory, epochs, schedule,
+    checkpoints, evaluations and resume are training's. What differs: the data is checked against the
+    teacher, the trained policy (the student) and the saved one (the target, the student's EMA) start as
+    copies of the teacher, the loss is :func:`consistency_loss`, each step clips the gradients and moves the
+    target, and the summary names the teacher."""
 
-    from ..allocator import keep_freed_memory
-    from ..data.dataset import WindowSpec, make_datasets
-    from ..deploy.server import checkpoint_sha256
-    from ..policy import DiffusionPolicy
+    command, verb, log_digits = "distill", "distil", 5
 
-    t_start = time.perf_counter()
-    cfg, sc = run.distill, run.student
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    keep_freed_memory()
-    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    run_dir = Path(run_dir)
-    layout = RunLayout(run_dir)
-    if checkpoint_sha256(run.teacher) != run.teacher_sha256:
-        raise ValueError(f"the teacher {run.teacher} changed since this run started (its sha256 differs)")
-    teacher = DiffusionPolicy.from_pretrained(run.teacher, map_location=device).eval().requires_grad_(False)
-    train_set, _ = make_datasets(run.data, WindowSpec(sc.horizon, sc.n_obs_steps, sc.n_action_steps),
-                                 cfg.val_ratio, cfg.max_train_episodes, sc.use_pc_color)
-    shapes = train_set.shapes
-    if shapes["agent_pos"] != (sc.state_dim,) or shapes["action"] != (sc.action_dim,):
-        raise ValueError(f"{run.data}: state/action sizes {shapes['agent_pos']}/{shapes['action']} do not match "
-                         f"the teacher's ({sc.state_dim}/{sc.action_dim})")
-    points = shapes["point_cloud"][0]
-    if points != sc.num_points:
-        raise ValueError(f"{run.data}: clouds have {points} points but the teacher {run.teacher} takes "
-                         f"{sc.num_points}")
-    n_windows = len(train_set)
-    total_steps = math.ceil(n_windows / cfg.batch_size) * cfg.epochs
-    if cfg.max_steps is not None:
-        total_steps = min(total_steps, cfg.max_steps)
-    if total_steps <= 0:
-        raise ValueError(f"{run.data}: no training windows ({n_windows}), nothing to distil on")
-    start_fresh(layout, run, resume)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    if not resume:
-        atomic_write_text(layout.run_spec, json.dumps(dataclasses.asdict(run), indent=2))
-    say = (lambda *a: print(*a, flush=True))
+    def __init__(self, run: DistillRun, run_dir: Path, resume: bool = False,
+                 stop_after_epochs: int | None = None) -> None:
+        super().__init__(run, run.distill, run.student, run_dir, resume, stop_after_epochs)
 
-    torch.manual_seed(cfg.seed)
-    student = DiffusionPolicy(sc, teacher.normalizer).to(device)
-    student.load_state_dict(teacher.state_dict())
-    student.encoder.requires_grad_(False)  # frozen: the condition is the teacher's
-    target = DiffusionPolicy(sc, teacher.normalizer).to(device).eval().requires_grad_(False)
-    target.load_state_dict(teacher.state_dict())
-    trained = [p for p in student.parameters() if p.requires_grad]
-    optimizer = make_optimizer(trained, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps,
-                               weight_decay=cfg.weight_decay)
-    scheduler = get_scheduler(cfg.lr_scheduler, optimizer, num_warmup_steps=cfg.warmup_steps,
-                              num_training_steps=total_steps)
-    # a constant decay from the first step (update_after_step=-1 skips EMAModel's copy-at-step-1 rule)
-    ema = make_ema(student.parameters(), decay=cfg.ema_decay, min_decay=cfg.ema_decay, update_after_step=-1,
-                   use_ema_warmup=False)
-    progress = Progress()
-    if resume:
-        progress = load_training_state(layout.last, student, optimizer, scheduler, ema)
-        ema.copy_to(target.parameters())
-        trim_log(layout.log, progress.step)
-        say(f"resumed {run_dir} at epoch {progress.epoch}, step {progress.step}")
-    logger = _Logger(layout, True)
+    def processes(self) -> OneProcess:
+        """One process, on the GPU when there is one (distillation does not run under accelerate)."""
+        return OneProcess(torch.device("cuda" if torch.cuda.is_available() else "cpu"))
 
-    def evaluate_now(epoch: int) -> bool:
-        from ..evaluate import DiffusionChunkPolicy, rollout
+    def load_data(self) -> None:
+        """The teacher (frozen; refused when its checkpoint changed since the run started) and its
+        demonstrations, which must have the teacher's sizes."""
+        from ..deploy.server import checkpoint_sha256
 
-        res, _ = rollout(DiffusionChunkPolicy(target), run.task, cfg.eval_episodes, envs=cfg.eval_envs,
-                         seed=cfg.eval_seed, num_points=sc.num_points, progress=False)
-        return record_eval(progress, logger, say, epoch, res)
+        run, sc = self.run, self.policy_config
+        if checkpoint_sha256(run.teacher) != run.teacher_sha256:
+            raise ValueError(f"the teacher {run.teacher} changed since this run started (its sha256 differs)")
+        self.teacher = load_policy(run.teacher, map_location=self.acc.device).eval().requires_grad_(False)
+        self.data_path = Path(run.data)
+        self.train_set, _ = self.open_datasets(run.data)
+        shapes = self.train_set.shapes
+        if shapes["agent_pos"] != (sc.state_dim,) or shapes["action"] != (sc.action_dim,):
+            raise ValueError(f"{run.data}: state/action sizes {shapes['agent_pos']}/{shapes['action']} do not "
+                             f"match the teacher's ({sc.state_dim}/{sc.action_dim})")
+        points = shapes["point_cloud"][0]
+        if points != sc.num_points:
+            raise ValueError(f"{run.data}: clouds have {points} points but the teacher {run.teacher} takes "
+                             f"{sc.num_points}")
 
-    bar = tqdm(total=total_steps, initial=progress.step, desc=f"distill {sc.name} on {run.task}",
-               disable=not cfg.progress, dynamic_ncols=True)
-    clock = RunClock(progress)
-    done = progress.step >= total_steps
-    while not done and progress.epoch < cfg.epochs:
-        epoch = progress.epoch
-        order = clock.start_epoch(cfg.seed, epoch, n_windows)
-        student.train()
-        for start in range(0, n_windows, cfg.batch_size):
-            batch = train_set.get_batch(order[start:start + cfg.batch_size])
-            if device.type != "cpu":
-                batch = {k: v.to(device, non_blocking=True) for k, v in batch.items()}
-            loss = consistency_loss(student, target, teacher, batch, cfg.grid_steps)
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_(trained, cfg.grad_clip)
-            optimizer.step()
-            scheduler.step()
-            optimizer.zero_grad(set_to_none=True)
-            ema.step(student.parameters())
-            ema.copy_to(target.parameters())
-            progress.step += 1
-            bar.update(1)
-            if progress.step % cfg.log_every == 0 or progress.step == total_steps:
-                log_step(bar, logger, progress, epoch, clock.rate(progress), scheduler, loss, digits=5,
-                         grad_norm=float(grad_norm))
-            if progress.step >= total_steps:
-                done = True
-                break
-        stopping, final, eval_due = clock.end_epoch(cfg, progress, stop_after_epochs, done)
-        epoch = progress.epoch
-        improved = eval_due and evaluate_now(epoch)
-        if checkpoint_due(cfg, epoch, final, improved):
-            save_checkpoint(layout.last, student, target, optimizer, scheduler, ema, progress, with_state=True)
-            if improved or not cfg.eval_every:
-                save_checkpoint(layout.best, student, target, optimizer, scheduler, ema, progress, with_state=False)
-        if stopping:
-            break
-    bar.close()
-    logger.close()
-    summary = {"run_dir": str(run_dir), "teacher": run.teacher, "steps": progress.step, "epochs": progress.epoch,
-               "sampling_steps": sc.num_inference_steps, "eval_history": progress.eval_history,
-               **{f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)},
-               "train_seconds": progress.train_seconds, "wall_seconds": time.perf_counter() - t_start,
-               "checkpoint": str(layout.last) if layout.last.is_dir() else None}
-    atomic_write_text(layout.summary, json.dumps(summary, indent=2))
-    return summary
+    def build_policies(self) -> None:
+        """The student (trained, its encoder frozen: the condition is the teacher's) and the target, both
+        copies of the teacher."""
+        device, sc, teacher = self.acc.device, self.policy_config, self.teacher
+        self.policy = make_policy(sc, teacher.normalizer).to(device)
+        self.policy.load_state_dict(teacher.state_dict())
+        self.policy.encoder.requires_grad_(False)
+        self.ema_policy = make_policy(sc, teacher.normalizer).to(device).eval().requires_grad_(False)
+        self.ema_policy.load_state_dict(teacher.state_dict())
+
+    def trained_parameters(self) -> list:
+        return [p for p in self.policy.parameters() if p.requires_grad]
+
+    def new_ema(self):
+        """A constant decay from the first step (update_after_step=-1 skips EMAModel's copy-at-step-1 rule)."""
+        decay = self.cfg.ema_decay
+        return make_ema(self.policy.parameters(), decay=decay, min_decay=decay, update_after_step=-1,
+                        use_ema_warmup=False)
+
+    def describe(self) -> str:
+        return f"distill {self.policy_config.name} on {self.run.task}"
+
+    def loss(self, batch: dict) -> torch.Tensor:
+        return consistency_loss(self.policy, self.ema_policy, self.teacher, batch, self.cfg.grid_steps)
+
+    def optimizer_step(self) -> dict:
+        """Clip the gradients, step, and move the target to the EMA; the log adds the gradient norm."""
+        grad_norm = torch.nn.utils.clip_grad_norm_(self.trained, self.cfg.grad_clip)
+        super().optimizer_step()
+        self.ema.copy_to(self.ema_policy.parameters())
+        return {"grad_norm": grad_norm}
+
+    def summary(self) -> dict:
+        p = self.progress
+        return {"run_dir": str(self.run_dir), "teacher": self.run.teacher, "steps": p.step, "epochs": p.epoch,
+                "sampling_steps": self.policy_config.num_inference_steps, "eval_history": p.eval_history,
+                **{f"SR_{k}": sr_k(p.eval_history, k) for k in (1, 3, 5)},
+                "train_seconds": p.train_seconds, "wall_seconds": time.perf_counter() - self.t_start,
+                "checkpoint": str(self.layout.last) if self.layout.last.is_dir() else None}
 
 
 # ------------------------------------------------------------------------------------------------ the command
@@ -347,37 +304,15 @@ def _distill(run: DistillRun, run_dir: Path, resume: bool, stop_after_epochs: in
 
 def _run(args: argparse.Namespace) -> int:
     if args.resume:
-        run_dir = Path(args.resume)
-        layout = RunLayout(run_dir)
-        if not layout.run_spec.is_file():
-            raise FileNotFoundError(f"{run_dir} is not a run directory (no {RunLayout.RUN_SPEC})")
-        with run_lock(run_dir, "run directory"):  # the run may still be going in another process
-            try:
-                run = run_from_dict(json.loads(layout.run_spec.read_text()))
-            except (json.JSONDecodeError, UnicodeDecodeError, KeyError, TypeError) as err:
-                raise ValueError(f"{layout.run_spec} is damaged: {' '.join(str(err).split())[:300]}") from None
-            except Exception as err:
-                if type(err).__module__.startswith("omegaconf"):
-                    raise ValueError(f"{layout.run_spec} is damaged: {' '.join(str(err).split())[:300]}") from None
-                raise
-            recover_leftovers(layout.last)
-            started = layout.state_dir(layout.last).is_dir()
-            if not started:
-                print(f"{run_dir} has no checkpoint yet: starting it from the beginning", file=sys.stderr)
-            summary = distill(run, run_dir, resume=started)
+        summary = resume_run(Path(args.resume), run_from_dict, distill)
     else:
         if not args.teacher:
             raise ValueError("give the teacher checkpoint (or --resume RUN_DIR)")
         run = make_run(args.teacher, args.steps, args.overrides, args.data)
         run_dir = Path(args.out) if args.out else (
             Path("runs") / f"{run.task.replace('/', '_')}_{run.student.name}_lcm{args.steps}_seed{run.distill.seed}")
-        check_writable(run_dir)
-        with run_lock(run_dir):  # held before the check, so two runs into one --out cannot both pass it
-            if RunLayout(run_dir).run_spec.exists():
-                raise ValueError(f"{run_dir} already holds a run; use --resume {run_dir} or another --out")
-            summary = distill(run, run_dir)
-    print(json.dumps({k: v for k, v in summary.items() if k != "eval_history"}, indent=2))
-    return 0
+        summary = start_run(run_dir, run, distill)
+    return print_summary(summary)
 
 
 def add_cli(sub) -> None:
@@ -391,26 +326,8 @@ def add_cli(sub) -> None:
     )
     p.add_argument("teacher", nargs="?", help="the teacher's checkpoint directory, e.g. runs/<run>/checkpoints/last")
     p.add_argument("--steps", type=int, default=1, help="sampling steps of the student, 1 to 10 (default 1)")
-    p.add_argument("--data", help="demonstrations (zarr); default: the teacher run's")
-    p.add_argument("--out", help="run directory (default runs/<task>_<policy>_lcm<steps>_seed<seed>)")
-    p.add_argument("--resume", metavar="RUN_DIR", help="continue a stopped distillation from its last checkpoint")
-    p.add_argument("overrides", nargs="*", metavar="key=value", help="distillation settings")
+    add_run_options(p, data="demonstrations (zarr); default: the teacher run's",
+                    out="run directory (default runs/<task>_<policy>_lcm<steps>_seed<seed>)",
+                    settings="distillation settings")
     p.set_defaults(func=_run)
-    _intermixed(p)
-
-
-def _intermixed(p: argparse.ArgumentParser) -> None:
-    """Let key=value settings follow the options (``distill CKPT --steps 1 max_steps=2000``): argparse's
-    plain parse gives a second positional no chance once options came between them."""
-    plain, busy = p.parse_known_args, []
-
-    def parse_known_args(args=None, namespace=None):
-        if busy:  # parse_known_intermixed_args calls parse_known_args itself
-            return plain(args, namespace)
-        busy.append(True)
-        try:
-            return p.parse_known_intermixed_args(args, namespace)
-        finally:
-            busy.pop()
-
-    p.parse_known_args = parse_known_args
+    settings_after_options(p)

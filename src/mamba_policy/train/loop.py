@@ -9,21 +9,23 @@ epoch boundaries. Runs under ``accelerate launch`` for DDP: each process takes i
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import json
 import math
 import os
 import time
 from pathlib import Path
-from typing import Any, Callable
 
 import numpy as np
 import torch
 
-from ..fileio import WriteFailed, atomic_write_text, check_writable, exclusive, recover_leftovers, write_failure
+from ..allocator import keep_freed_memory
+from ..fileio import atomic_write_text, recover_leftovers
 from ..layout import RunLayout
-from .config import RunConfig, check_run_config, default_data_path
+from ..machine import machine_facts
+from ..policies import make_policy
 from .budget import Budget, TrainClock, minutes_crossed
+from .config import RunConfig, check_run_config, default_data_path
+from .rundir import RunLog, guarded_run, start_fresh, trim_log, write_run_spec
 from .state import Progress, load_training_state, save_checkpoint
 
 
@@ -269,140 +271,6 @@ def final_offline_eval(run: RunConfig, layout: RunLayout, policy, buffer, held_o
             "train_episodes": split["train_episodes"], "control_hz": run.recorded["spec"]["control_hz"]}
 
 
-class _Logger:
-    """``log.jsonl`` (and TensorBoard when installed). A line the disk refuses is taken back whole, so the
-    log never ends in half a line that a resumed run would append after."""
-
-    def __init__(self, layout: RunLayout, enabled: bool) -> None:
-        self.enabled = enabled
-        self.path = layout.log
-        self.tb = None
-        self.fd = None
-        if enabled:
-            self.fd = os.open(layout.log, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-            try:
-                from torch.utils.tensorboard import SummaryWriter
-
-                self.tb = SummaryWriter(str(layout.tensorboard))
-            except Exception:  # tensorboard missing: JSONL still records everything
-                self.tb = None
-
-    def log(self, step: int, **values: Any) -> None:
-        if not self.enabled:
-            return
-        line = (json.dumps({"step": step, "time": time.time(), **values}) + "\n").encode()
-        size = os.fstat(self.fd).st_size
-        try:
-            view = memoryview(line)
-            while view:
-                view = view[os.write(self.fd, view):]
-        except OSError as err:
-            os.ftruncate(self.fd, size)
-            reason = write_failure(err)
-            if reason:
-                raise WriteFailed(f"writing {self.path} failed: {reason}") from None
-            raise
-        if self.tb is not None:
-            for k, v in values.items():
-                if isinstance(v, (int, float)) and not isinstance(v, bool):
-                    self.tb.add_scalar(k, v, step)
-
-    def close(self) -> None:
-        if self.fd is not None:
-            os.close(self.fd)
-            self.fd = None
-        if self.tb is not None:
-            tb, self.tb = self.tb, None
-            tb.close()
-
-
-def trim_log(path: Path, step: int) -> None:
-    """Drop what a stopped run logged after its last checkpoint (and any unreadable line): the resumed run
-    logs those steps again."""
-    if not path.is_file():
-        return
-    kept, dropped = [], False
-    for line in path.read_text(errors="replace").splitlines():
-        try:
-            ok = json.loads(line)["step"] <= step
-        except (ValueError, TypeError, KeyError):
-            ok = False
-        kept.append(line) if ok else None
-        dropped = dropped or not ok
-    if dropped:
-        atomic_write_text(path, "".join(f"{ln}\n" for ln in kept))
-
-
-def _is_main_rank() -> bool:
-    """Whether this process is the one that writes (rank 0 under ``accelerate launch``, or alone)."""
-    return os.environ.get("RANK", "0") in ("", "0")
-
-
-def run_lock(run_dir: Path, what: str = "--out", reentrant: bool = False):
-    """The run directory's lock, taken by the process that writes (the others of an ``accelerate launch``
-    write nothing, and wait for it at the process group's start)."""
-    if not _is_main_rank():
-        return contextlib.nullcontext()
-    return exclusive(Path(run_dir), what, reentrant=reentrant)
-
-
-def _same_spec(layout: RunLayout, run) -> bool:
-    try:
-        return json.loads(layout.run_spec.read_text()) == json.loads(json.dumps(dataclasses.asdict(run)))
-    except (OSError, ValueError):
-        return False
-
-
-def start_fresh(layout: RunLayout, run, resume: bool) -> None:
-    """A new run never lands on another: a directory holding a run is refused, except the same run killed
-    before its first checkpoint, whose leftovers (log, TensorBoard files) are cleared to start it over."""
-    import shutil
-
-    if resume or not layout.run_spec.exists():
-        return
-    if layout.last_state.is_file() or not _same_spec(layout, run):
-        raise ValueError(f"{layout.root} already holds a run; use --resume {layout.root} or another --out")
-    for path in (layout.log, layout.summary):
-        path.unlink(missing_ok=True)
-    for path in (layout.tensorboard, layout.checkpoints):
-        shutil.rmtree(path, ignore_errors=True)
-
-
-def failed_write(err: BaseException, layout: RunLayout, ours: bool, created: bool, command: str = "train"
-                 ) -> OSError | None:
-    """A write the disk refused, as one error that says what is kept and how to go on. Before the first
-    checkpoint a new run's files (``ours``: the directory held no run when it started) are taken away, and
-    the directory if the run made it; a run started over by ``--resume`` keeps its run.json. None: not a
-    failed write."""
-    import shutil
-
-    if isinstance(err, WriteFailed):
-        what = str(err)
-    elif write_failure(err):
-        what = f"writing in {layout.root} failed: {write_failure(err)}"
-    else:
-        return None
-    if layout.last_state.is_file():
-        try:
-            step = f" (step {json.loads(layout.last_state.read_text())['progress']['step']})"
-        except (OSError, ValueError, KeyError, TypeError):
-            step = ""
-        return WriteFailed(f"{what}; the last checkpoint {layout.last}{step} is kept: free space and continue "
-                           f"with `mamba-policy {command} --resume {layout.root}`")
-    if not ours:
-        return WriteFailed(f"{what}; {layout.root} has no checkpoint yet: free space and start it again with "
-                           f"`mamba-policy {command} --resume {layout.root}`")
-    for path in (layout.run_spec, layout.log, layout.summary):
-        path.unlink(missing_ok=True)
-    for path in (layout.tensorboard, layout.checkpoints):
-        shutil.rmtree(path, ignore_errors=True)
-    if created:
-        try:
-            layout.root.rmdir()
-        except OSError:
-            pass
-    return WriteFailed(f"{what}; nothing of the run is left in {layout.root}: free space and start it again")
-
 
 # ------------------------------------------------------------------------------------------------ the loop
 
@@ -414,216 +282,328 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     The run directory is locked for the whole run (a second job into it is refused, naming this one's pid);
     a write the disk refuses ends it with the last checkpoint kept, resumable."""
     check_run_config(run)
-    return guarded_run(Path(run_dir), resume, lambda: _train(run, Path(run_dir), resume, stop_after_epochs))
+    trainer = Trainer(run, run.train, run.policy, Path(run_dir), resume, stop_after_epochs)
+    return guarded_run(Path(run_dir), resume, trainer.fit)
 
 
-def guarded_run(run_dir: Path, resume: bool, body: Callable[[], dict], command: str = "train") -> dict:
-    """``body()`` as one job of a run directory: under its lock, and a write the disk refuses ends it with
-    the last checkpoint kept (``failed_write``), shared by ``train`` and ``distill``."""
-    check_writable(run_dir)
-    main = _is_main_rank()
-    with run_lock(run_dir, reentrant=True):
-        created = not run_dir.exists()
-        ours = not resume and not RunLayout(run_dir).run_spec.exists()
-        try:
-            return body()
-        except Exception as err:
-            failed = failed_write(err, RunLayout(run_dir), ours, created, command) if main else None
-            if failed is None:
-                raise
-            raise failed from None
+class OneProcess:
+    """What :class:`Trainer` asks of accelerate's ``Accelerator``, for a job that runs in one process."""
+
+    num_processes, process_index, is_main_process = 1, 0, True
+
+    def __init__(self, device: torch.device) -> None:
+        self.device = torch.device(device)
+
+    def wait_for_everyone(self) -> None:
+        """Nothing to wait for: there is no other process."""
 
 
-def _train(run: RunConfig, run_dir: Path, resume: bool, stop_after_epochs: int | None) -> dict:
-    from accelerate import Accelerator, DistributedDataParallelKwargs
-    from diffusers.optimization import get_scheduler
-    from tqdm.auto import tqdm
+class Trainer:
+    """One job in a run directory, read top to bottom in :meth:`fit`: set up (processes, data, run directory,
+    policies, optimizer, EMA, resume), the epochs (:meth:`run_epoch`, each followed by its evaluation and
+    checkpoint when due), the summary. ``train`` runs it as it is; distillation (:class:`.distill.Distiller`)
+    overrides only what differs: the data and policies it starts from, the loss, the optimizer step, the summary.
 
-    from ..allocator import keep_freed_memory
-    from ..data.dataset import WindowSpec, make_datasets
-    from ..policy import DiffusionPolicy
+    ``policy`` is the trained policy; ``ema_policy`` (None without EMA) holds the EMA weights, which are what
+    is evaluated and saved (:attr:`saved`). ``cfg`` is the optimisation settings (``run.train``, or
+    ``run.distill``: settings the latter lacks, such as ``grad_accum``, take their neutral values).
+    """
 
-    t_start = time.perf_counter()
-    cfg = run.train
-    for ckpt in (RunLayout(run_dir).last, RunLayout(run_dir).best):
-        recover_leftovers(ckpt)  # a kill between the two renames of a checkpoint swap
-    if resume:
-        data = data_path_of(run)
-        if not data.exists():
-            raise FileNotFoundError(f"the run's demonstrations {data} are gone (moved or deleted); resuming "
-                                    f"needs the same data: put them back or edit 'data' in {RunLayout(run_dir).run_spec}")
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    keep_freed_memory()  # no page faults on every step's activations (allocator.py)
-    # At sequence length 1 a scan never uses its decay A (the state starts at zero), so the mid blocks'
-    # A_log get no gradient; DDP must be told that some parameters may be unused.
-    acc = Accelerator(cpu=not torch.cuda.is_available(),
-                      kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
-    main = acc.is_main_process
-    run_dir = Path(run_dir)
-    layout = RunLayout(run_dir)
-    say = (lambda *a: print(*a, flush=True)) if main else (lambda *a: None)
+    command = "train"  # in messages and in the commands they suggest
+    verb = "train"  # "nothing to <verb> on"
+    log_digits = 4  # of the loss in the progress bar
 
-    data_path = ensure_demos(run, say) if main else None
-    acc.wait_for_everyone()
-    data_path = data_path or data_path_of(run)
-    camera = dataset_camera(data_path)  # real data: the checkpoint records the camera its clouds came from
-    pc = run.policy
-    train_set, val_set = make_datasets(data_path, WindowSpec(pc.horizon, pc.n_obs_steps, pc.n_action_steps),
-                                       cfg.val_ratio, cfg.max_train_episodes, pc.use_pc_color)
-    check_demos_match(train_set, run, data_path)
-    recorded = run.task is None  # no simulator: evaluated offline on held-out episodes
-    held_out: list[int] = []
-    if recorded:
-        held_out = [] if val_set is None else [int(e) for e in val_set.episodes]
-        camera = recorded_setup(run, data_path, [int(e) for e in train_set.episodes], held_out, resume)
-    normalizer_data = train_set.normalizer_data()  # refuses outliers, before anything is written
-    if main:
-        start_fresh(layout, run, resume)
-    if main:  # only now: a refused run leaves no directory behind
-        run_dir.mkdir(parents=True, exist_ok=True)
-    if main and not resume:
-        atomic_write_text(layout.run_spec, json.dumps(dataclasses.asdict(run), indent=2))
+    def __init__(self, run, cfg, policy_config, run_dir: Path, resume: bool = False,
+                 stop_after_epochs: int | None = None) -> None:
+        self.run, self.cfg, self.policy_config = run, cfg, policy_config
+        self.run_dir, self.layout = Path(run_dir), RunLayout(run_dir)
+        self.resume, self.stop_after_epochs = resume, stop_after_epochs
+        self.grad_accum = getattr(cfg, "grad_accum", 1)
+        self.camera: dict = {}  # what each checkpoint's config.json adds (the dataset's camera)
+        self.recorded, self.held_out = False, []  # a recorded dataset: evaluated offline on held-out episodes
+        self.ema_policy = self.ema = None
 
-    torch.manual_seed(cfg.seed)
-    policy = DiffusionPolicy(pc)
-    policy.normalizer.fit(normalizer_data)
-    policy.to(acc.device)
-    ema_policy = DiffusionPolicy(pc, policy.normalizer) if cfg.use_ema else None
-    if ema_policy is not None:
-        ema_policy.to(acc.device)
-        ema_policy.load_state_dict(policy.state_dict())
-        ema_policy.eval()
-    optimizer = make_optimizer(policy.parameters(), lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps,
-                               weight_decay=cfg.weight_decay)
-    n_windows = len(train_set)
-    per_epoch = math.ceil(n_windows / cfg.batch_size)
-    steps_per_epoch = math.ceil(per_epoch / cfg.grad_accum)
-    total_steps = steps_per_epoch * cfg.epochs
-    if cfg.max_steps is not None:
-        total_steps = min(total_steps, cfg.max_steps)
-    if total_steps <= 0:
-        raise ValueError(f"{data_path}: no training windows ({n_windows}), nothing to train on")
-    scheduler = get_scheduler(cfg.lr_scheduler, optimizer, num_warmup_steps=cfg.warmup_steps,
-                              num_training_steps=total_steps)
-    if cfg.lr_min_ratio > 0:
-        floor = cfg.lr_min_ratio
-        base = scheduler.lr_lambdas[0]
-        scheduler.lr_lambdas[0] = lambda s: max(base(s), floor) if s >= cfg.warmup_steps else base(s)
-    ema = (make_ema(policy.parameters(), decay=cfg.ema_max, min_decay=0.0, update_after_step=0,
-                    use_ema_warmup=True, inv_gamma=cfg.ema_inv_gamma, power=cfg.ema_power)
-           if cfg.use_ema else None)
+    def fit(self) -> dict:
+        """The whole job; returns its summary, which the main process also writes as summary.json."""
+        self.t_start = time.perf_counter()
+        self.start_processes()
+        self.load_data()
+        self.count_steps()  # all checks done: only now is anything written
+        if self.main:
+            start_fresh(self.layout, self.run, self.resume)
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        torch.manual_seed(self.cfg.seed)
+        self.build_policies()
+        if self.main and not self.resume:
+            write_run_spec(self.layout, self.run, self.policy)
+        self.build_optimizer()
+        self.restore()
+        self.logger = RunLog(self.layout, self.main)
+        self.loop()
+        summary = self.summary()
+        if self.main:
+            atomic_write_text(self.layout.summary, json.dumps(summary, indent=2))
+        return summary
 
-    progress = Progress()
-    last_dir, best_dir = layout.last, layout.best
-    if resume:
+    @property
+    def saved(self):
+        """The policy that is evaluated and saved: the EMA copy, or the trained policy without EMA."""
+        return self.policy if self.ema_policy is None else self.ema_policy
+
+    # -------------------------------------------------------------------------------------------- set-up
+
+    def start_processes(self) -> None:
+        """Undo a checkpoint swap a kill interrupted, set the threads and the allocator, start the processes."""
+        for ckpt in (self.layout.last, self.layout.best):
+            recover_leftovers(ckpt)
+        if self.cfg.threads:
+            torch.set_num_threads(self.cfg.threads)
+        keep_freed_memory()  # no page faults on every step's activations (allocator.py)
+        self.acc = self.processes()
+        self.main = self.acc.is_main_process
+        self.say = (lambda *a: print(*a, flush=True)) if self.main else (lambda *a: None)
+
+    def processes(self):
+        """accelerate's: one process alone, or each of an ``accelerate launch`` (DDP)."""
+        from accelerate import Accelerator, DistributedDataParallelKwargs
+
+        # At sequence length 1 a scan never uses its decay A (the state starts at zero), so the mid blocks'
+        # A_log get no gradient; DDP must be told that some parameters may be unused.
+        return Accelerator(cpu=not torch.cuda.is_available(),
+                           kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)])
+
+    def open_datasets(self, path):
+        """The training windows of ``path`` (and the held-out ones), sized by the policy config."""
+        from ..data.dataset import WindowSpec, make_datasets
+
+        pc, cfg = self.policy_config, self.cfg
+        return make_datasets(path, WindowSpec(pc.horizon, pc.n_obs_steps, pc.n_action_steps), cfg.val_ratio,
+                             cfg.max_train_episodes, pc.use_pc_color)
+
+    def load_data(self) -> None:
+        """The demonstrations (collected first when a simulator task has none), checked against the run; a
+        recorded dataset also gives the camera and the held-out episodes it is evaluated on."""
+        run = self.run
+        if self.resume and not data_path_of(run).exists():
+            raise FileNotFoundError(f"the run's demonstrations {data_path_of(run)} are gone (moved or deleted); "
+                                    f"resuming needs the same data: put them back or edit 'data' in "
+                                    f"{self.layout.run_spec}")
+        data_path = ensure_demos(run, self.say) if self.main else None
+        self.acc.wait_for_everyone()
+        self.data_path = data_path or data_path_of(run)
+        self.camera = dataset_camera(self.data_path)  # real data: checkpoints record the camera of its clouds
+        self.train_set, val_set = self.open_datasets(self.data_path)
+        check_demos_match(self.train_set, run, self.data_path)
+        self.recorded = run.task is None
+        if self.recorded:
+            self.held_out = [] if val_set is None else [int(e) for e in val_set.episodes]
+            self.camera = recorded_setup(run, self.data_path, [int(e) for e in self.train_set.episodes],
+                                         self.held_out, self.resume)
+        self.normalizer_data = self.train_set.normalizer_data()  # refuses outliers, before anything is written
+
+    def count_steps(self) -> None:
+        """Windows per epoch and optimizer steps in the run (``max_steps`` caps them)."""
+        cfg = self.cfg
+        self.n_windows = len(self.train_set)
+        per_epoch = math.ceil(self.n_windows / cfg.batch_size)
+        self.total_steps = math.ceil(per_epoch / self.grad_accum) * cfg.epochs
+        if cfg.max_steps is not None:
+            self.total_steps = min(self.total_steps, cfg.max_steps)
+        if self.total_steps <= 0:
+            raise ValueError(f"{self.data_path}: no training windows ({self.n_windows}), nothing to {self.verb} on")
+
+    def build_policies(self) -> None:
+        """The policy with its normalizer fitted to the demonstrations, and (``use_ema``) its EMA copy."""
+        device = self.acc.device
+        self.policy = make_policy(self.policy_config)
+        self.policy.normalizer.fit(self.normalizer_data)
+        self.policy.to(device)
+        if self.cfg.use_ema:
+            self.ema_policy = make_policy(self.policy_config, self.policy.normalizer)
+            self.ema_policy.to(device)
+            self.ema_policy.load_state_dict(self.policy.state_dict())
+            self.ema_policy.eval()
+
+    def trained_parameters(self) -> list:
+        return list(self.policy.parameters())
+
+    def new_ema(self):
+        """diffusers' EMA with the paper's warm-up schedule (None without ``use_ema``)."""
+        cfg = self.cfg
+        if not cfg.use_ema:
+            return None
+        return make_ema(self.policy.parameters(), decay=cfg.ema_max, min_decay=0.0, update_after_step=0,
+                        use_ema_warmup=True, inv_gamma=cfg.ema_inv_gamma, power=cfg.ema_power)
+
+    def build_optimizer(self) -> None:
+        """AdamW over the trained parameters, the learning-rate schedule over the run's steps (a floor at
+        ``lr_min_ratio`` after the warm-up), the EMA."""
+        from diffusers.optimization import get_scheduler
+
+        cfg = self.cfg
+        self.trained = self.trained_parameters()
+        self.optimizer = make_optimizer(self.trained, lr=cfg.lr, betas=tuple(cfg.betas), eps=cfg.eps,
+                                        weight_decay=cfg.weight_decay)
+        self.scheduler = get_scheduler(cfg.lr_scheduler, self.optimizer, num_warmup_steps=cfg.warmup_steps,
+                                       num_training_steps=self.total_steps)
+        floor = getattr(cfg, "lr_min_ratio", 0.0)
+        if floor > 0:
+            base = self.scheduler.lr_lambdas[0]
+            self.scheduler.lr_lambdas[0] = lambda s: max(base(s), floor) if s >= cfg.warmup_steps else base(s)
+        self.ema = self.new_ema()
+
+    def restore(self) -> None:
+        """``resume``: the last checkpoint's weights, optimizer, schedule, EMA, RNG and counters; the log
+        trimmed to its step."""
         from safetensors import SafetensorError
 
-        try:
-            progress = load_training_state(last_dir, policy, optimizer, scheduler, ema)
-        except (OSError, KeyError, TypeError, RuntimeError, ValueError, SafetensorError) as err:
-            raise ValueError(f"{layout.state_dir(last_dir)} is damaged, cannot resume: "
-                             f"{type(err).__name__}: {' '.join(str(err).split())[:300]}") from None
-        if main:
-            trim_log(layout.log, progress.step)
-        say(f"resumed {run_dir} at epoch {progress.epoch}, step {progress.step}")
-    model = acc.prepare_model(policy) if acc.num_processes > 1 else policy
-    logger = _Logger(layout, main)
-
-    def sync_ema() -> None:
-        if ema is not None:
-            ema.copy_to(ema_policy.parameters())
-
-    def checkpoint(with_best: bool) -> None:
-        if not main:
+        self.progress = Progress()
+        if not self.resume:
             return
-        sync_ema()
-        save_checkpoint(last_dir, policy, ema_policy, optimizer, scheduler, ema, progress, with_state=True,
-                        extra_config=camera)
-        if with_best:
-            save_checkpoint(best_dir, policy, ema_policy, optimizer, scheduler, ema, progress, with_state=False,
-                            extra_config=camera)
+        last = self.layout.last
+        try:
+            self.progress = load_training_state(last, self.policy, self.optimizer, self.scheduler, self.ema)
+        except (OSError, KeyError, TypeError, RuntimeError, ValueError, SafetensorError) as err:
+            raise ValueError(f"{self.layout.state_dir(last)} is damaged, cannot resume: "
+                             f"{type(err).__name__}: {' '.join(str(err).split())[:300]}") from None
+        self.sync_ema()
+        if self.main:
+            trim_log(self.layout.log, self.progress.step)
+        self.say(f"resumed {self.run_dir} at epoch {self.progress.epoch}, step {self.progress.step}")
 
-    def evaluate_now(epoch: int) -> bool:
-        sync_ema()
-        if recorded:
-            return record_offline_eval(progress, logger, say, epoch, ema_policy or policy, train_set.buffer,
-                                       held_out, cfg.eval_seed)
+    # -------------------------------------------------------------------------------------------- the epochs
+
+    def describe(self) -> str:
+        """The progress bar's title."""
+        return f"train {self.run.preset} on {self.run.task or self.data_path.name}"
+
+    def loop(self) -> None:
+        """The epochs until the run's steps, epochs or time budget are spent (or ``stop_after_epochs``)."""
+        from tqdm.auto import tqdm
+
+        p, cfg = self.progress, self.cfg
+        self.model = self.acc.prepare_model(self.policy) if self.acc.num_processes > 1 else self.policy
+        self.clock = RunClock(p, cfg)
+        budget = self.clock.budget
+        budget.fit_schedule(self.scheduler, self.total_steps)  # under a time budget the schedule spans the minutes
+        self.bar = tqdm(total=None if budget.active else self.total_steps, initial=p.step, desc=self.describe(),
+                        disable=not (self.main and cfg.progress), dynamic_ncols=True)
+        done = p.step >= self.total_steps or budget.exhausted()
+        while not done and p.epoch < cfg.epochs:
+            done = self.run_epoch()
+            stopping, final, eval_due = self.clock.end_epoch(cfg, p, self.stop_after_epochs, done)
+            improved = self.main and eval_due and self.evaluate(p.epoch)
+            if self.main and checkpoint_due(cfg, p.epoch, final, improved):
+                self.checkpoint(with_best=improved or not cfg.eval_every)
+            self.acc.wait_for_everyone()
+            if stopping:
+                break
+        self.bar.close()
+        self.logger.close()
+
+    def run_epoch(self) -> bool:
+        """One pass over the windows in the epoch's order, ``grad_accum`` batches per optimizer step; True
+        when the run is done (its steps, or its time budget, spent)."""
+        cfg, p, budget = self.cfg, self.progress, self.clock.budget
+        epoch = p.epoch
+        order = self.clock.start_epoch(cfg.seed, epoch, self.n_windows)
+        self.policy.train()
+        batches = [order[i:i + cfg.batch_size] for i in range(0, self.n_windows, cfg.batch_size)]
+        for start in range(0, len(batches), self.grad_accum):
+            loss = self.accumulate(batches[start:start + self.grad_accum])
+            extra = self.optimizer_step()
+            p.step += 1
+            self.bar.update(1)
+            # every rank stops on the main process's clock, so the replicas stay in step
+            out_of_time = budget.active and _agree(self.acc, budget.exhausted())
+            done = p.step >= self.total_steps or out_of_time
+            if p.step % cfg.log_every == 0 or done:
+                log_step(self.bar, self.logger, p, epoch, self.clock.rate(p), self.scheduler, loss,
+                         self.log_digits, **{k: float(v) for k, v in extra.items()})
+            if done:
+                return True
+        return False
+
+    def accumulate(self, group: list) -> torch.Tensor:
+        """Forward and backward over one optimizer step's batches; returns the last batch's loss."""
+        rank, world = self.acc.process_index, self.acc.num_processes
+        for j, idx in enumerate(group):
+            mine = idx[rank::world]
+            batch = self.train_set.get_batch(mine)
+            if self.acc.device.type != "cpu":
+                batch = {k: v.to(self.acc.device, non_blocking=True) for k, v in batch.items()}
+            # DDP averages gradients over processes; weigh each shard so the result is the mean over the
+            # whole global batch, and divide by the accumulation count.
+            weight = len(mine) / len(idx) * world / len(group)
+            last = j == len(group) - 1
+            with self.acc.no_sync(self.model) if (world > 1 and not last) else contextlib.nullcontext():
+                loss = self.loss(batch)
+                (loss * weight).backward()
+        return loss
+
+    def loss(self, batch: dict) -> torch.Tensor:
+        """The policy's own training loss (its ``forward``, which DDP wraps)."""
+        return self.model(batch)
+
+    def optimizer_step(self) -> dict:
+        """Step the optimizer, the schedule and the EMA; returns what the log adds for the step."""
+        self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        if self.ema is not None:
+            self.ema.step(self.policy.parameters())
+        return {}
+
+    # -------------------------------------------------------------------------------------------- between epochs
+
+    def sync_ema(self) -> None:
+        """The EMA weights into ``ema_policy`` (done before it is evaluated or saved)."""
+        if self.ema is not None:
+            self.ema.copy_to(self.ema_policy.parameters())
+
+    def evaluate(self, epoch: int) -> bool:
+        """Evaluate the saved weights (in the simulator, or offline on a recorded dataset's held-out episodes)
+        into the history and the log; True when it is the best so far."""
+        cfg = self.cfg
+        self.sync_ema()
+        if self.recorded:
+            return record_offline_eval(self.progress, self.logger, self.say, epoch, self.saved,
+                                       self.train_set.buffer, self.held_out, cfg.eval_seed)
         from ..evaluate import DiffusionChunkPolicy, rollout
 
-        res, _ = rollout(DiffusionChunkPolicy(ema_policy or policy), run.task, cfg.eval_episodes,
-                         envs=cfg.eval_envs, seed=cfg.eval_seed, num_points=pc.num_points, progress=False)
-        return record_eval(progress, logger, say, epoch, res)
+        res, _ = rollout(DiffusionChunkPolicy(self.saved), self.run.task, cfg.eval_episodes, envs=cfg.eval_envs,
+                         seed=cfg.eval_seed, num_points=self.policy_config.num_points, progress=False)
+        return record_eval(self.progress, self.logger, self.say, epoch, res)
 
-    rank, world = acc.process_index, acc.num_processes
-    clock = RunClock(progress, cfg)
-    budget = clock.budget
-    budget.fit_schedule(scheduler, total_steps)  # under a time budget the schedule spans the minutes
-    bar = tqdm(total=None if budget.active else total_steps, initial=progress.step,
-               desc=f"train {run.preset} on {run.task or data_path.name}", disable=not (main and cfg.progress),
-               dynamic_ncols=True)
-    done = progress.step >= total_steps or budget.exhausted()
-    while not done and progress.epoch < cfg.epochs:
-        epoch = progress.epoch
-        order = clock.start_epoch(cfg.seed, epoch, n_windows)
-        policy.train()
-        batches = [order[i:i + cfg.batch_size] for i in range(0, n_windows, cfg.batch_size)]
-        for start in range(0, len(batches), cfg.grad_accum):
-            group = batches[start:start + cfg.grad_accum]
-            for j, idx in enumerate(group):
-                mine = idx[rank::world]
-                batch = train_set.get_batch(mine)
-                if acc.device.type != "cpu":
-                    batch = {k: v.to(acc.device, non_blocking=True) for k, v in batch.items()}
-                # DDP averages gradients over processes; weigh each shard so the result is the mean
-                # over the whole global batch, and divide by the accumulation count.
-                weight = len(mine) / len(idx) * world / len(group)
-                ctx = acc.no_sync(model) if (world > 1 and j < len(group) - 1) else contextlib.nullcontext()
-                with ctx:
-                    loss = model(batch)
-                    (loss * weight).backward()
-            optimizer.step()
-            scheduler.step()
-            optimizer.zero_grad(set_to_none=True)
-            if ema is not None:
-                ema.step(policy.parameters())
-            progress.step += 1
-            bar.update(1)
-            # every rank stops on the main process's clock, so the replicas stay in step
-            out_of_time = budget.active and _agree(acc, budget.exhausted())
-            if progress.step >= total_steps or out_of_time:
-                done = True
-            if progress.step % cfg.log_every == 0 or done:
-                log_step(bar, logger, progress, epoch, clock.rate(progress), scheduler, loss)
-            if done:
-                break
-        stopping, final, eval_due = clock.end_epoch(cfg, progress, stop_after_epochs, done)
-        epoch = progress.epoch
-        improved = main and eval_due and evaluate_now(epoch)
-        if main and checkpoint_due(cfg, epoch, final, improved):
-            checkpoint(with_best=improved or not cfg.eval_every)
-        acc.wait_for_everyone()
-        if stopping:
-            break
-    bar.close()
-    logger.close()
-    # One number per process: equal values show the replicas trained in step.
-    checksum = torch.stack([p.detach().double().sum() for p in policy.parameters()]).sum().reshape(1)
-    per_rank = acc.gather(checksum.to(acc.device)).cpu().tolist() if world > 1 else checksum.tolist()
-    summary = {"run_dir": str(run_dir), "steps": progress.step, "epochs": progress.epoch,
-               "eval_history": progress.eval_history,
-               **({} if recorded else {f"SR_{k}": sr_k(progress.eval_history, k) for k in (1, 3, 5)}),
-               "train_seconds": progress.train_seconds, "train_cpu_seconds": progress.train_cpu_seconds,
-               **({"max_minutes": cfg.max_minutes, "budget_clock": cfg.budget_clock} if budget.active else {}),
-               "wall_seconds": time.perf_counter() - t_start,
-               "world_size": world, "param_checksum_per_rank": per_rank,
-               "checkpoint": str(last_dir) if last_dir.is_dir() else None}
-    if main and recorded:
-        sync_ema()
-        summary.update(final_offline_eval(run, layout, ema_policy or policy, train_set.buffer, held_out, say))
-    if main:
-        from ..bench_measure import machine_facts
+    def checkpoint(self, with_best: bool) -> None:
+        """``checkpoints/last`` with the training state (what ``--resume`` needs), and ``best`` without."""
+        self.sync_ema()
+        state = (self.policy, self.ema_policy, self.optimizer, self.scheduler, self.ema, self.progress)
+        save_checkpoint(self.layout.last, *state, with_state=True, extra_config=self.camera)
+        if with_best:
+            save_checkpoint(self.layout.best, *state, with_state=False, extra_config=self.camera)
 
-        summary["machine"] = machine_facts(acc.device)
-        atomic_write_text(layout.summary, json.dumps(summary, indent=2))
-    return summary
+    # -------------------------------------------------------------------------------------------- the end
+
+    def summary(self) -> dict:
+        """What the run did: steps, evaluations, SR_K, times, the replicas' checksums, the machine; a recorded
+        dataset's run adds the final offline evaluation of the saved weights."""
+        p, cfg, acc, budget = self.progress, self.cfg, self.acc, self.clock.budget
+        world = acc.num_processes
+        # One number per process: equal values show the replicas trained in step.
+        checksum = torch.stack([q.detach().double().sum() for q in self.policy.parameters()]).sum().reshape(1)
+        per_rank = acc.gather(checksum.to(acc.device)).cpu().tolist() if world > 1 else checksum.tolist()
+        summary = {"run_dir": str(self.run_dir), "steps": p.step, "epochs": p.epoch, "eval_history": p.eval_history,
+                   **({} if self.recorded else {f"SR_{k}": sr_k(p.eval_history, k) for k in (1, 3, 5)}),
+                   "train_seconds": p.train_seconds, "train_cpu_seconds": p.train_cpu_seconds,
+                   **({"max_minutes": cfg.max_minutes, "budget_clock": cfg.budget_clock} if budget.active else {}),
+                   "wall_seconds": time.perf_counter() - self.t_start,
+                   "world_size": world, "param_checksum_per_rank": per_rank,
+                   "checkpoint": str(self.layout.last) if self.layout.last.is_dir() else None}
+        if self.main and self.recorded:
+            self.sync_ema()
+            summary.update(final_offline_eval(self.run, self.layout, self.saved, self.train_set.buffer,
+                                              self.held_out, self.say))
+        if self.main:
+            summary["machine"] = machine_facts(acc.device)
+        return summary
