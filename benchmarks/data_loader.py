@@ -4,6 +4,7 @@ Uses a synthetic in-memory buffer the size of a 50-demo MetaWorld task (200-step
 clouds) unless a demo file is given.
 
     python benchmarks/data_loader.py [--path data/assembly.zarr] [--batch 128] [--workers 0]
+    python benchmarks/data_loader.py --smoke     # 2 synthetic episodes of 32 points: checks the script runs
 """
 
 from __future__ import annotations
@@ -24,15 +25,19 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=128)
     parser.add_argument("--workers", type=int, default=0, help="DataLoader num_workers")
     parser.add_argument("--epochs", type=int, default=3)
+    parser.add_argument("--smoke", action="store_true", help="a tiny synthetic buffer, batch 16, one epoch")
     args = parser.parse_args()
+    episodes, points = (2, 32) if args.smoke else (50, 512)
+    if args.smoke:
+        args.batch, args.epochs = 16, 1
 
     if args.path:
         buf = ReplayBuffer.load(args.path, keys=["point_cloud", "state", "action"])
     else:
         rng = np.random.default_rng(0)
-        n = 50 * 200
+        n = episodes * 200
         buf = ReplayBuffer({
-            "point_cloud": rng.normal(size=(n, 512, 3)).astype(np.float32),
+            "point_cloud": rng.normal(size=(n, points, 3)).astype(np.float32),
             "state": rng.normal(size=(n, 9)).astype(np.float32),
             "action": rng.normal(size=(n, 4)).astype(np.float32),
         }, np.arange(200, n + 1, 200))

@@ -8,6 +8,7 @@ replacement. Policy time does not count, so this isolates what the delay does to
 from what the machine does to the runner; `robot_eval.py --mode simrobot` measures both together.
 
     python benchmarks/delay_study.py CKPT --delays 1 2 4 --joins replace ensemble inpaint --episodes 15
+    python benchmarks/delay_study.py --smoke    # a tiny untrained policy, one 12-step episode per cell
 """
 
 from __future__ import annotations
@@ -69,7 +70,7 @@ def episode(env, sampler, c, seed: int, d: int, join: str, ensemble_chunks: int 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("checkpoint")
+    p.add_argument("checkpoint", nargs="?")
     p.add_argument("--delays", type=int, nargs="+", default=[1, 2, 4], help="ticks from request to use")
     p.add_argument("--joins", nargs="+", default=["replace", "ensemble", "inpaint"],
                    choices=("replace", "ensemble", "inpaint"))
@@ -77,17 +78,28 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--inference", default="openvino", help="torch, onnx or openvino (default openvino)")
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--smoke", action="store_true",
+                   help="no checkpoint: a tiny untrained policy, torch inference, 1 episode of 12 steps per cell")
     args = p.parse_args()
+    if not (args.smoke or args.checkpoint):
+        p.error("give a checkpoint or --smoke")
     from mamba_policy.deploy.fast import make_sampler
     from mamba_policy.evaluate import eval_seed, wilson_interval
-    from mamba_policy.policy import DiffusionPolicy
+    from mamba_policy.policies import load_policy
     from mamba_policy.sim import make_env
 
+    env_kwargs = {}
+    if args.smoke:
+        from smoke import EPISODE_STEPS, tiny_policy
+
+        policy, args.inference, args.threads, args.episodes = tiny_policy(), "torch", 1, 1
+        env_kwargs["episode_steps"] = EPISODE_STEPS
+    else:
+        policy = load_policy(args.checkpoint).eval()
     torch.set_num_threads(args.threads)
-    policy = DiffusionPolicy.from_pretrained(args.checkpoint).eval()
     c = policy.config
     sampler = make_sampler(policy, args.inference, threads=args.threads)
-    env = make_env(c.task, num_points=c.num_points, terminate_on_success=True)
+    env = make_env(c.task, num_points=c.num_points, terminate_on_success=True, **env_kwargs)
     rows = []
     try:
         for d in args.delays:

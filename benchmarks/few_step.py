@@ -12,6 +12,7 @@ any point. ``--tiny`` shrinks everything to check the pipeline in a few minutes 
     python benchmarks/few_step.py --out outputs/few_step                     # 4 tasks, seed 0, 50 episodes
     python benchmarks/few_step.py --out outputs/few_step --seeds 0 1 2       # more seeds, same cells kept
     python benchmarks/few_step.py --out /tmp/few_step_tiny --tiny            # the pipeline, minutes
+    python benchmarks/few_step.py --out /tmp/few_step_smoke --smoke          # --tiny, one task, one cell
 """
 
 from __future__ import annotations
@@ -86,7 +87,7 @@ def table(rows: list[dict], steps, spacings) -> str:
     """One line per task and seed: success [95 % interval] per step count and spacing, then chunk p50."""
     cols = [(k, s) for k in sorted(steps, reverse=True) for s in spacings]
     head = ["task", "seed"] + [f"{k} {s}" for k, s in cols] + ["chunk p50 ms (" + " / ".join(
-        f"{k}" for k in sorted(steps, reverse=True)) + " steps, leading)"]
+        f"{k}" for k in sorted(steps, reverse=True)) + f" steps, {spacings[0]})"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     by = {(r["task"], r["seed"], r["steps"], r["spacing"]): r for r in rows}
     for task, seed in dict.fromkeys((r["task"], r["seed"]) for r in rows):
@@ -113,8 +114,13 @@ def main(argv=None) -> int:
     p.add_argument("--train-preset", default="quickstart")
     p.add_argument("--threads", type=int, help="torch threads for training and the policy in evaluation")
     p.add_argument("--tiny", action="store_true", help="a tiny policy and training: checks the pipeline only")
+    p.add_argument("--smoke", action="store_true",
+                   help="--tiny on drawer-open, one step count, one episode, one thread: checks the script runs")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="policy.* / train.* overrides")
     args = p.parse_args(argv)
+    if args.smoke:
+        args.tiny, args.tasks, args.seeds, args.steps, args.spacings = True, [TASKS[0]], [0], [1], ["trailing"]
+        args.episodes, args.envs, args.threads = 1, 1, 1
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     overrides = [*(TINY if args.tiny else []), *([f"train.threads={args.threads}"] if args.threads else []),

@@ -10,6 +10,7 @@ during backward, the paper's kind of number; on a CPU: the growth of the residen
 of 128 (no training there: the sweep's cells may be CPU-sized), drawn dashed.
 
     MUJOCO_GL=egl python benchmarks/horizon_figure.py sweeps/horizon-cpu --out results/horizon-cpu
+    python benchmarks/horizon_figure.py results/horizon-cpu/cells --out /tmp/h --smoke   # tiny memory steps
 """
 
 from __future__ import annotations
@@ -61,13 +62,13 @@ def success_by_horizon(cells: list[dict]) -> dict[str, dict[int, dict]]:
     return table
 
 
-def training_memory(spec: dict, device: str, drop=(), batch: int | None = None) -> dict:
+def training_memory(spec: dict, device: str, drop=(), batch: int | None = None, extra=()) -> dict:
     """Peak memory of one training step of the cell's policy at its batch size (``drop``: override
-    prefixes to leave out, e.g. the widths, to measure the preset's own)."""
+    prefixes to leave out, e.g. the widths, to measure the preset's own; ``extra``: overrides to add)."""
     from mamba_policy.bench_measure import TrainStep, _make
     from mamba_policy.train import load_run_config
 
-    overrides = [o for o in spec["overrides"] if not o.startswith(tuple(drop))]
+    overrides = [*(o for o in spec["overrides"] if not o.startswith(tuple(drop))), *extra]
     run = load_run_config(spec["task"], spec["preset"], spec["train_preset"], overrides)
     c = run.policy
     policy = _make(spec["preset"], spec["task"], c.num_points, device,
@@ -152,6 +153,9 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch threads for the memory measurement")
     ap.add_argument("--paper-widths", action="store_true",
                     help="also measure each policy's memory at its preset's widths and batch 128")
+    ap.add_argument("--smoke", action="store_true",
+                    help="measure every memory at tiny widths and batch 2 (checks the script runs; the "
+                    "success columns are the sweep's)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -159,8 +163,14 @@ def main() -> None:
     if not cells:
         raise SystemExit(f"{args.sweep}: no finished cell with a policy.horizon override yet")
     table = success_by_horizon(cells)
-    memory = {p: {t: training_memory(row["spec"], device) for t, row in by_t.items()} for p, by_t in table.items()}
-    wide = ({p: {t: training_memory(row["spec"], device, drop=("policy.down_dims",), batch=128)
+    tiny = {}
+    if args.smoke:
+        from smoke import TINY
+
+        tiny = {"drop": ("policy.down_dims",), "batch": 2, "extra": [f"policy.{o}" for o in TINY]}
+    memory = {p: {t: training_memory(row["spec"], device, **tiny) for t, row in by_t.items()}
+              for p, by_t in table.items()}
+    wide = ({p: {t: training_memory(row["spec"], device, **(tiny or {"drop": ("policy.down_dims",), "batch": 128}))
                  for t, row in by_t.items()} for p, by_t in table.items()} if args.paper_widths else {})
     args.out.mkdir(parents=True, exist_ok=True)
     draw(table, memory, wide, args.out / "horizon.png", device)

@@ -5,6 +5,7 @@ For a few seeded resets of each task, every depth pixel of corner2 is labelled w
 dropped; everything else (arm, objects, fixtures, goal markers) should be kept. Prints one line per task.
 
     python benchmarks/metaworld_crop.py [--resets 3] [task ...]
+    python benchmarks/metaworld_crop.py --smoke    # drawer-open, one reset: checks the script runs
 """
 
 from __future__ import annotations
@@ -76,7 +77,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("tasks", nargs="*", default=list(METAWORLD_TASKS))
     parser.add_argument("--resets", type=int, default=3)
+    parser.add_argument("--smoke", action="store_true", help="one task (drawer-open), one reset")
     args = parser.parse_args()
+    if args.smoke:
+        args.tasks, args.resets = ["drawer-open"], 1
     print(f"{'task':28s} {'arm+object px kept':>19s} {'of px':>6s} {'scene px kept':>14s} {'min in box':>11s}")
     for task in args.tasks:
         r = measure(task, args.resets)

@@ -2,6 +2,7 @@
 
     python benchmarks/mixers.py                       # d ∈ {128,256,512}, L ∈ {1,4,16,32}, batch 128
     python benchmarks/mixers.py --d 512 --L 16 --rounds 5
+    python benchmarks/mixers.py --smoke --json /tmp/m.json   # d 32, L 1 and 4, batch 2: checks it runs
 
 Every configuration is timed once per round, rounds interleaved, and the median is reported, so slow
 phases of a noisy machine hit all mixers alike. ``mamba1_naive`` is Mamba-1 with the textbook ``x[:, t]``
@@ -58,7 +59,11 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--json", help="also write the results to this file")
     ap.add_argument("--plain", action="store_true", help="time the plain modules, without nn.fast's paths")
+    ap.add_argument("--smoke", action="store_true",
+                    help="d 32 (the narrowest Hydra and Mamba-2 take), L 1 and 4, batch 2, one round, one thread")
     args = ap.parse_args()
+    if args.smoke:
+        args.d, args.L, args.batch, args.rounds, args.threads = [32], [1, 4], 2, 1, 1
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)

@@ -3,6 +3,7 @@ every frame (the camera sways a few centimetres and degrees along a smooth path)
 with a fixed pose. Both run the shared ``depth_to_cloud``.
 
     python benchmarks/moving_camera.py [--repeats 200] [--voxel 0.005] [--points 1024]
+    python benchmarks/moving_camera.py --smoke    # 3 poses, 3 frames: checks the script runs
 """
 
 from __future__ import annotations
@@ -29,7 +30,11 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=200)
     p.add_argument("--voxel", type=float, default=0.005)
     p.add_argument("--points", type=int, default=1024)
+    p.add_argument("--poses", type=int, default=20, help="poses along the sway, taken in turn")
+    p.add_argument("--smoke", action="store_true", help="3 poses, 3 timed frames")
     args = p.parse_args()
+    if args.smoke:
+        args.repeats, args.poses = 3, 3
     intr = Intrinsics(848, 480, 426.0, 426.0, 423.5, 239.5, 0.001)
     tilt = np.deg2rad(50.0)
     R = np.array([[1, 0, 0], [0, -np.sin(tilt), np.cos(tilt)], [0, -np.cos(tilt), -np.sin(tilt)]])
@@ -40,12 +45,12 @@ def main() -> None:
     # a wrist camera: 20 poses along a smooth sway (up to 3 cm and 2 degrees), each with the frame it sees,
     # taken in turn, so every frame brings another pose than the one before
     poses = [pose_matrix(rotation_x(np.deg2rad(2.0) * np.sin(0.3 * i)) @ R,
-                         T0[:3, 3] + 0.03 * np.array([np.sin(0.2 * i), np.cos(0.15 * i) - 1.0, 0.0])) for i in range(20)]
+                         T0[:3, 3] + 0.03 * np.array([np.sin(0.2 * i), np.cos(0.15 * i) - 1.0, 0.0])) for i in range(args.poses)]
     rng = np.random.default_rng(0)
     frames = [DepthNoise().apply(scene(intr, T), rng) for T in poses]
     fixed = DepthNoise().apply(scene(intr, T0), rng)
     for label, pose in (("fixed pose", lambda i: (T0, fixed)),
-                        ("new pose every frame", lambda i: (poses[i % 20], frames[i % 20]))):
+                        ("new pose every frame", lambda i: (poses[i % len(poses)], frames[i % len(poses)]))):
         times, cpu = [], []
         for i in range(n):
             T, depth = pose(i)

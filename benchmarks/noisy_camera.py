@@ -7,6 +7,7 @@ intrinsics and extrinsics beside them. Training uses the quickstart settings; th
 run `MetaWorldEnv(camera_noise=...)`, whose camera applies the same noise model.
 
     MUJOCO_GL=egl python benchmarks/noisy_camera.py --out outputs/noisy_camera
+    MUJOCO_GL=egl python benchmarks/noisy_camera.py --out /tmp/noisy_smoke --smoke   # 2 demos, a tiny policy
 """
 
 from __future__ import annotations
@@ -23,6 +24,10 @@ from mamba_policy.real.sources import DepthNoise, SimulatedCamera
 
 TASK = "metaworld/drawer-open"
 NOISE = DepthNoise(sigma_1m=0.002, edge_jump=0.02, edge_hole_prob=0.5, dropout=0.005, unit=0.001)
+# --smoke: two demos, a tiny policy trained for two steps, one evaluation episode of 12 steps
+SMOKE = ["train.demos=2", "train.max_steps=2", "train.batch_size=4", "train.threads=1", "train.progress=false",
+         "policy.num_points=64", "policy.down_dims=[16,32,64]", "policy.diffusion_step_embed_dim=32",
+         "policy.encoder_output_dim=16", "policy.state_mlp=[16,16]"]
 
 
 def record(out: Path, demos: int, points: int, seed: int) -> tuple[Path, int]:
@@ -63,23 +68,28 @@ def main() -> None:
     p.add_argument("--out", default="outputs/noisy_camera")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--smoke", action="store_true", help="2 demos, a tiny policy, 1 short episode: checks it runs")
     args = p.parse_args()
     from mamba_policy.evaluate import DiffusionChunkPolicy, rollout
-    from mamba_policy.policy import DiffusionPolicy
+    from mamba_policy.policies import load_policy
     from mamba_policy.train import load_run_config, train
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     data = out / "demos_noisy.zarr"
-    run = load_run_config(TASK, "mamba_policy_small", "quickstart", [f"train.seed={args.seed}", "train.eval_every=0"],
+    run = load_run_config(TASK, "mamba_policy_small", "quickstart", [f"train.seed={args.seed}", "train.eval_every=0", *(SMOKE if args.smoke else [])],
                           data=str(data))
     t0 = time.perf_counter()
     _, attempts = record(data, run.train.demos, run.policy.num_points, args.seed)
     t_rec = time.perf_counter() - t0
     summary = train(run, out / "run")
-    policy = DiffusionPolicy.from_pretrained(Path(summary["checkpoint"]))
-    result, _ = rollout(DiffusionChunkPolicy(policy), TASK, args.episodes, envs=2, seed=args.seed + 1000,
-                        num_points=run.policy.num_points, env_kwargs={"camera_noise": NOISE.to_dict()})
+    policy = load_policy(Path(summary["checkpoint"]))
+    env_kwargs = {"camera_noise": NOISE.to_dict()}
+    if args.smoke:
+        args.episodes, env_kwargs["episode_steps"] = 1, 12
+    result, _ = rollout(DiffusionChunkPolicy(policy), TASK, args.episodes, envs=min(2, args.episodes),
+                        seed=args.seed + 1000, num_points=run.policy.num_points, env_kwargs=env_kwargs,
+                        progress=not args.smoke)
     agg = result.aggregated()
     report = {"task": TASK, "noise": NOISE.to_dict(), "demos": run.train.demos, "attempts": attempts,
               "record_seconds": t_rec, "train_seconds": summary["train_seconds"], "steps": summary["steps"],

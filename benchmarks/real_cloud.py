@@ -5,6 +5,7 @@ plane, a box and a cylinder (ray-cast exactly), with the sensor noise model and 
 crop keeps the table top and what stands on it; a 5 mm voxel grid (as iDP3) runs before bucket FPS.
 
     python benchmarks/real_cloud.py [--repeats 200] [--voxel 0.005] [--points 1024] [--min-neighbours 3]
+    python benchmarks/real_cloud.py --smoke    # 3 timed frames: checks the script runs
 """
 
 from __future__ import annotations
@@ -51,7 +52,10 @@ def main() -> None:
     p.add_argument("--voxel", type=float, default=0.005)
     p.add_argument("--points", type=int, default=1024)
     p.add_argument("--min-neighbours", type=int, default=0, help="the speckle filter (0: off)")
+    p.add_argument("--smoke", action="store_true", help="3 timed frames")
     args = p.parse_args()
+    if args.smoke:
+        args.repeats = 3
     intr = Intrinsics(848, 480, 426.0, 426.0, 423.5, 239.5, 0.001)  # D455 depth at 848x480
     tilt = np.deg2rad(50.0)  # optical axis 50 degrees below horizontal, looking along +y
     R = np.array([[1, 0, 0], [0, -np.sin(tilt), np.cos(tilt)], [0, -np.cos(tilt), -np.sin(tilt)]])

@@ -12,6 +12,7 @@ per-camera ray cache) are paid before the measurement starts.
     python benchmarks/recorder.py --seconds 20         # a shorter run
     python benchmarks/recorder.py --on-full drop --queue 30 --json out.json
     python benchmarks/recorder.py --seconds 20 --tracemalloc   # the exact peak of traced memory
+    python benchmarks/recorder.py --smoke --json out.json     # 1 s, two episodes: checks the script runs
 """
 
 from __future__ import annotations
@@ -86,7 +87,10 @@ def main() -> None:
                         "itself does to the timing")
     p.add_argument("--out", help="keep the dataset here (default: a temporary directory, removed)")
     p.add_argument("--json", help="also write the numbers to this file")
+    p.add_argument("--smoke", action="store_true", help="1 s at 30 Hz in two episodes, 0.2 s of baseline")
     args = p.parse_args()
+    if args.smoke:
+        args.seconds, args.episode_seconds, args.baseline_seconds = 1.0, 0.5, 0.2
 
     cam = camera()
     clean = scene(cam.intrinsics, cam.extrinsics)

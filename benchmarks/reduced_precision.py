@@ -12,6 +12,7 @@ Variants are timed in blocks of calls, the blocks interleaved across variants (O
 after a call, so calls are not interleaved one by one).
 
     python benchmarks/reduced_precision.py [--threads 2] [--blocks 5]
+    python benchmarks/reduced_precision.py --smoke     # a tiny policy, one block of 2 calls: checks it runs
 """
 
 from __future__ import annotations
@@ -70,9 +71,17 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--threads", type=int, default=torch.get_num_threads())
     ap.add_argument("--blocks", type=int, default=5, help="timing blocks per variant (default 5)")
+    ap.add_argument("--smoke", action="store_true", help="a tiny policy, one thread, one block of 2 calls")
     args = ap.parse_args()
+    calls_per_block = 8
+    if args.smoke:
+        from smoke import TINY
+
+        args.threads, args.blocks, calls_per_block = 1, 1, 2
+        policy = _make("mamba_policy_small", "adroit/pen", 32, "cpu", TINY).eval()
+    else:
+        policy = _make("mamba_policy", "adroit/pen", 512, "cpu").eval()
     torch.set_num_threads(args.threads)
-    policy = _make("mamba_policy", "adroit/pen", 512, "cpu").eval()
     obs, noise = _chunk_inputs(policy.config, 1, "cpu")
     variants = {
         "eager (PyTorch)": policy,
@@ -88,14 +97,14 @@ def main() -> None:
         samples = {name: [] for name in variants}
         for _ in range(args.blocks):  # blocks interleaved across variants, so drift hits all alike
             for name, call in calls.items():
-                samples[name].append(block_ms(call, 8))
+                samples[name].append(block_ms(call, calls_per_block))
     rows = []
     for name, runner in variants.items():
         err = action_error(policy, runner) if runner is not policy else {"max": 0.0, "mean": 0.0}
         rows.append((name, statistics.median(t for block in samples[name] for t in block), err,
                      getattr(runner, "effective_precision", None)))
     eager = rows[0][1]
-    print(f"mamba_policy, batch-1 chunk, {args.threads} threads, torch {torch.__version__}\n")
+    print(f"{policy.config.name}, batch-1 chunk, {args.threads} threads, torch {torch.__version__}\n")
     print("| variant | chunk ms (median) | vs eager | action error max / mean |\n|---|---|---|---|")
     for name, ms, err, eff in rows:
         note = f" (OpenVINO ran {eff})" if eff and eff != "bf16" and name.startswith("bf16") else ""

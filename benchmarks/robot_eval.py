@@ -4,6 +4,8 @@
     python benchmarks/robot_eval.py CKPT --mode server --episodes 50
     # SimRobot at a fixed 10 Hz in wall-clock time through the fault proxy, per injected round trip
     python benchmarks/robot_eval.py CKPT --mode simrobot --hz 10 --latency-ms 0 100 300 --episodes 50 [--inference openvino]
+    # a tiny untrained checkpoint, one 12-step episode, 50 Hz: checks the script runs
+    python benchmarks/robot_eval.py --smoke --mode simrobot
 
 `--mode server` runs `evaluate.rollout` twice, once with the sampler in-process and once with every chunk
 requested from a `PolicyServer` through `PolicyClient` (the episode's generator draws the noise and sends
@@ -18,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -49,14 +52,15 @@ def server_mode(args, policy) -> dict:
     c = policy.config
     task = args.task or c.task
     direct, _ = rollout(DiffusionChunkPolicy(policy), task, args.episodes, envs=1, seed=args.seed,
-                        num_points=c.num_points)
+                        num_points=c.num_points, env_kwargs=args.env_kwargs, progress=not args.smoke)
     service = PolicyService(policy, checkpoint=args.checkpoint)
     server = PolicyServer(service)
     client = PolicyClient(server.start_in_thread())
     client.connect()
     try:
         via, _ = rollout(ServerChunkPolicy(client, c.n_obs_steps, c.n_action_steps, (c.horizon, c.action_dim)),
-                         task, args.episodes, envs=1, seed=args.seed, num_points=c.num_points)
+                         task, args.episodes, envs=1, seed=args.seed, num_points=c.num_points,
+                         env_kwargs=args.env_kwargs, progress=not args.smoke)
     finally:
         client.close()
         server.stop()
@@ -79,7 +83,7 @@ def simrobot_mode(args, policy) -> dict:
     service = PolicyService(policy, checkpoint=args.checkpoint, backend=args.inference)
     server = PolicyServer(service)
     url = server.start_in_thread()
-    robot = SimRobot(task, control_hz=args.hz, num_points=c.num_points, render_mode=None)
+    robot = SimRobot(task, control_hz=args.hz, num_points=c.num_points, render_mode=None, **args.env_kwargs)
     rows = []
     try:
         for ms in args.latency_ms:
@@ -139,7 +143,7 @@ def simrobot_mode(args, policy) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("checkpoint")
+    p.add_argument("checkpoint", nargs="?")
     p.add_argument("--mode", choices=("server", "simrobot"), required=True)
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
@@ -155,10 +159,24 @@ def main() -> None:
                    help="simrobot mode: the arm's largest change of an action dimension per tick (range 2; default 1)")
     p.add_argument("--json", help="also write the result here")
     p.add_argument("--inference", default="torch", help="the server's sampler in simrobot mode: torch, onnx, openvino")
+    p.add_argument("--smoke", action="store_true",
+                   help="no checkpoint: a tiny untrained one, 1 episode of 12 steps, 50 Hz, no injected latency")
     args = p.parse_args()
-    from mamba_policy.policy import DiffusionPolicy
+    if not (args.smoke or args.checkpoint):
+        p.error("give a checkpoint or --smoke")
+    from mamba_policy.policies import load_policy
 
-    policy = DiffusionPolicy.from_pretrained(args.checkpoint).eval()
+    args.env_kwargs = {}
+    if args.smoke:
+        import tempfile
+
+        from smoke import EPISODE_STEPS, one_thread, tiny_checkpoint
+
+        one_thread()
+        args.checkpoint = str(tiny_checkpoint(Path(tempfile.mkdtemp(prefix="robot-eval-smoke-")) / "ckpt"))
+        args.episodes, args.hz, args.latency_ms, args.inference = 1, 50.0, [0.0], "torch"
+        args.env_kwargs = {"episode_steps": EPISODE_STEPS}
+    policy = load_policy(args.checkpoint).eval()
     result = server_mode(args, policy) if args.mode == "server" else simrobot_mode(args, policy)
     print(json.dumps(result, indent=1))
     if args.json:

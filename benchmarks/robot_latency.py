@@ -2,6 +2,7 @@
 
     python benchmarks/robot_latency.py CKPT                      # 200 requests, one session
     python benchmarks/robot_latency.py --tiny                    # a random tiny policy (no checkpoint)
+    python benchmarks/robot_latency.py --smoke                   # --tiny, 5 requests: checks the script runs
     python benchmarks/robot_latency.py CKPT --sessions 4 --seconds 60   # sustained load, memory
 
 Each request carries a 2-step observation of 512 points (the quickstart's To and point count). The
@@ -15,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import sys
 import threading
 import time
 
@@ -28,14 +28,13 @@ def _rss_mb() -> float:
 
 
 def _policy(args):
-    from mamba_policy.policy import DiffusionPolicy
+    from mamba_policy.policies import load_policy
 
     if not args.tiny:
-        return DiffusionPolicy.from_pretrained(args.checkpoint)
-    sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
-    from test_policy import make_policy
+        return load_policy(args.checkpoint)
+    from smoke import tiny_policy
 
-    return make_policy(overrides=["horizon=16", "n_action_steps=8"])
+    return tiny_policy("metaworld/assembly", 512, extra=["horizon=16", "n_action_steps=8"])
 
 
 def main() -> None:
@@ -46,7 +45,10 @@ def main() -> None:
     p.add_argument("--sessions", type=int, default=1)
     p.add_argument("--seconds", type=float, default=0.0, help="with --sessions: run this long instead")
     p.add_argument("--inference", default="torch")
+    p.add_argument("--smoke", action="store_true", help="--tiny with 5 requests")
     args = p.parse_args()
+    if args.smoke:
+        args.tiny, args.requests = True, min(args.requests, 5)
     if not (args.tiny or args.checkpoint):
         p.error("give a checkpoint or --tiny")
     import torch

@@ -6,6 +6,7 @@ filter setting (``min_neighbours``), how many sampled points lie more than 3 cm 
 the farthest one.
 
     MUJOCO_GL=egl python benchmarks/speckle.py [--seeds 6] [--steps 3] [--k 0 3 4]
+    MUJOCO_GL=egl python benchmarks/speckle.py --smoke    # one episode, one frame, k 0 and 3
 """
 
 from __future__ import annotations
@@ -42,7 +43,10 @@ def main() -> None:
     p.add_argument("--seeds", type=int, default=6, help="episodes (reset seeds 0..N-1)")
     p.add_argument("--steps", type=int, default=3, help="frames per episode (zero actions between them)")
     p.add_argument("--k", type=int, nargs="+", default=[0, 3, 4], help="min_neighbours settings to compare")
+    p.add_argument("--smoke", action="store_true", help="one episode, one frame, min_neighbours 0 and 3")
     args = p.parse_args()
+    if args.smoke:
+        args.seeds, args.steps, args.k = 1, 1, [0, 3]
     clean = MetaWorldEnv(TASK, 512)
     noisy = {k: MetaWorldEnv(TASK, 512, camera_noise=NOISE, min_neighbours=k) for k in args.k}
     try:

@@ -15,6 +15,7 @@ ratios to the default.
 
     python benchmarks/training_shortcuts.py [--rounds 12] [--off conv_matrix scan_two_step]
     # writes benchmarks/results/training_shortcuts_cpu.md
+    python benchmarks/training_shortcuts.py --smoke --out /tmp/ts.md   # a tiny policy, 2 rounds: checks it runs
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from pathlib import Path
 import torch
 
 from mamba_policy.allocator import keep_freed_memory
-from mamba_policy.bench import TrainStep, _make
+from mamba_policy.bench_measure import TrainStep, _make
 from mamba_policy.nn.fast import FAST_PATHS, use_fast_paths
 
 OUT = Path(__file__).parent / "results" / "training_shortcuts_cpu.md"
@@ -45,11 +46,23 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=12, help="timed steps per variant (default 12)")
     ap.add_argument("--off", nargs="+", default=list(LABELS), choices=sorted(FAST_PATHS),
                     help="fast paths to switch off, one variant each (default: %(default)s)")
+    ap.add_argument("--out", type=Path, default=OUT, help="the markdown table (default: %(default)s)")
+    ap.add_argument("--smoke", action="store_true",
+                    help="a tiny policy at batch 4, 2 rounds, one thread; needs --out")
     args = ap.parse_args()
+    if args.smoke and args.out == OUT:
+        ap.error("--smoke needs --out (it must not overwrite the numbers the docs quote)")
     skips = variants(args.off)
     keep_freed_memory()  # as `train` does
-    policy = _make("mamba_policy", "adroit/pen", 512, "cpu")
-    step = TrainStep(policy, 128, "cpu")
+    if args.smoke:
+        from smoke import TINY, one_thread
+
+        one_thread()
+        args.rounds = 2
+        policy, batch = _make("mamba_policy_small", "adroit/pen", 32, "cpu", TINY), 4
+    else:
+        policy, batch = _make("mamba_policy", "adroit/pen", 512, "cpu"), 128
+    step = TrainStep(policy, batch, "cpu")
     names = list(skips)
     for name in names:  # warm-up, and each variant's first step grows the heap for it
         use_fast_paths(policy, skip=skips[name])
@@ -60,15 +73,16 @@ def main() -> None:
             use_fast_paths(policy, skip=skips[name])
             times[name].append(step()["total"] * 1e3)
     use_fast_paths(policy)
-    lines = [f"`mamba_policy` training step (batch 128, 512 points, Adroit Pen sizes), {torch.get_num_threads()} "
+    lines = [f"`{policy.config.name}` training step (batch {batch}, {policy.config.num_points} points, Adroit Pen "
+             f"sizes), {torch.get_num_threads()} "
              f"threads, torch {torch.__version__}; {args.rounds} interleaved rounds.", "",
              "| variant | step ms (median) | ÷ default (median of paired ratios) |", "|---|---|---|"]
     for name in names:
         ratio = statistics.median(a / b for a, b in zip(times[name], times["default"]))
         lines.append(f"| {name} | {statistics.median(times[name]):.0f} | {ratio:.3f} |")
     text = "\n".join(lines)
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    OUT.write_text(text + "\n")
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text + "\n")
     print(text)
 
 

@@ -1,0 +1,279 @@
+"""Every benchmark script the docs quote runs end to end with ``--smoke`` (tiny sizes, one thread), so a
+renamed API breaks here rather than in the hands of the next person who runs it. What is checked is the
+shape of each script's output (its keys, columns and lines, every number finite), never its values.
+
+benchmarks/step_runtimes.py and gpu_table.sh are not here (a GPU machine's script, and one with its own
+test); scripts that need an optional extra skip, naming it, when it is missing.
+"""
+
+import importlib.util
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+BENCH = ROOT / "benchmarks"
+NUMBER = r"[-+]?\d[\d,]*\.?\d*(?:e[-+]?\d+)?"
+
+
+def needs(*modules: str, extra: str):
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    return pytest.mark.skipif(bool(missing), reason=f"needs the {extra} extra ({', '.join(missing)} missing)")
+
+
+def run(script: str, *args: str, cwd: Path, timeout: float = 120) -> str:
+    """stdout of ``python benchmarks/SCRIPT --smoke ARGS`` (run from ``cwd``); its stderr on failure."""
+    env = dict(os.environ, MUJOCO_GL="egl", PYOPENGL_PLATFORM="egl", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    proc = subprocess.run([sys.executable, str(BENCH / script), "--smoke", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, f"{script} --smoke failed:\n{proc.stderr[-3000:]}"
+    return proc.stdout
+
+
+def finite(value, where="") -> None:
+    """Every number inside ``value`` (a JSON document) is finite."""
+    if isinstance(value, dict):
+        for k, v in value.items():
+            finite(v, f"{where}.{k}")
+    elif isinstance(value, list):
+        for i, v in enumerate(value):
+            finite(v, f"{where}[{i}]")
+    elif isinstance(value, float):
+        assert math.isfinite(value), f"{where} is {value}"
+
+
+def numbers(line: str) -> list[float]:
+    found = [float(x.replace(",", "")) for x in re.findall(NUMBER, line)]
+    assert all(math.isfinite(x) for x in found), line
+    return found
+
+
+def md_table(text: str) -> tuple[list[str], list[list[str]]]:
+    """The first markdown table in ``text``."""
+    rows = [[c.strip() for c in line.strip().strip("|").split("|")] for line in text.splitlines()
+            if line.startswith("|")]
+    assert len(rows) >= 3 and set("".join(rows[1])) <= set("-: "), f"no markdown table in:\n{text[-2000:]}"
+    return rows[0], rows[2:]
+
+
+def assert_p50_p95(line: str) -> None:
+    p50, p95 = (float(x) for x in re.search(rf"p50 ({NUMBER}) ms, p95 ({NUMBER}) ms", line).groups())
+    assert 0 < p50 <= p95 and math.isfinite(p95), line
+
+
+def line_with(text: str, pattern: str) -> str:
+    found = [line for line in text.splitlines() if re.search(pattern, line)]
+    assert found, f"no line matching {pattern!r} in:\n{text[-2000:]}"
+    return found[0]
+
+
+# ---------------------------------------------------------------------------- seconds: in every run
+
+
+def test_data_loader(tmp_path):
+    out = run("data_loader.py", cwd=tmp_path)
+    lines = re.findall(rf"T=\s*(\d+) To=2 Ta=\d+: (\d+) windows, batch 16, workers 0: ({NUMBER}) windows/s", out)
+    assert [t for t, _, _ in lines] == ["4", "16"]
+    assert all(int(n) > 0 and float(rate.replace(",", "")) > 0 for _, n, rate in lines)
+
+
+def test_mixers(tmp_path):
+    run("mixers.py", "--json", str(tmp_path / "m.json"), cwd=tmp_path)
+    res = json.loads((tmp_path / "m.json").read_text())
+    assert {"batch", "rounds", "threads", "torch", "results"} <= res.keys() and res["threads"] == 1
+    finite(res)
+    mixers = {r["mixer"] for r in res["results"]}
+    assert mixers == {"mamba1", "mamba1_naive", "mamba2", "bimamba", "hydra"}
+    assert {(r["d"], r["L"]) for r in res["results"]} == {(32, 1), (32, 4)}
+    assert all(r["fwd"] > 0 and r["fwd_bwd"] > 0 for r in res["results"])
+
+
+def test_real_cloud(tmp_path):
+    out = run("real_cloud.py", cwd=tmp_path)
+    frame = re.search(r"^848x480 frame: (\d+) valid pixels, (\d+) in the crop, (\d+) after the 5 mm voxel grid "
+                      r"-> 1024 points$", out, flags=re.M)
+    assert frame, out
+    valid, cropped, sampled = map(int, frame.groups())
+    assert valid >= cropped >= sampled > 0
+    assert_p50_p95(line_with(out, r"^depth_to_cloud: p50 .* over 3 frames"))
+
+
+def test_moving_camera(tmp_path):
+    out = run("moving_camera.py", cwd=tmp_path)
+    for label in ("fixed pose", "new pose every frame"):
+        assert_p50_p95(line_with(out, rf"^{label}: p50 .* ms wall .* over 3 frames; \d+ pixels"))
+
+
+def test_recorder(tmp_path):
+    run("recorder.py", "--json", str(tmp_path / "r.json"), cwd=tmp_path)
+    res = json.loads((tmp_path / "r.json").read_text())
+    finite(res)
+    for key in ("ticks", "episodes", "recorded", "dropped", "refused", "peak_frames_held", "end_episode_ms",
+                "add_ms", "late_ticks_over_5ms", "loop_wall_s", "cpu_per_frame_ms", "rss_growth_peak_mb",
+                "disk_mb", "baseline"):
+        assert key in res, key
+    assert res["ticks"] == 30 and res["recorded"] + res["dropped"] + res["refused"] == res["ticks"]
+    assert res["episodes"] == 2 and {"p50", "p99", "max"} <= res["add_ms"].keys()
+
+
+def test_metaworld_crop(tmp_path):
+    out = run("metaworld_crop.py", cwd=tmp_path)
+    assert line_with(out, r"^task\s+arm\+object px kept")
+    kept, object_px, scene_px, in_box = numbers(line_with(out, r"^drawer-open\s"))
+    assert 0 <= kept <= 100 and object_px > 0 and scene_px >= 0 and in_box > 0
+
+
+@needs("scipy", extra="scipy (speckle's KD-tree)")
+def test_speckle(tmp_path):
+    out = run("speckle.py", cwd=tmp_path)
+    assert numbers(line_with(out, r"^cropped pixels per frame: the noise adds"))
+    for k in (0, 3):
+        mean, most, cm, frames = numbers(line_with(out, rf"^min_neighbours {k}: points > 3 cm"))[2:]
+        assert 0 <= mean <= most and frames == 1 and cm >= 0
+
+
+@needs("websockets", "msgpack", extra="serve")
+def test_robot_latency(tmp_path):
+    res = json.loads(run("robot_latency.py", cwd=tmp_path))
+    finite(res)
+    assert res["requests"] == 5 and res["errors"] == [] and res["cpu_threads"] == 1
+    for key in ("round_trip_ms", "sampler_ms", "overhead_ms", "of_which_in_server_ms", "of_which_transport_ms"):
+        assert res[key].keys() == {"p50", "p95"}, key
+    assert res["round_trip_ms"]["p50"] > 0 and res["obs"]["point_cloud"][0] == 2
+
+
+# ----------------------------------------------------------------- tens of seconds: marked slow
+
+
+@pytest.mark.slow
+def test_horizon_figure(tmp_path):
+    out = tmp_path / "fig"
+    run("horizon_figure.py", str(ROOT / "results" / "horizon-cpu" / "cells"), "--out", str(out), "--paper-widths",
+        cwd=tmp_path)
+    res = json.loads((out / "horizon.json").read_text())
+    finite(res)
+    assert res["threads"] == 1 and set(res["rows"]) == {"dp3", "mamba_policy"}
+    for by_t in res["rows"].values():
+        assert set(by_t) == {"4", "8", "16"}
+        for row in by_t.values():
+            assert row["memory"]["batch"] == 2 and row["memory"]["train_peak_mem_mb"] >= 0
+            assert row["memory_preset_widths"]["down_dims"] == [16, 32, 64]
+    header, rows = md_table((out / "horizon.md").read_text())
+    assert header[:3] == ["policy", "T", "seeds"] and header[-1] == "at the preset's widths, batch 128"
+    assert len(rows) == 6 and (out / "horizon.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_allocator(tmp_path):
+    out = run("allocator.py", cwd=tmp_path)
+    for mode in ("default", "kept"):
+        ms, processes, faults = numbers(line_with(out, rf"^{mode}\s+step .* ms \(median of 1 processes\)"))
+        assert ms > 0 and processes == 1 and faults >= 0
+
+
+@pytest.mark.slow
+def test_training_shortcuts(tmp_path):
+    run("training_shortcuts.py", "--out", str(tmp_path / "t.md"), cwd=tmp_path)
+    header, rows = md_table((tmp_path / "t.md").read_text())
+    assert header[0] == "variant" and [r[0] for r in rows] == [
+        "default", "without short-conv matmuls", "without the two-step scan"]
+    assert all(numbers(r[1])[0] > 0 and numbers(r[2])[0] > 0 for r in rows)
+
+
+@pytest.mark.slow
+def test_delay_study(tmp_path):
+    out = run("delay_study.py", "--delays", "1", "2", cwd=tmp_path)
+    rows = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    assert [(r["delay_ticks"], r["join"]) for r in rows] == [
+        (d, j) for d in (1, 2) for j in ("replace", "ensemble", "inpaint")]
+    for r in rows:
+        finite(r)
+        assert r["episodes"] == 1 and r["steps_mean"] > 0 and 0 <= r["ci95"][0] <= r["success"] <= r["ci95"][1]
+    assert md_table(out)[0][:2] == ["delay (ticks)", "join"]
+
+
+@pytest.mark.slow
+@needs("websockets", "msgpack", extra="serve")
+def test_robot_eval_server(tmp_path):
+    run("robot_eval.py", "--mode", "server", "--json", str(tmp_path / "e.json"), cwd=tmp_path)
+    res = json.loads((tmp_path / "e.json").read_text())
+    assert res.keys() == {"task", "episodes", "direct_success", "server_success", "episodes_with_the_same_outcome"}
+    finite(res)
+    assert res["episodes"] == 1 and 0 <= res["episodes_with_the_same_outcome"] <= 1
+
+
+@pytest.mark.slow
+@needs("websockets", "msgpack", extra="serve")
+def test_robot_eval_simrobot(tmp_path):
+    run("robot_eval.py", "--mode", "simrobot", "--json", str(tmp_path / "e.json"), cwd=tmp_path)
+    res = json.loads((tmp_path / "e.json").read_text())
+    finite(res)
+    (row,) = res["rows"]
+    for key in ("success", "empty_queue_ticks", "missed_steps", "dropped_steps", "rtt_ms_p50", "covers_delay",
+                "commands_outside_limits", "safety_stops", "episode_steps_mean"):
+        assert key in row, key
+    assert row["episode_steps_mean"] > 0 and row["rtt_ms_p50"] > 0
+
+
+@pytest.mark.slow
+@needs("openvino", "nncf", extra="int8")
+def test_reduced_precision(tmp_path):
+    header, rows = md_table(run("reduced_precision.py", cwd=tmp_path, timeout=240))
+    assert header == ["variant", "chunk ms (median)", "vs eager", "action error max / mean"]
+    assert len(rows) == 5 and rows[0][0] == "eager (PyTorch)"
+    for r in rows:
+        ms, ratio = numbers(r[1])[0], numbers(r[2])[0]
+        err_max, err_mean = numbers(r[3])
+        assert ms > 0 and ratio > 0 and err_max >= err_mean >= 0
+
+
+@pytest.mark.slow
+def test_efficiency(tmp_path):
+    run("efficiency.py", "--out", str(tmp_path), cwd=tmp_path, timeout=300)
+    res = json.loads((tmp_path / "efficiency_cpu.json").read_text())
+    finite(res)
+    assert set(res["policies"]) == {"mamba_policy_small", "dp3_small"}
+    for e in res["policies"].values():
+        assert {"params", "train_step_ms", "chunk_ms"} <= e.keys()
+    assert md_table((tmp_path / "efficiency_cpu.md").read_text())[1]
+    assert (tmp_path / "efficiency_cpu.png").stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_few_step(tmp_path):
+    run("few_step.py", "--out", str(tmp_path / "fs"), cwd=tmp_path, timeout=300)
+    res = json.loads((tmp_path / "fs" / "few_step.json").read_text())
+    finite(res)
+    (row,) = res["rows"]
+    assert (row["task"], row["steps"], row["spacing"], row["episodes"]) == ("metaworld/drawer-open", 1, "trailing", 1)
+    assert row["chunk_ms_p50"] > 0 and len(row["ci95"]) == 2
+    header, rows = md_table((tmp_path / "fs" / "few_step.md").read_text())
+    assert header[:3] == ["task", "seed", "1 trailing"] and len(rows) == 1
+
+
+@pytest.mark.slow
+def test_noisy_camera(tmp_path):
+    run("noisy_camera.py", "--out", str(tmp_path / "nc"), cwd=tmp_path, timeout=300)
+    res = json.loads((tmp_path / "nc" / "report.json").read_text())
+    finite(res)
+    assert {"noise", "demos", "attempts", "record_seconds", "train_seconds", "steps", "success_rate", "ci95",
+            "episodes", "eval_seconds"} <= res.keys()
+    assert res["demos"] == 2 and res["attempts"] >= 2 and res["steps"] == 2 and res["episodes"] == 1
+
+
+def test_every_script_the_docs_quote_has_a_smoke_test():
+    quoted = set()
+    for md in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")]:
+        quoted |= set(re.findall(r"benchmarks/(\w+)\.py", md.read_text()))
+    quoted -= {"step_runtimes"}
+    tested = {name[len("test_"):] for name in globals() if name.startswith("test_")}
+    tested |= {"robot_eval"} if {"robot_eval_server", "robot_eval_simrobot"} <= tested else set()
+    assert quoted - tested == set(), f"benchmarks the docs quote without a --smoke test: {quoted - tested}"
+    for name in quoted:
+        assert "--smoke" in (BENCH / f"{name}.py").read_text(), f"benchmarks/{name}.py has no --smoke"
