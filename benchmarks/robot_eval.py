@@ -84,13 +84,18 @@ def simrobot_mode(args, policy) -> dict:
     server = PolicyServer(service)
     url = server.start_in_thread()
     robot = SimRobot(task, control_hz=args.hz, num_points=c.num_points, render_mode=None, **args.env_kwargs)
+    telemetry = None
+    if args.rerun:  # the whole run, every latency and episode, on one timeline (viz extra)
+        from mamba_policy.viz.telemetry import Telemetry
+
+        telemetry = Telemetry(rrd=args.rerun, jsonl=Path(args.rerun).with_suffix(".jsonl"))
     rows = []
     try:
         for ms in args.latency_ms:
             proxy = FaultProxy(url, Faults(rtt_s=ms / 1e3, jitter_s=args.jitter_ms / 1e3))
             client = PolicyClient(proxy.start())
             runner = Runner(client, robot, robot.safety_config(args.max_delta),
-                            RunnerConfig(seed=args.seed, join=args.join, inpaint=args.inpaint))
+                            RunnerConfig(seed=args.seed, join=args.join, inpaint=args.inpaint, telemetry=telemetry))
             successes, empty, dropped, rtts, t0 = [], 0, 0, [], time.monotonic()
             missed, overrun, lengths, outside, stops, clipped, limited = 0, 0, [], 0, 0, 0, 0
             covers = True
@@ -132,6 +137,10 @@ def simrobot_mode(args, policy) -> dict:
         robot.close()
         server.stop()
         service.close()
+        if telemetry is not None:
+            telemetry.close()
+            print(f"wrote {args.rerun} and {Path(args.rerun).with_suffix('.jsonl')} (telemetry "
+                  f"{telemetry.ms_per_tick:.3f} ms a tick over {telemetry.ticks} ticks)")
     print("| injected RTT | success | empty-queue ticks | dropped in-flight steps | RTT p50 | outside limits | "
           "safety stops |")
     print("|---|---|---|---|---|---|---|")
@@ -158,12 +167,16 @@ def main() -> None:
     p.add_argument("--max-delta", type=float, default=1.0,
                    help="simrobot mode: the arm's largest change of an action dimension per tick (range 2; default 1)")
     p.add_argument("--json", help="also write the result here")
+    p.add_argument("--rerun", metavar="F.rrd", help="simrobot mode: save the runner's telemetry (commands, queue, "
+                   "round trips, joins, safety events) for rerun's viewer, and F.jsonl beside it (viz extra)")
     p.add_argument("--inference", default="torch", help="the server's sampler in simrobot mode: torch, onnx, openvino")
     p.add_argument("--smoke", action="store_true",
                    help="no checkpoint: a tiny untrained one, 1 episode of 12 steps, 50 Hz, no injected latency")
     args = p.parse_args()
     if not (args.smoke or args.checkpoint):
         p.error("give a checkpoint or --smoke")
+    if args.rerun and args.mode != "simrobot":
+        p.error("--rerun records the runner's telemetry: it applies to --mode simrobot")
     from mamba_policy.policies import load_policy
 
     args.env_kwargs = {}

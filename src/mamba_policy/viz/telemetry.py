@@ -28,6 +28,7 @@ WARN_EVENTS = {"clipped", "rate_limited", "repeated", "stale_frame", "future_fra
                "bad_timestamp", "bad_observation", "invalid_shape", "invalid_nan", "no_current_action"}
 ERROR_EVENTS = {"stop", "clock_fault", "hold"}
 OUTCOMES = {"sent": 0, "repeated": 1, "held": 2, "stopped": 3}
+JOIN_SERIES = ("late_ticks", "overlap_ticks", "join_jump")
 
 
 class Telemetry:
@@ -95,6 +96,8 @@ class Telemetry:
             rec = self.viewer.rec
             names = [f"a[{i}]" for i in range(runner.action_dim)]
             rec.log("robot/command", rr.SeriesLines(names=names), static=True)
+            rec.log("runner/chunks/joins", rr.SeriesLines(names=list(JOIN_SERIES)), static=True)
+            rec.log("runner/outcome", rr.SeriesLines(names=["0 sent, 1 repeated, 2 held, 3 stopped"]), static=True)
             rec.log("runner/info", rr.TextDocument("\n".join(f"- {k}: {v}" for k, v in {**_plain(info),
                                                                                           **settings}.items())),
                     static=True)
@@ -141,7 +144,7 @@ class Telemetry:
                    default=0.0) if overlap else 0.0
         now = self._now(runner)
         chunk = {"tick": tick + self._offset, "t": now, "start_step": start, "rtt_ms": rtt * 1e3, "late_ticks": max(0, tick - start),
-                 "overlap_ticks": len(overlap), "join_jump": jump, "delay_ticks": runner.delay_ticks()}
+                 "overlap_ticks": len(overlap), "join_jump": jump}
         self._chunks.append(chunk)
         self._lines.append(_json({"event": "chunk", **chunk}))
         self.busy_s += time.perf_counter() - t
@@ -213,11 +216,12 @@ class Telemetry:
         if self._command:
             rec.send_columns("robot/command", indexes=index(self._command_tick, self._command_time),
                              columns=rr.Scalars.columns(scalars=np.stack(self._command)))
-        if self._chunks:
+        if self._chunks:  # one column each for the round trip and the joins: every send costs ~1 ms
             cidx = index([c["tick"] for c in self._chunks], [c["t"] for c in self._chunks])
-            for name in ("rtt_ms", "late_ticks", "overlap_ticks", "join_jump", "delay_ticks"):
-                rec.send_columns(f"runner/chunks/{name}", indexes=cidx,
-                                 columns=rr.Scalars.columns(scalars=[float(c[name]) for c in self._chunks]))
+            rec.send_columns("runner/chunks/rtt_ms", indexes=cidx,
+                             columns=rr.Scalars.columns(scalars=[c["rtt_ms"] for c in self._chunks]))
+            joins = np.array([[c[k] for k in JOIN_SERIES] for c in self._chunks], np.float64)
+            rec.send_columns("runner/chunks/joins", indexes=cidx, columns=rr.Scalars.columns(scalars=joins))
         if self._events:
             eidx = index([e[0] for e in self._events], [e[1] for e in self._events])
             levels = ["ERROR" if e[2] in ERROR_EVENTS else "WARN" if e[2] in WARN_EVENTS else "INFO"
