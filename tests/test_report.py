@@ -1,20 +1,21 @@
 """Reports: the paper's SR_K (population std over seeds) beside the final checkpoint's success, by hand."""
 
+import csv
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from mamba_policy.evaluate import wilson_interval
-from mamba_policy.report import load_sweep, make_report
+from mamba_policy.report import archive_cells, load_sweep, make_report
+from mamba_policy.stats import wilson_interval
 from mamba_policy.sweep import CELL_DONE, CellSpec
 from mamba_policy.train import sr_k
 
 
 def _csv(path: Path) -> list[dict]:
-    import csv
-
     with open(path) as f:
         return list(csv.DictReader(f))
 
@@ -195,8 +196,6 @@ def test_a_view_naming_a_method_the_experiment_lacks_is_refused(tmp_path):
 
 
 def test_an_archive_of_the_small_files_rebuilds_the_same_report(tmp_path):
-    from mamba_policy.report import archive_cells
-
     root = _sweep_folder(tmp_path, ["metaworld/assembly"], ["mp", "dp3"])
     spec = json.loads((root / "sweep.json").read_text())
     spec["experiment"]["seeds"] = [0, 1, 2]
@@ -227,3 +226,11 @@ def test_an_archive_of_the_small_files_rebuilds_the_same_report(tmp_path):
     # the cells table carries each run's CPU seconds and its machine's matmul rate, where the run recorded them
     assert "| metaworld/assembly | MP | 0 | 2000 | 400 | 10 | 9 | 54 | 2 |" in archived
     assert "| metaworld/assembly | MP | 1 | 2000 | 400 | 10 | – | – | 2 |" in archived
+
+
+def test_reading_a_sweep_needs_neither_torch_nor_matplotlib_nor_the_evaluation():
+    """A report is made on any machine that holds a sweep's small files: importing it stays light."""
+    code = ("import sys, mamba_policy.report\n"
+            "print([m for m in ('torch', 'matplotlib', 'gymnasium', 'mamba_policy.evaluate') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -33,6 +33,7 @@ from .bench_measure import (
     DEFAULT_POLICIES, TrainStep, _floor_ms, _make, _paired, action_error, chunk_timer, cpu_name, fast_backends,
     matmul_gflops, read_bandwidth_gbs, reduced_precision_modes,
 )
+from .stats import p95, ratio
 
 
 # ------------------------------------------------------------------------------------------------ the bench
@@ -43,8 +44,6 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
               progress: bool = True, steps: list[int] | None = None) -> dict:
     """``steps``: the first sets every policy's denoising steps for all figures (default the presets'); the
     others add batch-1 chunk timings at those step counts (``chunk_ms_at_steps``) to the same rounds."""
-    from .model_stats import chunk_weight_bytes, count_flops, count_params
-
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     if threads:
         torch.set_num_threads(threads)
@@ -62,50 +61,87 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         built[name] = _make(name, task, points, device)
         if steps:
             built[name].set_sampling(steps[0])
-    weight_bytes = {n: 4 * sum(p.numel() for p in pol.model.parameters()) for n, pol in built.items()}
-    limit_samples: dict[str, list[float]] = {"matmul_gflops_fp32": [], "read_bandwidth_gbs": []}
+    limits = _Limits(device, max(4 * sum(p.numel() for p in pol.model.parameters()) for pol in built.values()), say)
+    limits.measure("start")
+    for name, pol in built.items():
+        out["policies"][name] = _counted(pol, train_batch)
+    _time_inference(out["policies"], built, device, rounds, steps or [], limits.nbytes, say)
+    # training as `train` runs it: in a process that holds no inference runtimes (their sessions keep
+    # copies of the weights and idle worker threads; they went with _time_inference's timers); one
+    # policy's optimizer state at a time (DP3 alone needs ~3 GB)
+    gc.collect()
+    limits.measure("before training")
+    for name, pol in built.items():
+        say(f"training step: {name}")
+        out["policies"][name].update(_time_training(pol, out["policies"][name]["flops_per_train_step"], train_batch,
+                                                    train_rounds, device))
+        pol.zero_grad(set_to_none=True)
+    limits.measure("end")
+    out["limits"] = limits.best(out["policies"].values())
+    for e in out["policies"].values():
+        _against_best_limits(e, out["limits"]["matmul_gflops_fp32"], out["limits"]["read_bandwidth_gbs"])
+    ref_name = "dp3" if "dp3" in built else next((n for n in built if n.startswith("dp3")), None)
+    if ref_name is not None:
+        out["reference"] = ref_name
+        for e in out["policies"].values():
+            e["vs_dp3"] = _versus(e, out["policies"][ref_name])
+    out["seconds"] = time.perf_counter() - t_start
+    return out
 
-    def measure_limits(when: str) -> None:
-        # at the start, before training and at the end: a shared machine's speed drifts, and the floors use
-        # the best of these, so a slow moment at the start cannot lower a ratio
-        limit_samples["matmul_gflops_fp32"].append(matmul_gflops(device=device))
-        limit_samples["read_bandwidth_gbs"].append(read_bandwidth_gbs(max(weight_bytes.values()), device=device))
-        say(f"machine ({when}): {limit_samples['matmul_gflops_fp32'][-1]:.0f} GFLOP/s fp32 matmul, "
-            f"{limit_samples['read_bandwidth_gbs'][-1]:.1f} GB/s read")
 
-    measure_limits("start")
+class _Limits:
+    """The machine's limits (fp32 matmul rate; read bandwidth over a buffer of ``nbytes``, the largest
+    policy's weights), measured at the start, before training and at the end: a shared machine's speed
+    drifts, and the strict floors use the best of these and of every paired probe, so a slow moment at the
+    start cannot lower a ratio."""
 
-    fast = fast_backends(device)
-    reduced = reduced_precision_modes(device)
+    def __init__(self, device: str, nbytes: int, say) -> None:
+        self.device, self.nbytes, self.say = device, nbytes, say
+        self.samples: dict[str, list[float]] = {"matmul_gflops_fp32": [], "read_bandwidth_gbs": []}
+
+    def measure(self, when: str) -> None:
+        self.samples["matmul_gflops_fp32"].append(matmul_gflops(device=self.device))
+        self.samples["read_bandwidth_gbs"].append(read_bandwidth_gbs(self.nbytes, device=self.device))
+        self.say(f"machine ({when}): {self.samples['matmul_gflops_fp32'][-1]:.0f} GFLOP/s fp32 matmul, "
+                 f"{self.samples['read_bandwidth_gbs'][-1]:.1f} GB/s read")
+
+    def best(self, entries) -> dict:
+        """The best limits anywhere in the run: the three samples and every paired probe."""
+        entries = list(entries)
+        gflops = max(self.samples["matmul_gflops_fp32"] + [g for e in entries for g in e["train_paired_gflops"]])
+        bandwidth = max(self.samples["read_bandwidth_gbs"] + [b for e in entries for b in e["chunk_paired_read_gbs"]])
+        return {"matmul_gflops_fp32": gflops, "read_bandwidth_gbs": bandwidth,
+                "bandwidth_buffer_mb": self.nbytes / 2**20, "samples": self.samples}
+
+
+def _counted(pol, train_batch: int) -> dict:
+    """What is counted, not timed: parameters, FLOPs and MACs, and the weight bytes a chunk reads."""
+    # model_stats holds the network modules; imported here so that `doctor`, which imports this module for
+    # fast_backends, does not load them
+    from .model_stats import chunk_weight_bytes, count_flops, count_params
+
+    entry = {"params": count_params(pol)}
+    fl = count_flops(pol, batch=1)
+    entry.update(fl)
+    # training FLOPs: per sample the encoder over To clouds and one denoiser call, forward ×3 for
+    # forward + backward (taps over padding excluded); every counted op is linear in the batch
+    entry["flops_per_train_step"] = 3 * train_batch * (fl["flops_encoder"] + fl["flops_computed_per_denoiser_call"])
+    entry["weight_bytes"] = chunk_weight_bytes(pol.eval())
+    return entry
+
+
+def _time_inference(entries: dict, built: dict, device: str, rounds: int, steps: list[int], nbytes: int,
+                    say) -> None:
+    """Batch-1 chunks eager and on every backend (also at the extra step counts), and eager at batch 8 and
+    32, timed in interleaved rounds; each batch-1 chunk paired with a bandwidth probe just before it."""
+    fast, reduced = fast_backends(device), reduced_precision_modes(device)
     modes = ["eager", *fast, *reduced]
-    for name, pol in built.items():
-        entry = out["policies"][name] = {}
-        entry["params"] = count_params(pol)
-        fl = count_flops(pol, batch=1)
-        entry.update(fl)
-        # training FLOPs: per sample the encoder over To clouds and one denoiser call, forward ×3 for
-        # forward + backward (taps over padding excluded); every counted op is linear in the batch
-        entry["flops_per_train_step"] = 3 * train_batch * (fl["flops_encoder"] + fl["flops_computed_per_denoiser_call"])
-        entry["weight_bytes"] = chunk_weight_bytes(pol.eval())
-
-    # inference: interleaved rounds over policies × {eager, each backend, int8} × batch sizes (eager only at 8, 32)
-    timers = {}
-    for name, pol in built.items():
-        pol.eval()
-        for mode in modes:
-            for b in (1, 8, 32):
-                if mode != "eager" and b != 1:
-                    continue
-                say(f"preparing {mode} inference: {name}, batch {b}")
-                timers[name, mode, b] = chunk_timer(pol, b, mode, device)
-            for k in (steps or [])[1:]:  # the same weights, sampled in k steps
-                say(f"preparing {mode} inference: {name}, batch 1, {k} steps")
-                timers[name, mode, 1, k] = chunk_timer(pol.with_sampling(k), 1, mode, device)
+    timers = _chunk_timers(built, modes, steps[1:], device, say)
     samples = {k: [] for k in timers}
     paired_bw = {k: [] for k in timers if k[2] == 1 and len(k) == 3}  # GB/s read just before each batch-1 chunk
-    bw_buf = torch.ones(max(weight_bytes.values()) // 4, device=device)
+    bw_buf = torch.ones(nbytes // 4, device=device)
     say("warming up inference")
-    for k, run in timers.items():
+    for run in timers.values():
         run(), run()
     for r in range(rounds):
         say(f"inference round {r + 1}/{rounds}")
@@ -117,100 +153,104 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
             run()
             samples[k].append(run() * 1e3)
     del bw_buf
-    for name in built:
-        e = out["policies"][name]
-        cm = e["chunk_ms"] = {"eager_p50": statistics.median(samples[name, "eager", 1]),
-                              "eager_p95": _p95(samples[name, "eager", 1]),
-                              "per_env_b8": statistics.median(samples[name, "eager", 8]) / 8,
-                              "per_env_b32": statistics.median(samples[name, "eager", 32]) / 32}
-        for mode in modes[1:]:
-            cm[f"{mode}_p50"], cm[f"{mode}_p95"] = statistics.median(samples[name, mode, 1]), _p95(samples[name, mode, 1])
-        best = min(fast, key=lambda m: cm[f"{m}_p50"])  # the fast path is the best of the fp32 backends
-        cm["fast_backend"] = best
-        cm["fast_p50"], cm["fast_p95"] = cm[f"{best}_p50"], cm[f"{best}_p95"]
-        per_chunk = e["weight_bytes"]["per_chunk"]
-        e["chunk_floor_ms"], e["chunk_fast_over_floor"] = _paired(
-            samples[name, best, 1], [_floor_ms(per_chunk, bw) for bw in paired_bw[name, best, 1]])
-        e["chunk_paired_read_gbs"] = paired_bw[name, best, 1]
-        e["chunk_fast_samples_ms"] = samples[name, best, 1]
-        e["chunk_fast_speedup"] = cm["eager_p50"] / cm["fast_p50"]
-        e["steps"] = built[name].num_inference_steps
-        at = e["chunk_ms_at_steps"] = {}
-        for k in (steps or [])[1:]:
-            row = at[str(k)] = {f"{m}_p50": statistics.median(samples[name, m, 1, k]) for m in modes}
-            row["fast_backend"] = min(fast, key=lambda m: row[f"{m}_p50"])
-            row["fast_p50"] = row[f"{row['fast_backend']}_p50"]
-            row["fast_over_default_steps"] = row["fast_p50"] / cm["fast_p50"]
+    for name, pol in built.items():
+        e = entries[name]
+        e.update(_chunk_figures(samples, paired_bw, name, e["weight_bytes"]["per_chunk"], modes, fast))
+        e["steps"] = pol.num_inference_steps
+        e["chunk_ms_at_steps"] = _at_steps(samples, name, modes, fast, steps[1:], e["chunk_ms"]["fast_p50"])
         for mode in reduced:
             precision = mode.partition("_")[2]
-            err = action_error(built[name], timers[name, mode, 1].runner)
+            err = action_error(pol, timers[name, mode, 1].runner)
             e[f"{precision}_action_err_max"], e[f"{precision}_action_err_mean"] = err["max"], err["mean"]
-            e[f"chunk_{precision}_speedup"] = cm["eager_p50"] / cm[f"{mode}_p50"]
+            e[f"chunk_{precision}_speedup"] = e["chunk_ms"]["eager_p50"] / e["chunk_ms"][f"{mode}_p50"]
 
-    # training as `train` runs it: in a process that holds no inference runtimes (their sessions keep
-    # copies of the weights and idle worker threads); one policy's optimizer state at a time (DP3 alone
-    # needs ~3 GB)
-    timers.clear()
-    gc.collect()
-    measure_limits("before training")
+
+def _chunk_timers(built: dict, modes: list[str], extra_steps: list[int], device: str, say) -> dict:
+    """A timer per policy × mode × batch (1, 8, 32 eager; 1 on the others), and per extra step count."""
+    timers = {}
     for name, pol in built.items():
-        say(f"training step: {name}")
-        step = TrainStep(pol, train_batch, device)
-        step(), step()  # warm-up: the first steps also grow the heap and the optimizer state
-        parts, rates = [], []
-        for _ in range(train_rounds):
-            rates.append(matmul_gflops(repeats=2, device=device))
-            parts.append(step())
-        enc = statistics.median(step.encoder_seconds() for _ in range(train_rounds))
-        mem = step.peak_memory_mb()
-        e = out["policies"][name]
-        e["train_step_samples_ms"] = [p["total"] * 1e3 for p in parts]
-        e["train_step_ms"] = statistics.median(e["train_step_samples_ms"])
-        e["train_step_floor_ms"], e["train_step_over_floor"] = _paired(
-            e["train_step_samples_ms"], [_floor_ms(e["flops_per_train_step"], g) for g in rates])
-        e["train_paired_gflops"] = rates
-        e["train_step_parts_ms"] = {k: statistics.median(p[k] for p in parts) * 1e3
-                                    for k in ("forward", "backward", "optimizer", "ema")}
-        e["train_encoder_share"] = enc * 1e3 / (e["train_step_parts_ms"]["forward"] + e["train_step_parts_ms"]["backward"])
-        e.update(mem)
-        del step
-        pol.zero_grad(set_to_none=True)
-    measure_limits("end")
-    # the best limits anywhere in the run: the three samples and every paired probe
-    pols = out["policies"].values()
-    gflops = max(limit_samples["matmul_gflops_fp32"] + [g for e in pols for g in e["train_paired_gflops"]])
-    bandwidth = max(limit_samples["read_bandwidth_gbs"] + [b for e in pols for b in e["chunk_paired_read_gbs"]])
-    out["limits"] = {"matmul_gflops_fp32": gflops, "read_bandwidth_gbs": bandwidth,
-                     "bandwidth_buffer_mb": max(weight_bytes.values()) / 2**20, "samples": limit_samples}
-    for e in out["policies"].values():
-        wb = e["weight_bytes"]
-        # against the best limits of the whole run: the strictest reading of the same medians
-        e["train_step_over_best_floor"] = e["train_step_ms"] / _floor_ms(e["flops_per_train_step"], gflops)
-        e["chunk_fast_over_best_floor"] = e["chunk_ms"]["fast_p50"] / _floor_ms(wb["per_chunk"], bandwidth)
-        e["chunk_floor_all_weights_ms"] = _floor_ms(wb["per_chunk_all_weights"], bandwidth)
-        e["chunk_flop_floor_ms"] = _floor_ms(e["flops_computed_per_chunk"], gflops)
-    ref_name = "dp3" if "dp3" in built else next((n for n in built if n.startswith("dp3")), None)
-    if ref_name is not None:
-        out["reference"] = ref_name
-        ref = out["policies"][ref_name]
-        for name, e in out["policies"].items():
-            e["vs_dp3"] = {"params": _ratio(e["params"]["denoiser"], ref["params"]["denoiser"]),
-                           "macs": _ratio(e["macs_per_denoiser_call"], ref["macs_per_denoiser_call"]),
-                           "train_step": _ratio(e["train_step_ms"], ref["train_step_ms"]),
-                           "train_peak_mem": _ratio(e["train_peak_mem_mb"], ref["train_peak_mem_mb"]),
-                           "chunk_eager": _ratio(e["chunk_ms"]["eager_p50"], ref["chunk_ms"]["eager_p50"]),
-                           "chunk_fast": _ratio(e["chunk_ms"]["fast_p50"], ref["chunk_ms"]["fast_p50"])}
-    out["seconds"] = time.perf_counter() - t_start
-    return out
+        pol.eval()
+        for mode in modes:
+            for b in (1, 8, 32):
+                if mode != "eager" and b != 1:
+                    continue
+                say(f"preparing {mode} inference: {name}, batch {b}")
+                timers[name, mode, b] = chunk_timer(pol, b, mode, device)
+            for k in extra_steps:  # the same weights, sampled in k steps
+                say(f"preparing {mode} inference: {name}, batch 1, {k} steps")
+                timers[name, mode, 1, k] = chunk_timer(pol.with_sampling(k), 1, mode, device)
+    return timers
 
 
-def _ratio(a: float, b: float) -> float | None:
-    return a / b if b else None  # e.g. no measurable memory growth at a tiny size
+def _chunk_figures(samples: dict, paired_bw: dict, name: str, per_chunk: float, modes: list[str],
+                   fast: list[str]) -> dict:
+    """One policy's chunk latencies (p50, p95, per env), its fast path (the best fp32 backend) and that
+    path's paired ratio to the weight-streaming floor."""
+    cm = {"eager_p50": statistics.median(samples[name, "eager", 1]), "eager_p95": p95(samples[name, "eager", 1]),
+          "per_env_b8": statistics.median(samples[name, "eager", 8]) / 8,
+          "per_env_b32": statistics.median(samples[name, "eager", 32]) / 32}
+    for mode in modes[1:]:
+        cm[f"{mode}_p50"], cm[f"{mode}_p95"] = statistics.median(samples[name, mode, 1]), p95(samples[name, mode, 1])
+    best = min(fast, key=lambda m: cm[f"{m}_p50"])  # the fast path is the best of the fp32 backends
+    cm["fast_backend"] = best
+    cm["fast_p50"], cm["fast_p95"] = cm[f"{best}_p50"], cm[f"{best}_p95"]
+    floor, over = _paired(samples[name, best, 1], [_floor_ms(per_chunk, bw) for bw in paired_bw[name, best, 1]])
+    return {"chunk_ms": cm, "chunk_floor_ms": floor, "chunk_fast_over_floor": over,
+            "chunk_paired_read_gbs": paired_bw[name, best, 1], "chunk_fast_samples_ms": samples[name, best, 1],
+            "chunk_fast_speedup": cm["eager_p50"] / cm["fast_p50"]}
 
 
-def _p95(values) -> float:
-    v = sorted(values)
-    return v[min(len(v) - 1, int(round(0.95 * (len(v) - 1))))]
+def _at_steps(samples: dict, name: str, modes: list[str], fast: list[str], extra_steps: list[int],
+              fast_p50: float) -> dict:
+    """Batch-1 chunk p50 at each extra step count, and its fast path against the default steps' one."""
+    at = {}
+    for k in extra_steps:
+        row = at[str(k)] = {f"{m}_p50": statistics.median(samples[name, m, 1, k]) for m in modes}
+        row["fast_backend"] = min(fast, key=lambda m: row[f"{m}_p50"])
+        row["fast_p50"] = row[f"{row['fast_backend']}_p50"]
+        row["fast_over_default_steps"] = row["fast_p50"] / fast_p50
+    return at
+
+
+def _time_training(pol, flops_per_step: float, train_batch: int, train_rounds: int, device: str) -> dict:
+    """One policy's training step: its parts, its encoder share, peak memory, and its paired ratio to the
+    FLOP floor (each timed step after its own matmul probe)."""
+    step = TrainStep(pol, train_batch, device)
+    step(), step()  # warm-up: the first steps also grow the heap and the optimizer state
+    parts, rates = [], []
+    for _ in range(train_rounds):
+        rates.append(matmul_gflops(repeats=2, device=device))
+        parts.append(step())
+    enc = statistics.median(step.encoder_seconds() for _ in range(train_rounds))
+    e = {"train_step_samples_ms": [p["total"] * 1e3 for p in parts]}
+    e["train_step_ms"] = statistics.median(e["train_step_samples_ms"])
+    e["train_step_floor_ms"], e["train_step_over_floor"] = _paired(
+        e["train_step_samples_ms"], [_floor_ms(flops_per_step, g) for g in rates])
+    e["train_paired_gflops"] = rates
+    e["train_step_parts_ms"] = {k: statistics.median(p[k] for p in parts) * 1e3
+                                for k in ("forward", "backward", "optimizer", "ema")}
+    e["train_encoder_share"] = enc * 1e3 / (e["train_step_parts_ms"]["forward"] + e["train_step_parts_ms"]["backward"])
+    e.update(step.peak_memory_mb())
+    return e  # the step and its optimizer state go here, before the next policy's
+
+
+def _against_best_limits(e: dict, gflops: float, bandwidth: float) -> None:
+    """The same medians against the best limits of the whole run: the strictest reading."""
+    wb = e["weight_bytes"]
+    e["train_step_over_best_floor"] = e["train_step_ms"] / _floor_ms(e["flops_per_train_step"], gflops)
+    e["chunk_fast_over_best_floor"] = e["chunk_ms"]["fast_p50"] / _floor_ms(wb["per_chunk"], bandwidth)
+    e["chunk_floor_all_weights_ms"] = _floor_ms(wb["per_chunk_all_weights"], bandwidth)
+    e["chunk_flop_floor_ms"] = _floor_ms(e["flops_computed_per_chunk"], gflops)
+
+
+def _versus(e: dict, ref: dict) -> dict:
+    """A policy's figures over the reference's (DP3's); None where the reference's is 0."""
+    return {"params": ratio(e["params"]["denoiser"], ref["params"]["denoiser"]),
+            "macs": ratio(e["macs_per_denoiser_call"], ref["macs_per_denoiser_call"]),
+            "train_step": ratio(e["train_step_ms"], ref["train_step_ms"]),
+            "train_peak_mem": ratio(e["train_peak_mem_mb"], ref["train_peak_mem_mb"]),
+            "chunk_eager": ratio(e["chunk_ms"]["eager_p50"], ref["chunk_ms"]["eager_p50"]),
+            "chunk_fast": ratio(e["chunk_ms"]["fast_p50"], ref["chunk_ms"]["fast_p50"])}
 
 
 def _times(e: dict, key: str) -> str:
@@ -259,7 +299,6 @@ def plot(res: dict, path: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
 
     names = list(res["policies"])
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
