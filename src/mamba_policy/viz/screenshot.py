@@ -96,14 +96,20 @@ async def _capture(port: int, url: str, width: int, height: int, seconds: float,
 
         await call("Emulation.setDeviceMetricsOverride", width=width, height=height, deviceScaleFactor=1, mobile=False)
         await call("Page.navigate", url=url)
+        async def shot() -> bytes | None:  # None while the page cannot be captured yet (still navigating)
+            data = (await call("Page.captureScreenshot", format="png")).get("data")
+            return base64.b64decode(data) if data else None
+
         deadline = time.monotonic() + seconds
-        png = b""
+        png = None
         while time.monotonic() < deadline:
             await asyncio.sleep(1.0)
-            png = base64.b64decode((await call("Page.captureScreenshot", format="png"))["data"])
-            if ready(_pixels(png)):
+            png = await shot() or png
+            if png is not None and ready(_pixels(png)):
                 await asyncio.sleep(settle)  # let the last frames of data arrive and draw
-                return base64.b64decode((await call("Page.captureScreenshot", format="png"))["data"])
+                return await shot() or png
+        if png is None:
+            raise TimeoutError(f"chromium could not take a picture of {url} within {seconds:.0f} s")
         return png
 
 
