@@ -13,11 +13,11 @@ export PYOPENGL_PLATFORM ?= egl
 .PHONY: install system-deps test quickstart bench clean
 
 # Debian libraries for headless MuJoCo rendering (EGL through Mesa) and a compiler for fpsample's sdist
-# (videos use the ffmpeg binary that imageio-ffmpeg ships).
+# (videos use the ffmpeg binary that imageio-ffmpeg ships); chromium takes the web viewer's pictures in tests/viz.
 system-deps:
 	@if command -v apt-get >/dev/null 2>&1; then \
 	  missing=""; \
-	  for p in libegl1 libgl1-mesa-dri libopengl0 libegl-mesa0 g++; do \
+	  for p in libegl1 libgl1-mesa-dri libopengl0 libegl-mesa0 g++ chromium; do \
 	    dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; \
 	  done; \
 	  if [ -n "$$missing" ]; then \
