@@ -127,21 +127,24 @@ def test_the_docs_commands_that_write_results_are_the_manifests():
 
 @pytest.fixture(scope="module")
 def rebuilt(tmp_path_factory):
-    """Each experiment's report.md as `mamba-policy report` writes it from the archived cells now (plots
-    skipped: they carry no numbers the docs quote)."""
-    from mamba_policy import report
+    """Each experiment's report.md as `mamba-policy report` writes it from the archived cells now (its plots
+    skipped where the module that writes the report draws them by name: they carry no quoted numbers)."""
+    from mamba_policy.report import make_report
 
-    saved = report.draw_curves, report.draw_bars
-    report.draw_curves = report.draw_bars = lambda *a, **k: None
+    module = sys.modules[make_report.__module__]
+    saved = {name: getattr(module, name) for name in ("draw_curves", "draw_bars") if hasattr(module, name)}
+    for name in saved:
+        setattr(module, name, lambda *a, **k: None)
     try:
         out = {}
         for exp in ("main_table-cpu", "equal_compute", "horizon-cpu"):
             dest = tmp_path_factory.mktemp(exp)
-            report.make_report(RESULTS / exp / "cells", dest)
+            make_report(RESULTS / exp / "cells", dest)
             out[exp] = md_tables((dest / "report.md").read_text())
         return out
     finally:
-        report.draw_curves, report.draw_bars = saved
+        for name, fn in saved.items():
+            setattr(module, name, fn)
 
 
 def test_equal_width_tables_are_the_reports(rebuilt):
