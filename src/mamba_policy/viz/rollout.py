@@ -56,6 +56,14 @@ class RolloutRecorder:
         self.outcomes: dict[int, bool] = {}
         self.rec.log("episodes", require_rerun().ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
 
+    def _index(self, ticks: Sequence[int]) -> list[Any]:
+        rr = require_rerun()
+        ticks = np.asarray(ticks, np.int64)
+        cols = [rr.TimeColumn("tick", sequence=ticks)]
+        if self.step_s is not None:
+            cols.append(rr.TimeColumn("time", duration=ticks * self.step_s))
+        return cols
+
     def _time(self, tick: int) -> None:
         self.rec.set_time("tick", sequence=tick)
         if self.step_s is not None:
@@ -91,23 +99,27 @@ class RolloutRecorder:
             state.steps = int(steps[i])
 
     def _observations(self, e: int, state: _Episode, clouds: np.ndarray, poses: np.ndarray) -> None:
-        """The To frames the policy saw, each at its own tick (the first ones repeat the reset's)."""
+        """The To frames the policy saw, each at its own tick (the first ones repeat the reset's); sent as
+        columns, one call for all of them (each call into rerun costs a fraction of a millisecond)."""
         rr = require_rerun()
         root = f"episodes/{e:03d}"
         first = state.steps - (len(clouds) - 1)
-        for j, (cloud, pos) in enumerate(zip(clouds, poses)):
-            tick = first + j
-            if tick <= state.logged or tick < 0:
-                continue
-            pts = real_points(cloud)
-            z = (float(self.crop[0][2]), float(self.crop[1][2])) if self.crop is not None else (0.0, 0.5)
-            colours = pts[:, 3:6].astype(np.uint8) if pts.shape[1] >= 6 else colour_by_height(pts[:, 2], *z)
-            self._time(tick)
-            self.rec.log(f"{root}/cloud", rr.Points3D(pts[:, :3], colors=colours, radii=0.004))
-            self.rec.log(f"{root}/plots/agent_pos", rr.Scalars(np.asarray(pos, np.float64)))
-            if self.task.startswith("metaworld/"):
-                state.path.append(np.asarray(pos[:3], np.float64))
-            state.logged = tick
+        new = [j for j in range(len(clouds)) if first + j > state.logged and first + j >= 0]
+        if not new:
+            return
+        ticks = [first + j for j in new]
+        pts = [real_points(clouds[j]) for j in new]
+        flat = np.concatenate(pts)
+        z = (float(self.crop[0][2]), float(self.crop[1][2])) if self.crop is not None else (0.0, 0.5)
+        colours = flat[:, 3:6].astype(np.uint8) if flat.shape[1] >= 6 else colour_by_height(flat[:, 2], *z)
+        idx = self._index(ticks)
+        self.rec.send_columns(f"{root}/cloud", indexes=idx, columns=rr.Points3D.columns(
+            positions=flat[:, :3], colors=colours).partition([len(p) for p in pts]))
+        pos = np.asarray(poses, np.float64)[new]
+        self.rec.send_columns(f"{root}/plots/agent_pos", indexes=idx, columns=rr.Scalars.columns(scalars=pos))
+        if self.task.startswith("metaworld/"):
+            state.path.extend(pos[:, :3])
+        state.logged = ticks[-1]
 
     def _plan(self, e: int, state: _Episode, pos: np.ndarray, chunk: np.ndarray) -> None:
         """The chunk predicted at this tick: its trajectory in 3-D (MetaWorld), and the path so far."""
@@ -116,20 +128,19 @@ class RolloutRecorder:
         self._time(state.steps)
         pts = chunk_points(self.task, np.asarray(pos, np.float64), chunk)
         if pts is not None:
-            self.rec.log(f"{root}/chunk", rr.LineStrips3D([pts], colors=[PLAN], radii=0.002))
-            self.rec.log(f"{root}/chunk/points", rr.Points3D(pts[1:], colors=[PLAN], radii=0.006))
+            self.rec.log(f"{root}/chunk", rr.LineStrips3D([pts], colors=[PLAN], radii=0.003))
             if len(state.path) > 1:
                 self.rec.log(f"{root}/path", rr.LineStrips3D([np.stack(state.path)], colors=[PATH], radii=0.002))
-        else:
-            for k, a in enumerate(chunk):  # the plan as series ahead of the executed actions
-                self._time(state.steps + k)
-                self.rec.log(f"{root}/plots/chunk", rr.Scalars(np.asarray(a, np.float64)))
+        else:  # the plan as series ahead of the executed actions
+            self.rec.send_columns(f"{root}/plots/chunk", indexes=self._index(state.steps + np.arange(len(chunk))),
+                                  columns=rr.Scalars.columns(scalars=np.asarray(chunk, np.float64)))
 
     def _executed(self, e: int, start: int, actions: np.ndarray) -> None:
+        if not len(actions):
+            return
         rr = require_rerun()
-        for k, a in enumerate(actions):
-            self._time(start + k)
-            self.rec.log(f"episodes/{e:03d}/plots/action", rr.Scalars(np.asarray(a, np.float64)))
+        self.rec.send_columns(f"episodes/{e:03d}/plots/action", indexes=self._index(start + np.arange(len(actions))),
+                              columns=rr.Scalars.columns(scalars=np.asarray(actions, np.float64)))
 
     def episode_end(self, record: dict) -> None:
         """An episode's result (evaluate's per-episode record): marked at its last tick."""

@@ -3,6 +3,7 @@ drawing helpers every view shares (clouds coloured by height, the crop box, name
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 import time
@@ -113,12 +114,17 @@ def free_port() -> int:
 
 def colour_by_height(z: np.ndarray, low: float, high: float) -> np.ndarray:
     """viridis colours (N, 3) uint8 for heights ``z`` in [low, high] (the same scale as `mamba-policy show`)."""
-    from matplotlib import colormaps
-
     span = high - low if high > low else 1.0
-    lut = (colormaps["viridis"](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
+    lut = _viridis()
     idx = np.clip(((np.asarray(z, np.float64) - low) / span * 255).round(), 0, 255).astype(np.int64)
     return lut[idx]
+
+
+@functools.lru_cache(maxsize=1)
+def _viridis() -> np.ndarray:
+    from matplotlib import colormaps
+
+    return (colormaps["viridis"](np.linspace(0.0, 1.0, 256))[:, :3] * 255).astype(np.uint8)
 
 
 def real_points(cloud: np.ndarray) -> np.ndarray:

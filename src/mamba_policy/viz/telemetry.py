@@ -7,8 +7,9 @@ the largest change it made to the next action). Written to a rerun recording and
 a line, ``"event"`` saying which: ``start``, ``tick``, ``chunk``, ``end``.
 
 The control loop must not wait for it: a tick appends a few numbers to lists, and every ``flush_every``
-ticks they go to rerun as columns and to the log as one write. Its own time is counted (``busy_s``), so
-its cost per tick can be read off any run (:attr:`Telemetry.ms_per_tick`).
+ticks they go to rerun as columns and to the log as one write. Its own time is counted (``busy_s``: the
+control thread's CPU time inside these hooks, so a policy computing in another thread of the process is not
+counted as telemetry), and its cost per tick can be read off any run (:attr:`Telemetry.ms_per_tick`).
 """
 
 from __future__ import annotations
@@ -76,7 +77,7 @@ class Telemetry:
 
     def on_start(self, runner: Any, info: dict) -> None:
         """The run's settings and the start's round-trip probe (``Runner.start``'s info)."""
-        t = time.perf_counter()
+        t = time.thread_time()
         if self._t0 is None:
             self._t0 = _clock(runner, 0.0)
         self._offset = self._next_tick
@@ -101,11 +102,11 @@ class Telemetry:
             rec.log("runner/info", rr.TextDocument("\n".join(f"- {k}: {v}" for k, v in {**_plain(info),
                                                                                           **settings}.items())),
                     static=True)
-        self.busy_s += time.perf_counter() - t
+        self.busy_s += time.thread_time() - t
 
     def on_tick(self, runner: Any, tick: int, outcome: str) -> None:
         """One tick: the queue after it, what reached the robot, the safety layer's new events."""
-        t = time.perf_counter()
+        t = time.thread_time()
         now = self._now(runner)
         queued = sum(1 for k in runner.queue if k > tick)
         tick += self._offset
@@ -131,13 +132,13 @@ class Telemetry:
         self.ticks += 1
         if len(self._tick) >= self.flush_every:
             self.flush()
-        self.busy_s += time.perf_counter() - t
+        self.busy_s += time.thread_time() - t
 
     def on_chunk(self, runner: Any, start: int, tick: int, actions: np.ndarray, rtt: float,
                  before: dict[int, np.ndarray]) -> None:
         """A valid chunk for observation tick ``start`` arrived at ``tick`` after ``rtt`` s and was joined
         into the queue; ``before`` is the queue it replaced."""
-        t = time.perf_counter()
+        t = time.thread_time()
         after = runner.queue
         overlap = [k for k in after if k in before]
         jump = max((float(np.max(np.abs(np.asarray(after[k], np.float64) - before[k]))) for k in overlap[:1]),
@@ -147,11 +148,11 @@ class Telemetry:
                  "overlap_ticks": len(overlap), "join_jump": jump}
         self._chunks.append(chunk)
         self._lines.append(_json({"event": "chunk", **chunk}))
-        self.busy_s += time.perf_counter() - t
+        self.busy_s += time.thread_time() - t
 
     def on_end(self, runner: Any) -> None:
         """The run ended (the hold and stop are in the safety log): its last events and summary, then flush."""
-        t = time.perf_counter()
+        t = time.thread_time()
         now = self._now(runner)
         tick = self._next_tick
         events = self._new_events(runner.safety.events)
@@ -161,7 +162,7 @@ class Telemetry:
         self._lines.append(_json({"event": "end", "tick": tick, "t": round(now, 6),
                                   "events": [[k, d] for _, k, d in events], **summary}))
         self.flush()
-        self.busy_s += time.perf_counter() - t
+        self.busy_s += time.thread_time() - t
 
     # ------------------------------------------------------------------ output
 
