@@ -19,6 +19,7 @@ if TYPE_CHECKING:
 # family name -> "module:Class" (imported on first use, so loading one family never imports another)
 FAMILIES: dict[str, str] = {
     "diffusion": "mamba_policy.policies.diffusion:DiffusionPolicy",
+    "flow": "mamba_policy.policies.flow:FlowPolicy",
 }
 
 
