@@ -12,6 +12,7 @@ from mamba_policy.config import load_policy_config
 from mamba_policy.data.dataset import WindowSpec, make_datasets
 from mamba_policy.deploy.fast import make_sampler
 from mamba_policy.layout import RunLayout
+from mamba_policy.nn.fast import enabled_paths
 from mamba_policy.policy import DiffusionPolicy
 from mamba_policy.train.distill import consistency_loss, distill, make_run, run_from_dict
 
@@ -74,6 +75,11 @@ def test_a_distilled_checkpoint_samples_as_lcm_and_round_trips(teacher, tmp_path
     student = DiffusionPolicy.from_pretrained(layout.last).eval()
     c = student.config
     assert (c.sampler, c.num_inference_steps, c.lcm_grid_steps) == ("lcm", 2, 10)
+    # run.json records what the distillation ran: the student's sampler and fast paths
+    spec = json.loads(layout.run_spec.read_text())
+    assert (spec["policy_type"], spec["sampler"], spec["sampling_steps"]) == ("diffusion", "lcm", 2)
+    assert spec["fast_paths"] == sorted(enabled_paths(student)) and spec["fast_paths"]
+    assert run_from_dict(spec) == run
     assert student.noise_scheduler.timesteps.tolist() == [99, 49]
     # the checkpoint is the target: a constant-0.95 EMA of the online student, from the teacher
     t_state = load_file(str(ckpt / "model.safetensors"))

@@ -179,3 +179,35 @@ def test_ema_copy_reaches_the_fast_paths_weight_cache():
     with torch.inference_mode():
         got = evaluated.predict_action_chunk(obs, noise=noise)
     torch.testing.assert_close(got, want, rtol=0, atol=1e-6)
+
+
+def test_run_json_records_what_ran_and_the_run_still_resumes_and_restarts(tmp_path):
+    import dataclasses
+    import shutil
+
+    from mamba_policy.nn.fast import FAST_PATHS, enabled_paths
+    from mamba_policy.policies import make_policy
+    from mamba_policy.train import load_run_config, run_config_from_dict, train
+
+    data = synthetic_demos(tmp_path / "demos.zarr")
+    run = load_run_config("metaworld/reach", "mamba_policy_small", "cpu",
+                          [*TINY, "train.epochs=2", "train.batch_size=16", "train.warmup_steps=1",
+                           "train.eval_every=0", "train.checkpoint_every=1", "train.progress=false",
+                           "policy.num_inference_steps=3"], data=str(data))
+    out = tmp_path / "run"
+    train(run, out, stop_after_epochs=1)
+    layout = RunLayout(out)
+    spec = json.loads(layout.run_spec.read_text())
+    assert (spec["policy_type"], spec["sampler"], spec["sampling_steps"]) == ("diffusion", "ddim", 3)
+    assert spec["fast_paths"] == sorted(enabled_paths(make_policy(run.policy)))
+    assert set(spec["fast_paths"]) <= set(FAST_PATHS)
+    assert spec["fast_paths"] != sorted(enabled_paths(make_policy(run.policy, fast=False)))  # it tells them apart
+    # the record does not get in the way of reading the run back: resume, then restart a run killed early
+    done = train(run_config_from_dict(spec), out, resume=True)
+    assert done["epochs"] == 2 and json.loads(layout.run_spec.read_text()) == spec
+    shutil.rmtree(layout.checkpoints)  # as if killed before its first checkpoint: the same run starts over
+    assert train(run, out)["epochs"] == 2
+    other = dataclasses.replace(run, train=dataclasses.replace(run.train, seed=1))
+    shutil.rmtree(layout.checkpoints)
+    with pytest.raises(ValueError, match="already holds a run"):
+        train(other, out)

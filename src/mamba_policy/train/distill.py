@@ -218,7 +218,7 @@ def distill(run: DistillRun, run_dir: str | os.PathLike, resume: bool = False,
     Locked and failing like ``train``: one job per run directory; a refused write keeps the last checkpoint."""
     check_distill_config(run.distill)
     distiller = Distiller(run, Path(run_dir), resume, stop_after_epochs)
-    return guarded_run(Path(run_dir), resume, distiller.fit, "distill")
+    return guarded_run(Path(run_dir), resume, distiller.fit, distiller.command)
 
 
 class Distiller(Trainer):

@@ -4,6 +4,7 @@ closed-loop evaluations whose best-K means are the paper's SR_K.
 
 Resuming is bit-for-bit: the data order of epoch e depends only on (seed, e) and checkpoints are taken at
 epoch boundaries. Runs under ``accelerate launch`` for DDP: each process takes its share of every global batch.
+:class:`Trainer` is the whole job, in the order :meth:`Trainer.fit` runs it; distillation extends it.
 """
 
 from __future__ import annotations
@@ -271,7 +272,6 @@ def final_offline_eval(run: RunConfig, layout: RunLayout, policy, buffer, held_o
             "train_episodes": split["train_episodes"], "control_hz": run.recorded["spec"]["control_hz"]}
 
 
-
 # ------------------------------------------------------------------------------------------------ the loop
 
 
@@ -283,7 +283,7 @@ def train(run: RunConfig, run_dir: str | os.PathLike, resume: bool = False, stop
     a write the disk refuses ends it with the last checkpoint kept, resumable."""
     check_run_config(run)
     trainer = Trainer(run, run.train, run.policy, Path(run_dir), resume, stop_after_epochs)
-    return guarded_run(Path(run_dir), resume, trainer.fit)
+    return guarded_run(Path(run_dir), resume, trainer.fit, trainer.command)
 
 
 class OneProcess:
