@@ -70,7 +70,8 @@ def test_old_names_are_the_shared_definitions():
     """real.*, sim.pointcloud and collect re-export the one definition, so isinstance and except agree."""
     from mamba_policy import collect, geometry
     from mamba_policy.real import camera, cloud, errors, sources
-    from mamba_policy.sim import episode, pointcloud
+    from mamba_policy.data import episode
+    from mamba_policy.sim import pointcloud
 
     assert camera.CameraConfig is geometry.CameraConfig and camera.Intrinsics is geometry.Intrinsics
     assert cloud.depth_to_cloud is geometry.depth_to_cloud and cloud.CropBox is pointcloud.CropBox

@@ -23,7 +23,7 @@ from typing import Any, Iterator
 import numpy as np
 
 from .fileio import check_writable, exclusive, package_versions, recover_leftovers
-from .sim.episode import Episode  # what the suites' demo runners return
+from .data.episode import Episode  # what the suites' demo runners return
 
 # Expert success is below 100 % on some tasks; give up after this many attempts per wanted demo (+10).
 ATTEMPTS_PER_DEMO = 3

@@ -34,7 +34,7 @@ from .adroit import (
     ACTION_REPEAT, CAMERA, DEFAULT_CROP, IMAGE_SIZE, PEN_ORIENTATION_GOAL, TASKS, AdroitEnv, pen_dropped,
     pen_orientation_similarity, task_name,
 )
-from .episode import Episode
+from ..data.episode import Episode
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ import numpy as np
 from ..geometry.noise import DepthNoise
 from ..geometry.points import CropBox, FpsMethod
 from ..tasks import METAWORLD_TASKS
-from .episode import Episode
+from ..data.episode import Episode
 from .pointcloud import CameraSpec, PointCloudCamera, camera_kwargs_from_attrs, ensure_gl_backend
 from .render import RenderedEnv
 

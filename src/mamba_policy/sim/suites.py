@@ -20,7 +20,7 @@ The demonstrations module (``Suite.demos``, the suite module itself unless the e
 imports the env and is never imported by it) provides:
 
 * ``DemoRunner(settings)``: owns an env and the suite's expert; ``run(seed)`` gives one
-  :class:`~mamba_policy.sim.episode.Episode`, ``close()`` frees the env;
+  :class:`~mamba_policy.data.episode.Episode`, ``close()`` frees the env;
 * ``keep_rule(settings)``: the keep rule in a few words, for error messages;
 * ``demo_attrs(settings, kept)``: the suite's own attributes of a demo file (camera, crop, state, expert,
   keep rule, ...), merged by `collect` between the common ones.

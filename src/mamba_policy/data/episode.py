@@ -1,7 +1,7 @@
 """One expert rollout, as every suite's demo runner returns it and `mamba_policy.collect` stores it.
 
-It lives here, below the suites and collect, so that a suite module never imports the collection job
-that drives it."""
+It lives with the data, below the suites and collect, so that a suite module never imports the collection
+job that drives it, and collecting or reading demos never imports a simulator."""
 
 from __future__ import annotations
 
