@@ -63,14 +63,6 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-def check_int(name: str, value, low: int, high: int) -> int:
-    """A numeric option inside its documented range, or a ValueError naming it: refused before any work
-    (an absurd count would otherwise build its seeds or workers for minutes first)."""
-    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
-        raise ValueError(f"{name} must be an integer in {low}..{high}, got {value!r}")
-    return value
-
-
 def _is_bad_input(err: Exception) -> bool:
     """Errors that mean the user's input (arguments, files, overrides) is wrong, not a bug: they get one
     line and exit code 2; anything else keeps its traceback."""

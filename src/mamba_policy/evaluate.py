@@ -25,6 +25,7 @@ import torch
 from .deploy.fast import make_sampler
 from .fileio import atomic_write_text, check_writable, package_versions
 from .stats import wilson_interval
+from .user_files import check_int
 
 POLICY_KEYS = ("point_cloud", "agent_pos")
 # documented ranges of eval's numeric options (--help shows them); refused before any work
@@ -297,7 +298,6 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
     ``steps``/``spacing`` override the checkpoint's sampling (None keeps it). With ``overwrite=False`` an
     existing ``eval_info.json`` there is an error, found before the rollouts. ``rerun``: a ``.rrd`` file that
     gets every episode's clouds, chunks and outcome (the viz extra)."""
-    from .cli import check_int
     from .nn.fast import enabled_paths
     from .policies import load_policy
 

@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 
+from .user_files import check_int
+
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
 
@@ -259,7 +261,6 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run_cli(args: argparse.Namespace) -> int:
-    from .cli import check_int
 
     if (args.path is None) == (args.task is None):
         raise ValueError("give either a demo file PATH or --task TASK")

@@ -453,3 +453,11 @@ def non_finite(value: Any, key: str = "") -> tuple[str, float] | None:
 
 __all__ = ["MAX_DEPTH", "MAX_EXPANDED_NODES", "UserFileError", "describe_config_error", "expected", "file_schema",
            "merge_located", "non_finite", "parse_yaml", "read_mapping", "read_yaml", "type_at", "validate"]
+
+
+def check_int(name: str, value, low: int, high: int) -> int:
+    """A numeric option inside its documented range, or a ValueError naming it: refused before any work
+    (an absurd count would otherwise build its seeds or workers for minutes first); the commands' range check."""
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        raise ValueError(f"{name} must be an integer in {low}..{high}, got {value!r}")
+    return value

@@ -7,6 +7,8 @@ import os
 import socket
 import sys
 
+from ..user_files import check_int
+
 
 def bind(host: str, port: int) -> socket.socket:
     """The listening address, bound before the model loads so a busy port fails at once and clearly."""
@@ -38,7 +40,6 @@ MAX_THREADS = 1024  # --threads range: 1..MAX_THREADS
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..cli import check_int
 
     check_int("--port", args.port, 0, 65535)
     if args.threads is not None:
