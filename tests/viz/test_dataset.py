@@ -93,9 +93,9 @@ def test_recorder_output_shows_depth_and_camera_in_the_base_frame(tmp_path):
     depth = r["/world/camera/image/depth"]
     assert len(depth.rows) == 4
     assert [row["time"] for row in depth.rows] == pytest.approx([0.0, 0.04, 0.08, 0.12])  # data/timestamp
-    buffer = np.frombuffer(bytes(depth.rows[2]["DepthImage:buffer"][0]), np.uint16).reshape(12, 16)
-    assert np.array_equal(buffer, depths[2])
-    assert depth.rows[0]["DepthImage:meter"] == pytest.approx([1000.0])
+    buffer = np.frombuffer(bytes(depth.rows[2]["DepthImage:buffer"][0]), np.float32).reshape(12, 16)
+    assert np.allclose(buffer, depths[2] * camera.intrinsics.depth_scale)  # metres
+    assert depth.rows[0]["DepthImage:meter"] == pytest.approx([1.0])
     pin = r["/world/camera/image"].static[0]
     K = np.asarray(pin["Pinhole:image_from_camera"][0]).reshape(3, 3).T  # rerun stores K column-major
     assert np.allclose(K, camera.intrinsics.matrix())

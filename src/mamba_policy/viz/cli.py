@@ -7,6 +7,10 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from ..user_files import check_int
+
 MAX_SERVE_SECONDS = 7 * 24 * 3600.0
 
 
@@ -37,7 +41,6 @@ def add_cli(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from ..cli import check_int
     from .stream import native_viewer_possible
 
     if args.port:
@@ -80,29 +83,37 @@ def replay_recording(path: str | os.PathLike, **where: Any) -> Any:
     """A saved recording sent to a new viewer, with the layout of the view that wrote it."""
     from rerun.chunk import RrdReader
 
-    from . import require_rerun
+    from .read import read_recording
     from .stream import open_viewer
 
-    require_rerun()
-    reader = RrdReader(str(path))
-    store = reader.stream().collect()
-    entities = {c.entity_path for c in store.stream()}
+    entities = read_recording(path)  # also refuses a truncated file, naming it
+    store = RrdReader(str(path)).stream().collect()
     viewer = open_viewer(f"mamba-policy view {Path(path).name}", blueprint=blueprint_for(entities), **where)
     viewer.rec.send_chunks(store)
     return viewer
 
 
-def blueprint_for(entities: set[str]) -> Any:
+def blueprint_for(entities: dict) -> Any:
     """The layout of the view whose entities these are (dataset, rollouts or runner telemetry)."""
-    if any(e.startswith("/episodes/") for e in entities):
+    boxes = [e.static[0] for p, e in sorted(entities.items()) if p.endswith("/crop_box") and e.static]
+    crop = None
+    if boxes:
+        c, h = (np.asarray(boxes[0][k][0], np.float64) for k in ("Boxes3D:centers", "Boxes3D:half_sizes"))
+        crop = [c - h, c + h]
+    episodes = sorted({p.split("/")[2] for p in entities if p.startswith("/episodes/") and p.count("/") > 2})
+    if episodes:
         from .rollout import rollout_blueprint
 
-        episodes = sorted({e.split("/")[2] for e in entities if e.startswith("/episodes/")})
-        return rollout_blueprint([int(e) for e in episodes if e.isdigit()])
-    if any(e.startswith("/runner") for e in entities):
+        outcomes = {}
+        for e in episodes:
+            rows = entities.get(f"/episodes/{e}/plots/success")
+            if rows is not None and rows.rows:
+                outcomes[int(e)] = rows.rows[-1]["Scalars:scalars"][0] > 0.5
+        return rollout_blueprint([int(e) for e in episodes if e.isdigit()], outcomes, crop)
+    if any(p.startswith("/runner") for p in entities):
         from .telemetry import telemetry_blueprint
 
         return telemetry_blueprint()
     from .dataset import dataset_blueprint
 
-    return dataset_blueprint("/world/camera/image/depth" in entities)
+    return dataset_blueprint("/world/camera/image/depth" in entities, crop)

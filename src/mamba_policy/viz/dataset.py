@@ -148,7 +148,9 @@ def _log_camera(rec: Any, rr: Any, ep: dict[str, np.ndarray], camera: Any, idx: 
         rec.set_time("tick", sequence=t)
         if seconds is not None:
             rec.set_time("time", duration=float(seconds[t]))
-        rec.log("world/camera/image/depth", rr.DepthImage(depth[t], meter=1.0 / intr.depth_scale))
+        # in metres (float32, meter=1): the viewer's 3-D depth cloud then needs no unit convention
+        metres_t = (depth[t].astype(np.float64) * intr.depth_scale).astype(np.float32)
+        rec.log("world/camera/image/depth", rr.DepthImage(metres_t, meter=1.0))
         if "rgb" in ep:
             rec.log("world/camera/image/rgb", rr.Image(np.asarray(ep["rgb"][t])))
     rec.reset_time()
@@ -168,15 +170,18 @@ def _summary(attrs: dict[str, Any], name: str, n: int, lengths: list[int], secon
     return "\n".join(lines)
 
 
-def dataset_blueprint(has_camera: bool) -> Any:
-    """3-D view beside the depth image (recorded data) and the two series."""
+def dataset_blueprint(has_camera: bool, crop: Any = None) -> Any:
+    """3-D view (its eye on the crop box) beside the depth image (recorded data) and the two series."""
     import rerun.blueprint as rrb
+
+    from .stream import eye_on
 
     side = [rrb.TimeSeriesView(origin="plots/agent_pos", name="agent_pos"),
             rrb.TimeSeriesView(origin="plots/action", name="action")]
     if has_camera:
         side.insert(0, rrb.Spatial2DView(origin="world/camera/image", name="depth"))
-    return rrb.Blueprint(rrb.Horizontal(rrb.Spatial3DView(origin="world", name="cloud"), rrb.Vertical(*side),
+    return rrb.Blueprint(rrb.Horizontal(rrb.Spatial3DView(origin="world", name="cloud", eye_controls=eye_on(crop)),
+                                        rrb.Vertical(*side),
                                         column_shares=[3, 2]),
                          rrb.BlueprintPanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"))
 
@@ -188,8 +193,10 @@ def view_dataset(path: str | os.PathLike, episode: int = 0, *, save: str | os.Pa
 
     require_rerun()
     ep, attrs, index = load_episode(path, episode)
+    camera = _camera(attrs)
+    crop = attrs.get("crop_box") or (camera.crop.to_list() if camera is not None and camera.crop else None)
     viewer = open_viewer(f"mamba-policy view {Path(path).name}", save=save, serve=serve, spawn=spawn,
-                         web_port=web_port, blueprint=dataset_blueprint("camera_config" in attrs and "depth" in ep))
+                         web_port=web_port, blueprint=dataset_blueprint(camera is not None and "depth" in ep, crop))
     try:
         drawn = log_episode(viewer.rec, ep, attrs, f"{Path(path).name}, episode {index}")
     except BaseException:

@@ -161,7 +161,7 @@ class RolloutRecorder:
         """Send the layout (a tab per episode, named with its outcome) and finish the file."""
         if self.viewer.closed:
             return
-        self.rec.send_blueprint(rollout_blueprint(sorted(self.episodes), self.outcomes))
+        self.rec.send_blueprint(rollout_blueprint(sorted(self.episodes), self.outcomes, self.crop))
         self.viewer.close()
 
 
@@ -175,9 +175,11 @@ def _crop_of(task: str) -> Any:
         return None
 
 
-def rollout_blueprint(episodes: Sequence[int], outcomes: dict[int, bool] | None = None) -> Any:
-    """A tab per episode: the 3-D view beside its action and agent_pos series."""
+def rollout_blueprint(episodes: Sequence[int], outcomes: dict[int, bool] | None = None, crop: Any = None) -> Any:
+    """A tab per episode: the 3-D view (its eye on the crop box) beside its action and agent_pos series."""
     import rerun.blueprint as rrb
+
+    from .stream import eye_on
 
     outcomes = outcomes or {}
     tabs = []
@@ -185,7 +187,7 @@ def rollout_blueprint(episodes: Sequence[int], outcomes: dict[int, bool] | None 
         mark = "" if e not in outcomes else (" ✓" if outcomes[e] else " ✗")
         root = f"episodes/{e:03d}"
         tabs.append(rrb.Horizontal(
-            rrb.Spatial3DView(origin=root, name=f"episode {e}{mark}"),
+            rrb.Spatial3DView(origin=root, name=f"episode {e}{mark}", eye_controls=eye_on(crop)),
             rrb.Vertical(rrb.TimeSeriesView(origin=f"{root}/plots/action", name="executed actions"),
                          rrb.TimeSeriesView(origin=f"{root}/plots/agent_pos", name="agent_pos")),
             column_shares=[3, 2], name=f"episode {e}{mark}"))

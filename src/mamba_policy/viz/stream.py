@@ -165,3 +165,16 @@ def series_names(what: str, size: int, attrs: dict | None = None) -> list[str]:
     if suite == "metaworld" and what == "action" and size == 4:
         return ["dx", "dy", "dz", "gripper"]
     return [f"{what}[{i}]" for i in range(size)]
+
+
+def eye_on(box: Sequence[Sequence[float]] | None) -> Any:
+    """A 3-D view's starting eye: looking at the crop box from its front right, above (as `mamba-policy
+    show` draws clouds), so the first picture is of the scene, not of everything the depth camera saw."""
+    if box is None:
+        return None
+    import rerun.blueprint as rrb
+
+    lo, hi = np.asarray(box, np.float64)
+    centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    return rrb.EyeControls3D(position=centre + size * np.array([0.55, -0.75, 0.5]), look_target=centre,
+                             eye_up=[0.0, 0.0, 1.0])
