@@ -78,3 +78,15 @@ def test_old_names_are_the_shared_definitions():
     assert sources.DepthNoise is geometry.DepthNoise
     assert errors.RealDataError is geometry.RealDataError and issubclass(errors.MissingTopicError, geometry.RealDataError)
     assert collect.Episode is episode.Episode
+
+
+def test_no_function_in_the_package_is_over_100_lines():
+    """Long functions hide what a step does; the package keeps every function readable on one screen or two."""
+    import ast
+
+    long = []
+    for path in sorted((ROOT / "src" / "mamba_policy").rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)) and node.end_lineno - node.lineno >= 100:
+                long.append(f"{path.relative_to(ROOT)}:{node.lineno} {node.name} ({node.end_lineno - node.lineno + 1} lines)")
+    assert not long, long

@@ -36,10 +36,10 @@ def swap(code: str, old: str, new: str) -> str:
 def tiny_checkpoint(path: Path) -> Path:
     """A small untrained policy for the task's shapes, its normaliser fitted on random data."""
     from mamba_policy.config import load_policy_config
-    from mamba_policy.policy import DiffusionPolicy
+    from mamba_policy.policies import make_policy
 
     config = load_policy_config("mamba_policy_small", TINY, task=TASK)
-    policy = DiffusionPolicy(config)
+    policy = make_policy(config)
     rng = np.random.default_rng(0)
     n = 64
     policy.normalizer.fit({
@@ -54,7 +54,7 @@ def test_readme_inference_example_runs_an_episode(tmp_path):
     # In a fresh interpreter, as a user would run it; 12 steps instead of the episode's 200 keep it quick
     # (4 chunks of 3 actions). The appended lines report what the example left behind.
     ckpt = tiny_checkpoint(tmp_path / "ckpt")
-    code = swap(readme_block("from_pretrained"), '"outputs/quickstart/run/checkpoints/last"', repr(str(ckpt)))
+    code = swap(readme_block("load_policy("), '"outputs/quickstart/run/checkpoints/last"', repr(str(ckpt)))
     code = swap(code, "range(200)", "range(12)")
     code += textwrap.dedent("""
         import json
