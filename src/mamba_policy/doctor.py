@@ -41,8 +41,23 @@ def _mamba_ssm():
     return "CUDA selective scan available"
 
 
+def _viewer():
+    """The 3-D viewer is optional: its absence is reported with the extra to install, never as a failure."""
+    try:
+        import rerun
+    except ImportError:
+        return "not installed; pip install 'mamba-policy[viz]' for mamba-policy view and eval --rerun"
+    return f"rerun-sdk {rerun.__version__}: mamba-policy view, eval --rerun, runner telemetry"
+
+
+def _families():
+    from .policies import FAMILIES, policy_class
+
+    return ", ".join(f"{name} ({policy_class(name).__name__})" for name in FAMILIES)
+
+
 def _inference_backends():
-    """Which fast samplers this install can run (all optional: PyTorch's FastSampler always works)."""
+    """Which deployment backends this install can run (all optional: the PyTorch one always works)."""
     from .bench import fast_backends, reduced_precision_modes
 
     backends, int8 = fast_backends("cpu"), bool(reduced_precision_modes("cpu"))
@@ -114,6 +129,7 @@ def run_doctor() -> int:
         ("diffusers", _module("diffusers")),
         ("safetensors", _module("safetensors")),
         ("mamba_ssm (optional)", _mamba_ssm),
+        ("policy families", _families),
         ("inference backends", _inference_backends),
         ("mujoco", _module("mujoco")),
         ("headless rendering", _render),
@@ -121,6 +137,7 @@ def run_doctor() -> int:
         ("fpsample", _module("fpsample")),
         ("zarr", _module("zarr")),
         ("video encoding", _ffmpeg),
+        ("3-D viewer (optional)", _viewer),
     ]
     failed = 0
     for name, fn in checks:
