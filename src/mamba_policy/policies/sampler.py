@@ -10,12 +10,48 @@ run; a backend only supplies the denoiser call.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
 from torch import Tensor
 
 Denoise = Callable[[Tensor, int], Tensor]  # (sample, step index) -> the denoiser's output
+
+
+@dataclass(frozen=True)
+class StepForm:
+    """One step of a sampler as six numbers, so that a runtime without torch can apply it (``mamba_policy.edge``):
+
+        x̂0 = p·x + q·out, clipped to ±clip when clip is set;
+        x_next = r·x + s·x̂0 + u·out + w·z_i          (z_i: the chunk's i-th re-noising draw, where w ≠ 0)
+
+    and ``known_a·x0 + known_b·noise`` is :meth:`Sampler.noised` at this step (inpainting)."""
+
+    p: float
+    q: float
+    clip: float | None
+    r: float
+    s: float
+    u: float
+    w: float
+    known_a: float
+    known_b: float
+
+
+@dataclass(frozen=True)
+class LinearForm:
+    """A whole sampler as numbers: its timesteps, one :class:`StepForm` per step, the clip of the final sample
+    (None: none) and whether it re-noises from draws seeded by the starting noise (LCM, more than one step)."""
+
+    timesteps: tuple[float, ...]
+    steps: tuple[StepForm, ...]
+    final_clip: float | None = None
+    renoise: bool = False
+
+    def to_dict(self) -> dict:
+        return {"timesteps": list(self.timesteps), "steps": [asdict(s) for s in self.steps],
+                "final_clip": self.final_clip, "renoise": self.renoise}
 
 
 class Sampler:
@@ -35,6 +71,11 @@ class Sampler:
     def noised(self, x0: Tensor, noise: Tensor, i: int) -> Tensor:
         """Clean (normalised) actions ``x0`` brought to the noise level of the sample entering step i."""
         raise NotImplementedError
+
+    def linear_form(self) -> LinearForm:
+        """:meth:`update` and :meth:`noised` as coefficients (:class:`LinearForm`), for an exported policy's
+        runtime; a sampler whose update is not of that form raises NotImplementedError naming itself."""
+        raise NotImplementedError(f"the {self.name} sampler has no linear form: it cannot be exported")
 
     def run(self, denoise: Denoise, noise: Tensor, known: Tensor | None = None,
             mask: Tensor | None = None) -> Tensor:

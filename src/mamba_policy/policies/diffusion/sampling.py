@@ -14,7 +14,7 @@ import hashlib
 import torch
 from torch import Tensor
 
-from ..sampler import Sampler
+from ..sampler import LinearForm, Sampler, StepForm
 
 SAMPLERS = ("ddim", "lcm")
 TIMESTEP_SPACINGS = ("leading", "trailing")
@@ -146,6 +146,30 @@ class DdimSampler(Sampler):
     def noised(self, x0: Tensor, noise: Tensor, i: int) -> Tensor:
         return self.levels[i] ** 0.5 * x0 + (1 - self.levels[i]) ** 0.5 * noise
 
+    def _x0_form(self, a_t: float) -> tuple[float, float, float | None]:
+        """(p, q, clip) of x̂0 = p·x + q·out at ᾱ_t, as :func:`predicted_x0` and the config's clipping."""
+        clip = float(self.scheduler.config.clip_sample_range) if self.config.clip_sample else None
+        if self.config.prediction_type == "epsilon":
+            return a_t ** -0.5, -((1 - a_t) / a_t) ** 0.5, clip
+        return 0.0, 1.0, clip
+
+    def linear_form(self) -> LinearForm:
+        """:func:`ddim_update` as numbers: x_prev = √ᾱ_prev·x̂0 + √(1−ᾱ_prev)·ε̂, where ε̂ is the output (ε
+        prediction, or x0 prediction with ``ddim_released_bug``) or (x − √ᾱ_t·out)/√(1−ᾱ_t)."""
+        if self.table is None:
+            return super().linear_form()  # the diffusers fallback (thresholding): no closed form
+        steps = []
+        for i, (a_t, a_prev) in enumerate(self.table):
+            p, q, clip = self._x0_form(a_t)
+            direct = self.config.prediction_type == "epsilon" or self.config.ddim_released_bug
+            r = 0.0 if direct else ((1 - a_prev) / (1 - a_t)) ** 0.5
+            u = (1 - a_prev) ** 0.5 if direct else -((1 - a_prev) * a_t / (1 - a_t)) ** 0.5
+            steps.append(StepForm(p, q, clip, r, a_prev ** 0.5, u, 0.0, *self._known(i)))
+        return LinearForm(tuple(float(t) for t in self.timesteps), tuple(steps))
+
+    def _known(self, i: int) -> tuple[float, float]:
+        return self.levels[i] ** 0.5, (1 - self.levels[i]) ** 0.5
+
 
 class LcmSampler(DdimSampler):
     """LCMScheduler's multi-step consistency sampling, its re-noising draws a function of the start noise."""
@@ -164,6 +188,18 @@ class LcmSampler(DdimSampler):
             clip = self.scheduler.config.clip_sample_range
             x0 = x0.clamp(-clip, clip)
         return lcm_step(x0, i, x, self.table, state)
+
+    def linear_form(self) -> LinearForm:
+        """:func:`lcm_step` as numbers: c_skip·x + c_out·x̂0, then (all but the last step) scaled by √ᾱ_next
+        and re-noised with √(1−ᾱ_next)·z_i."""
+        steps = []
+        for i, (a_t, a_next, c_skip, c_out) in enumerate(self.table):
+            p, q, clip = self._x0_form(a_t)
+            last = i == len(self.table) - 1
+            k = 1.0 if last else a_next ** 0.5
+            steps.append(StepForm(p, q, clip, k * c_skip, k * c_out, 0.0, 0.0 if last else (1 - a_next) ** 0.5,
+                                  *self._known(i)))
+        return LinearForm(tuple(float(t) for t in self.timesteps), tuple(steps), renoise=len(steps) > 1)
 
 
 def make_sampler(config) -> Sampler:

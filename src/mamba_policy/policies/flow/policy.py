@@ -17,7 +17,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from ..base import Policy
-from ..sampler import Sampler
+from ..sampler import LinearForm, Sampler, StepForm
 from .config import FLOW_PREDICTIONS, FLOW_SAMPLERS, TIME_SAMPLINGS, FlowConfig
 
 
@@ -52,6 +52,19 @@ class EulerSampler(Sampler):
     def noised(self, x0: Tensor, noise: Tensor, i: int) -> Tensor:
         t = self.times[i]
         return (1 - t) * noise + t * x0
+
+    def linear_form(self) -> LinearForm:
+        """The Euler step as numbers: x + dt·(x̂ − x)/(1 − t) for a sample prediction (x̂ clipped to ±1 with
+        ``clip_sample``), x + dt·out for a velocity; the final sample clipped with ``clip_sample``."""
+        clip = 1.0 if self.clip else None
+        steps = []
+        for t in self.times:
+            if self.predicts_sample:
+                k = self.dt / (1 - t)
+                steps.append(StepForm(0.0, 1.0, clip, 1 - k, k, 0.0, 0.0, t, 1 - t))
+            else:
+                steps.append(StepForm(0.0, 0.0, None, 1.0, 0.0, self.dt, 0.0, t, 1 - t))
+        return LinearForm(tuple(float(t) for t in self.timesteps), tuple(steps), final_clip=clip)
 
 
 class FlowPolicy(Policy):
@@ -97,4 +110,5 @@ class FlowPolicy(Policy):
         t = times.view(-1, 1, 1)
         x_t = (1 - t) * noise + t * x
         pred = self.model(x_t, times * self.config.num_train_timesteps, cond)
-        return F.mse_loss(pred, x if self.config.prediction_type == "sample" else x - noise)
+        # .float(): the loss in fp32 when the UNet ran under bf16 autocast (train.precision=bf16)
+        return F.mse_loss(pred.float(), x if self.config.prediction_type == "sample" else x - noise)
