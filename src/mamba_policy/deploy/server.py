@@ -31,7 +31,6 @@ from pathlib import Path
 from typing import Any, Callable, Iterable
 
 import numpy as np
-import torch
 
 from . import protocol as P
 from .background import BackgroundServer
@@ -106,15 +105,16 @@ def preprocessing_info(config, crop: Any = None, camera: dict | None = None) -> 
 class Session:
     """One robot's state; ``owner`` is the connection it belongs to (None while it waits to be resumed)."""
 
-    def __init__(self, n_obs_steps: int, owner: "Connection | None") -> None:
+    def __init__(self, n_obs_steps: int, owner: "Connection | None",
+                 new_generator: Callable[[int | None], Any]) -> None:
         self.id = secrets.token_hex(8)
         self.resume_token = secrets.token_urlsafe(24)
         self.n_obs_steps = n_obs_steps
         self.owner = owner
         self.detached_at: float | None = None
         self.history: OrderedDict = OrderedDict()  # tick → {key: (…) array}
-        self.generator = torch.Generator()
-        self.generator.seed()
+        self._new_generator = new_generator  # seed (None: a fresh one) → the model's noise generator
+        self.generator = new_generator(None)
         self.lock = threading.Lock()  # the worker reads the history while the loop may reset it
         self.requests = 0
         self.last_request_id = -1
@@ -122,10 +122,7 @@ class Session:
     def reset(self, seed: int | None) -> None:
         with self.lock:
             self.history.clear()
-            if seed is None:
-                self.generator.seed()
-            else:
-                self.generator.manual_seed(int(seed))
+            self.generator = self._new_generator(None if seed is None else int(seed))
 
     def observe(self, obs: dict[str, np.ndarray], step: int) -> dict[str, np.ndarray]:
         """Add the request's steps (the newest is ``step``) and return the model's To steps, the oldest
@@ -197,18 +194,25 @@ class PolicyService:
     connection was lost is kept ``resume_s`` seconds for a hello with its resume token. ``warmup`` runs one
     full chunk on a dummy observation here, so a lazily compiled backend is ready before any client.
     ``range_margin``: observations more than this many training ranges outside the range are refused
-    (``out_of_range``); None turns the check off (synthetic robots in tests)."""
+    (``out_of_range``); None turns the check off (synthetic robots in tests).
+
+    ``policy`` is a torch policy, sampled by the backend ``backend`` names (:class:`.engine.TorchEngine`), or
+    any model with that engine's methods (``config``, ``stats``, ``generator``, ``noise``, ``trajectory``):
+    ``mamba_policy.edge.EdgePolicy`` serves an exported policy without torch through this same service."""
 
     def __init__(self, policy, backend: str = "torch", precision: str = "fp32", threads: int | None = None,
                  checkpoint: str | Path | None = None, token: str | None = None, control_hz: float | None = None,
                  crop: Any = None, max_bytes: int = P.MAX_MESSAGE_BYTES, rate_limit: float = 500.0,
                  burst: int = 500, resume_s: float = 60.0, max_detached: int = 64, warmup: bool = True,
                  range_margin: float | None = RANGE_MARGIN) -> None:
-        from .fast import make_sampler
+        if hasattr(policy, "trajectory"):  # a model that needs no torch (an exported policy)
+            self.engine = policy
+        else:
+            from .engine import TorchEngine
 
-        self.policy = policy.eval()
-        self.sampler = make_sampler(policy, backend, precision, threads)
-        c = policy.config
+            self.engine = TorchEngine(policy, backend, precision, threads)
+            self.policy, self.sampler = self.engine.policy, self.engine.sampler
+        c = self.engine.config
         self.config, self.token, self.max_bytes = c, token, max_bytes
         self.rate_limit, self.burst, self.resume_s, self.max_detached = rate_limit, burst, resume_s, max_detached
         if range_margin is not None and not (math.isfinite(range_margin) and range_margin >= 0):
@@ -221,9 +225,9 @@ class PolicyService:
         self.spec = P.ObsSpec({"point_cloud": (c.num_points, channels), "agent_pos": (c.state_dim,)},
                               n_obs_steps=c.n_obs_steps, frame="world")
         self._ranges = self._training_ranges()
-        stats = policy.normalizer.stats("action")
+        stats = self.engine.stats("action")
         self.info = {
-            "checkpoint_sha256": checkpoint_sha256(checkpoint) if checkpoint else None,
+            "checkpoint_sha256": self.engine.checkpoint_sha256 or (checkpoint_sha256(checkpoint) if checkpoint else None),
             "task": c.task, "policy": c.name, "obs_spec": self.spec.to_dict(),
             "horizon": c.horizon, "n_obs_steps": c.n_obs_steps, "n_action_steps": c.n_action_steps,
             # a result holds the actions from the newest observation's tick to the end of the horizon
@@ -232,7 +236,7 @@ class PolicyService:
             "action_bounds": {"low": stats["min"].tolist(), "high": stats["max"].tolist()},
             "control_hz": control_hz if control_hz is not None else checkpoint_control_hz(checkpoint),
             "preprocessing": preprocessing_info(c, crop, checkpoint_camera(checkpoint)),
-            "inference": backend, "precision": precision, "sampler": c.sampler, "steps": c.num_inference_steps,
+            "inference": self.engine.backend, "precision": self.engine.precision, "sampler": c.sampler, "steps": c.num_inference_steps,
             "spacing": c.timestep_spacing,
             # infer may carry the actions the robot has committed to; they are inpainted into the chunk
             "inpainting": True,
@@ -327,7 +331,7 @@ class PolicyService:
             raise P.ProtocolError("unauthorized", "wrong or missing token")
         sid, resume = msg["session_id"], msg.get("resume_token")
         if sid is None:  # a new session; a connection holds one at a time
-            session = Session(self.config.n_obs_steps, conn)
+            session = Session(self.config.n_obs_steps, conn, self.engine.generator)
             if conn.session is not None:
                 self.close_session(conn.session.id)
             self.sessions[session.id] = session
@@ -390,12 +394,11 @@ class PolicyService:
         out = {}
         for key, tail in self.spec.shapes.items():
             try:
-                st = self.policy.normalizer.stats(key)
+                st = self.engine.stats(key)
             except KeyError:
                 continue
-            scale, offset = (st[k].detach().cpu().double().numpy() for k in ("scale", "offset"))
-            if scale.shape == (tail[-1],):
-                out[key] = (scale, offset, st["min"].double().numpy(), st["max"].double().numpy())
+            if st["scale"].shape == (tail[-1],):
+                out[key] = (st["scale"], st["offset"], st["min"], st["max"])
         return out
 
     def _check_range(self, obs: dict[str, np.ndarray]) -> None:
@@ -428,8 +431,8 @@ class PolicyService:
                 or not 1 <= actions.shape[0] <= c.horizon:
             raise P.ProtocolError("bad_shape", f"prefix actions must be float32 (k, {c.action_dim}) with 1 <= k <= "
                                                f"{c.horizon}, got {actions.dtype.name} {actions.shape}")
-        a = self.policy.normalizer.stats("action")
-        lo, hi = a["min"].double().numpy(), a["max"].double().numpy()
+        a = self.engine.stats("action")
+        lo, hi = a["min"], a["max"]
         span, m = np.maximum(hi - lo, 1.0), self.range_margin
         if m is not None and ((actions < lo - m * span) | (actions > hi + m * span)).any():
             raise P.ProtocolError("out_of_range", "prefix actions lie far outside the demonstrations' action range")
@@ -464,11 +467,10 @@ class PolicyService:
             if key in self._ranges:
                 _, _, lo, hi = self._ranges[key]
                 a[...] = ((lo + hi) / 2).astype(np.float32)
-            batch[key] = torch.from_numpy(a)
+            batch[key] = a
         t = time.perf_counter()
-        with torch.inference_mode():
-            traj = self.sampler.predict_trajectory(batch, noise=torch.zeros((1, c.horizon, c.action_dim)))
-        if not torch.isfinite(traj).all():
+        traj = self.engine.trajectory(batch, np.zeros((1, c.horizon, c.action_dim), np.float32))
+        if not np.isfinite(traj).all():
             raise ValueError("warm-up: the policy produced NaN or inf actions on a mid-range observation")
         return (time.perf_counter() - t) * 1e3
 
@@ -506,19 +508,18 @@ class PolicyService:
             except Exception:  # the connection's loop is gone (server stopped)
                 log.debug("could not hand a reply to a closed connection", exc_info=True)
 
-    @torch.inference_mode()
     def _run(self, job: _Job) -> dict:
         t_start = time.perf_counter()
         c = self.config
         with job.session.lock:
             obs = job.session.observe(job.obs, job.step)
-            noise = (torch.from_numpy(job.noise.copy()) if job.noise is not None
-                     else torch.randn((c.horizon, c.action_dim), generator=job.session.generator))
-        batch = {k: torch.from_numpy(v.astype(np.float32))[None] for k, v in obs.items()}
+            noise = (job.noise.copy() if job.noise is not None
+                     else self.engine.noise(job.session.generator, (c.horizon, c.action_dim)))
+        batch = {k: v.astype(np.float32)[None] for k, v in obs.items()}
         known, mask = self._inpainting(job)
-        traj = self.sampler.predict_trajectory(batch, noise=noise[None], known=known, mask=mask)
+        traj = self.engine.trajectory(batch, noise[None], known, mask)
         t_done = time.perf_counter()
-        actions = traj[0, c.n_obs_steps - 1:].cpu().numpy().astype(np.float32)
+        actions = traj[0, c.n_obs_steps - 1:].astype(np.float32)
         if not np.isfinite(actions).all():  # never hand a robot NaN or inf
             raise FloatingPointError("the policy produced NaN or inf actions")
         job.session.requests += 1
@@ -528,7 +529,7 @@ class PolicyService:
         return P.message("result", job.session.id, job.request_id, actions=P.encode_array(actions),
                          start_step=job.step, timings=timings)
 
-    def _inpainting(self, job: _Job) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    def _inpainting(self, job: _Job) -> tuple[np.ndarray | None, np.ndarray | None]:
         """The job's prefix on the trajectory's steps: step j of the trajectory is tick job.step − To + 1 + j."""
         if job.prefix is None:
             return None, None
@@ -541,9 +542,9 @@ class PolicyService:
         inside = (idx >= 0) & (idx < c.horizon)
         if not inside.any():
             return None, None
-        known = torch.zeros((1, c.horizon, c.action_dim))
-        mask = torch.zeros((1, c.horizon), dtype=torch.bool)
-        known[0, idx[inside]] = torch.from_numpy(actions[inside])
+        known = np.zeros((1, c.horizon, c.action_dim), np.float32)
+        mask = np.zeros((1, c.horizon), bool)
+        known[0, idx[inside]] = actions[inside]
         mask[0, idx[inside]] = True
         self.counts["inpainted"] += 1
         return known, mask
