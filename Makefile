@@ -6,7 +6,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 TORCH_VERSION ?= 2.13.0
-EXTRAS ?= dev,adroit,onnx,openvino,int8,slurm,serve,real,viz
+EXTRAS ?= dev,adroit,onnx,openvino,int8,slurm,serve,edge,real,viz
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 

@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "mamba_policy.train.distill",
     "mamba_policy.evaluate",
     "mamba_policy.deploy.serve",
+    "mamba_policy.export",
     "mamba_policy.quickstart",
     "mamba_policy.sweep", "mamba_policy.report",
     "mamba_policy.bench",
