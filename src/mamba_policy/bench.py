@@ -29,6 +29,7 @@ from pathlib import Path
 import torch
 
 from .allocator import keep_freed_memory
+from .precision import check_precision
 from .bench_measure import (
     DEFAULT_POLICIES, TrainStep, _floor_ms, _make, _paired, action_error, chunk_timer, cpu_name, fast_backends,
     matmul_gflops, read_bandwidth_gbs, reduced_precision_modes,
@@ -41,9 +42,13 @@ from .stats import p95, ratio
 
 def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int = 512, train_batch: int = 128,
               rounds: int = 5, train_rounds: int = 5, device: str | None = None, threads: int | None = None,
-              progress: bool = True, steps: list[int] | None = None) -> dict:
+              progress: bool = True, steps: list[int] | None = None, precision: str = "fp32") -> dict:
     """``steps``: the first sets every policy's denoising steps for all figures (default the presets'); the
-    others add batch-1 chunk timings at those step counts (``chunk_ms_at_steps``) to the same rounds."""
+    others add batch-1 chunk timings at those step counts (``chunk_ms_at_steps``) to the same rounds.
+    ``precision="bf16"`` adds the bf16 figures beside the fp32 ones: the bf16 matmul limit, the training
+    step under bf16 autocast (alternating with the fp32 step, each after a probe of its own matmul rate)
+    and bf16 chunks (torch, OpenVINO) with their action error against fp32."""
+    bf16 = check_precision(precision) == "bf16"
     device = device or ("cuda" if torch.cuda.is_available() else "cpu")
     if threads:
         torch.set_num_threads(threads)
@@ -52,7 +57,7 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
     kept = keep_freed_memory()  # as `train` does, so the step is timed as training runs it
     out: dict = {"task": task, "points": points, "train_batch": train_batch, "device": device,
                  "device_name": torch.cuda.get_device_name() if device.startswith("cuda") else cpu_name(),
-                 "threads": torch.get_num_threads(), "torch": torch.__version__,
+                 "threads": torch.get_num_threads(), "torch": torch.__version__, "precision": precision,
                  "allocator": "glibc, freed memory kept (allocator.keep_freed_memory)" if kept else "default",
                  "policies": {}}
     built = {}
@@ -61,11 +66,12 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
         built[name] = _make(name, task, points, device)
         if steps:
             built[name].set_sampling(steps[0])
-    limits = _Limits(device, max(4 * sum(p.numel() for p in pol.model.parameters()) for pol in built.values()), say)
+    limits = _Limits(device, max(4 * sum(p.numel() for p in pol.model.parameters()) for pol in built.values()), say,
+                     bf16)
     limits.measure("start")
     for name, pol in built.items():
         out["policies"][name] = _counted(pol, train_batch)
-    _time_inference(out["policies"], built, device, rounds, steps or [], limits.nbytes, say)
+    _time_inference(out["policies"], built, device, rounds, steps or [], limits.nbytes, say, bf16)
     # training as `train` runs it: in a process that holds no inference runtimes (their sessions keep
     # copies of the weights and idle worker threads; they went with _time_inference's timers); one
     # policy's optimizer state at a time (DP3 alone needs ~3 GB)
@@ -74,12 +80,13 @@ def run_bench(policies=DEFAULT_POLICIES, task: str = "adroit/pen", points: int =
     for name, pol in built.items():
         say(f"training step: {name}")
         out["policies"][name].update(_time_training(pol, out["policies"][name]["flops_per_train_step"], train_batch,
-                                                    train_rounds, device))
+                                                    train_rounds, device, bf16))
         pol.zero_grad(set_to_none=True)
     limits.measure("end")
     out["limits"] = limits.best(out["policies"].values())
     for e in out["policies"].values():
-        _against_best_limits(e, out["limits"]["matmul_gflops_fp32"], out["limits"]["read_bandwidth_gbs"])
+        _against_best_limits(e, out["limits"]["matmul_gflops_fp32"], out["limits"]["read_bandwidth_gbs"],
+                             out["limits"].get("matmul_gflops_bf16"))
     ref_name = "dp3" if "dp3" in built else next((n for n in built if n.startswith("dp3")), None)
     if ref_name is not None:
         out["reference"] = ref_name
@@ -95,23 +102,32 @@ class _Limits:
     drifts, and the strict floors use the best of these and of every paired probe, so a slow moment at the
     start cannot lower a ratio."""
 
-    def __init__(self, device: str, nbytes: int, say) -> None:
-        self.device, self.nbytes, self.say = device, nbytes, say
+    def __init__(self, device: str, nbytes: int, say, bf16: bool = False) -> None:
+        self.device, self.nbytes, self.say, self.bf16 = device, nbytes, say, bf16
         self.samples: dict[str, list[float]] = {"matmul_gflops_fp32": [], "read_bandwidth_gbs": []}
+        if bf16:
+            self.samples["matmul_gflops_bf16"] = []
 
     def measure(self, when: str) -> None:
         self.samples["matmul_gflops_fp32"].append(matmul_gflops(device=self.device))
+        if self.bf16:
+            self.samples["matmul_gflops_bf16"].append(matmul_gflops(device=self.device, dtype=torch.bfloat16))
         self.samples["read_bandwidth_gbs"].append(read_bandwidth_gbs(self.nbytes, device=self.device))
         self.say(f"machine ({when}): {self.samples['matmul_gflops_fp32'][-1]:.0f} GFLOP/s fp32 matmul, "
-                 f"{self.samples['read_bandwidth_gbs'][-1]:.1f} GB/s read")
+                 + (f"{self.samples['matmul_gflops_bf16'][-1]:.0f} bf16, " if self.bf16 else "")
+                 + f"{self.samples['read_bandwidth_gbs'][-1]:.1f} GB/s read")
 
     def best(self, entries) -> dict:
         """The best limits anywhere in the run: the three samples and every paired probe."""
         entries = list(entries)
         gflops = max(self.samples["matmul_gflops_fp32"] + [g for e in entries for g in e["train_paired_gflops"]])
         bandwidth = max(self.samples["read_bandwidth_gbs"] + [b for e in entries for b in e["chunk_paired_read_gbs"]])
-        return {"matmul_gflops_fp32": gflops, "read_bandwidth_gbs": bandwidth,
+        best = {"matmul_gflops_fp32": gflops, "read_bandwidth_gbs": bandwidth,
                 "bandwidth_buffer_mb": self.nbytes / 2**20, "samples": self.samples}
+        if self.bf16:
+            best["matmul_gflops_bf16"] = max(self.samples["matmul_gflops_bf16"]
+                                             + [g for e in entries for g in e["train_bf16_paired_gflops"]])
+        return best
 
 
 def _counted(pol, train_batch: int) -> dict:
@@ -131,10 +147,10 @@ def _counted(pol, train_batch: int) -> dict:
 
 
 def _time_inference(entries: dict, built: dict, device: str, rounds: int, steps: list[int], nbytes: int,
-                    say) -> None:
+                    say, bf16: bool = False) -> None:
     """Batch-1 chunks eager and on every backend (also at the extra step counts), and eager at batch 8 and
     32, timed in interleaved rounds; each batch-1 chunk paired with a bandwidth probe just before it."""
-    fast, reduced = fast_backends(device), reduced_precision_modes(device)
+    fast, reduced = fast_backends(device), reduced_precision_modes(device, bf16)
     modes = ["eager", *fast, *reduced]
     timers = _chunk_timers(built, modes, steps[1:], device, say)
     samples = {k: [] for k in timers}
@@ -159,10 +175,11 @@ def _time_inference(entries: dict, built: dict, device: str, rounds: int, steps:
         e["steps"] = pol.num_inference_steps
         e["chunk_ms_at_steps"] = _at_steps(samples, name, modes, fast, steps[1:], e["chunk_ms"]["fast_p50"])
         for mode in reduced:
-            precision = mode.partition("_")[2]
+            # int8 is OpenVINO's alone (int8_*); bf16 runs on two backends (torch_bf16_*, openvino_bf16_*)
+            key = "int8" if mode == "openvino_int8" else mode
             err = action_error(pol, timers[name, mode, 1].runner)
-            e[f"{precision}_action_err_max"], e[f"{precision}_action_err_mean"] = err["max"], err["mean"]
-            e[f"chunk_{precision}_speedup"] = e["chunk_ms"]["eager_p50"] / e["chunk_ms"][f"{mode}_p50"]
+            e[f"{key}_action_err_max"], e[f"{key}_action_err_mean"] = err["max"], err["mean"]
+            e[f"chunk_{key}_speedup"] = e["chunk_ms"]["eager_p50"] / e["chunk_ms"][f"{mode}_p50"]
 
 
 def _chunk_timers(built: dict, modes: list[str], extra_steps: list[int], device: str, say) -> dict:
@@ -212,32 +229,55 @@ def _at_steps(samples: dict, name: str, modes: list[str], fast: list[str], extra
     return at
 
 
-def _time_training(pol, flops_per_step: float, train_batch: int, train_rounds: int, device: str) -> dict:
+def _time_training(pol, flops_per_step: float, train_batch: int, train_rounds: int, device: str,
+                   bf16: bool = False) -> dict:
     """One policy's training step: its parts, its encoder share, peak memory, and its paired ratio to the
-    FLOP floor (each timed step after its own matmul probe)."""
+    FLOP floor (each timed step after its own matmul probe). With ``bf16`` each round also times the step
+    under bf16 autocast, after a probe of the bf16 matmul rate: fp32 and bf16 alternate on the same
+    weights and optimizer, and the speed-up is the median of the rounds' fp32 ÷ bf16 ratios."""
     step = TrainStep(pol, train_batch, device)
-    step(), step()  # warm-up: the first steps also grow the heap and the optimizer state
-    parts, rates = [], []
+    precisions = ("fp32", "bf16") if bf16 else ("fp32",)
+    dtypes = {"fp32": torch.float32, "bf16": torch.bfloat16}
+    for p in precisions:  # warm-up: the first steps also grow the heap and the optimizer state
+        step.precision = p
+        step(), step()
+    parts, rates = {p: [] for p in precisions}, {p: [] for p in precisions}
     for _ in range(train_rounds):
-        rates.append(matmul_gflops(repeats=2, device=device))
-        parts.append(step())
+        for p in precisions:
+            step.precision = p
+            rates[p].append(matmul_gflops(repeats=2, device=device, dtype=dtypes[p]))
+            parts[p].append(step())
+    step.precision = "fp32"
     enc = statistics.median(step.encoder_seconds() for _ in range(train_rounds))
-    e = {"train_step_samples_ms": [p["total"] * 1e3 for p in parts]}
-    e["train_step_ms"] = statistics.median(e["train_step_samples_ms"])
-    e["train_step_floor_ms"], e["train_step_over_floor"] = _paired(
-        e["train_step_samples_ms"], [_floor_ms(flops_per_step, g) for g in rates])
-    e["train_paired_gflops"] = rates
-    e["train_step_parts_ms"] = {k: statistics.median(p[k] for p in parts) * 1e3
+    e = _step_figures(parts["fp32"], rates["fp32"], flops_per_step, "")
+    e["train_step_parts_ms"] = {k: statistics.median(p[k] for p in parts["fp32"]) * 1e3
                                 for k in ("forward", "backward", "optimizer", "ema")}
     e["train_encoder_share"] = enc * 1e3 / (e["train_step_parts_ms"]["forward"] + e["train_step_parts_ms"]["backward"])
+    if bf16:
+        e.update(_step_figures(parts["bf16"], rates["bf16"], flops_per_step, "_bf16"))
+        e["train_step_bf16_speedup"] = statistics.median(
+            a["total"] / b["total"] for a, b in zip(parts["fp32"], parts["bf16"]))
     e.update(step.peak_memory_mb())
     return e  # the step and its optimizer state go here, before the next policy's
 
 
-def _against_best_limits(e: dict, gflops: float, bandwidth: float) -> None:
+def _step_figures(parts: list[dict], rates: list[float], flops_per_step: float, suffix: str) -> dict:
+    """Median step time and its paired ratio to the FLOP floor at the probed rates (keys ``train_step{suffix}_*``)."""
+    samples = [p["total"] * 1e3 for p in parts]
+    e = {f"train_step{suffix}_samples_ms": samples, f"train_step{suffix}_ms": statistics.median(samples)}
+    e[f"train_step{suffix}_floor_ms"], e[f"train_step{suffix}_over_floor"] = _paired(
+        samples, [_floor_ms(flops_per_step, g) for g in rates])
+    e[f"train{suffix}_paired_gflops"] = rates
+    return e
+
+
+def _against_best_limits(e: dict, gflops: float, bandwidth: float, gflops_bf16: float | None = None) -> None:
     """The same medians against the best limits of the whole run: the strictest reading."""
     wb = e["weight_bytes"]
     e["train_step_over_best_floor"] = e["train_step_ms"] / _floor_ms(e["flops_per_train_step"], gflops)
+    if gflops_bf16:
+        e["train_step_bf16_over_best_floor"] = e["train_step_bf16_ms"] / _floor_ms(e["flops_per_train_step"],
+                                                                                 gflops_bf16)
     e["chunk_fast_over_best_floor"] = e["chunk_ms"]["fast_p50"] / _floor_ms(wb["per_chunk"], bandwidth)
     e["chunk_floor_all_weights_ms"] = _floor_ms(wb["per_chunk_all_weights"], bandwidth)
     e["chunk_flop_floor_ms"] = _floor_ms(e["flops_computed_per_chunk"], gflops)
@@ -294,6 +334,27 @@ def markdown_table(res: dict) -> str:
     return "\n".join(lines)
 
 
+def bf16_table(res: dict) -> str:
+    """The bf16 figures beside fp32 (``--precision bf16``), or "" without them."""
+    if res.get("precision") != "bf16":
+        return ""
+    lim = res["limits"]
+    lines = [f"bf16 (autocast; weights, optimizer and loss fp32): bf16 matmul {lim['matmul_gflops_bf16']:.0f} GFLOP/s "
+             f"beside fp32 {lim['matmul_gflops_fp32']:.0f}. Chunks: batch 1, action error against fp32 in "
+             f"normalised units (max over 8 draws).", "",
+             "| policy | train step ms fp32 | bf16 (floor; ×) | bf16 speed-up (paired) | chunk ms fp32 eager | "
+             "torch bf16 (max error) | openvino bf16 (max error) |", "|---|---|---|---|---|---|---|"]
+    for name, e in res["policies"].items():
+        c = e["chunk_ms"]
+        ov = (f"{c['openvino_bf16_p50']:.1f} ({e['openvino_bf16_action_err_max']:.4f})"
+              if "openvino_bf16_p50" in c else "–")
+        lines.append(f"| `{name}` | {e['train_step_ms']:.0f} | {e['train_step_bf16_ms']:.0f} "
+                     f"({e['train_step_bf16_floor_ms']:.0f}; {_times(e, 'train_step_bf16')}) | "
+                     f"{e['train_step_bf16_speedup']:.2f}× | {c['eager_p50']:.1f} | "
+                     f"{c['torch_bf16_p50']:.1f} ({e['torch_bf16_action_err_max']:.4f}) | {ov} |")
+    return "\n".join(lines)
+
+
 def plot(res: dict, path: str) -> None:
     import matplotlib
 
@@ -329,9 +390,13 @@ def plot(res: dict, path: str) -> None:
 
 def _run(args: argparse.Namespace) -> int:
     res = run_bench(args.policies, args.task, args.points, args.batch, args.rounds, args.train_rounds,
-                    args.device, args.threads, steps=args.steps)
+                    args.device, args.threads, steps=args.steps, precision=args.precision)
     text = markdown_table(res)
     print(text)
+    bf16_text = bf16_table(res)
+    if bf16_text:
+        print("\n" + bf16_text)
+        text += "\n\n" + bf16_text
     if args.json:
         Path(args.json).write_text(json.dumps(res, indent=2))
     if args.markdown:
@@ -360,6 +425,10 @@ def add_cli(sub) -> None:
     p.add_argument("--steps", type=int, nargs="+", metavar="K",
                    help="denoising steps: the first for every figure (default: the presets', 10), the others add "
                         "batch-1 chunk timings at those counts (e.g. --steps 10 1)")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default="fp32",
+                   help="bf16: also the bf16 matmul limit, the training step under bf16 autocast (paired with the "
+                        "fp32 step) and bf16 chunks (torch; OpenVINO with its extra) with their action error "
+                        "against fp32; fast where the CPU has avx512_bf16 or AMX (mamba-policy doctor)")
     p.add_argument("--json", help="write all figures to this JSON file")
     p.add_argument("--markdown", help="write the table to this Markdown file")
     p.add_argument("--plot", help="write a PNG chart")

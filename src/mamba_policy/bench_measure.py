@@ -12,8 +12,10 @@ import time
 import torch
 
 from .allocator import honest_rss
+from .deploy.backend import action_error, sample_inputs
 from .machine import cpu_name, machine_facts, matmul_gflops
 from .machine import sync as _sync
+from .precision import autocast
 from .train import make_ema, make_optimizer
 
 DEFAULT_POLICIES = ("mamba_policy", "mamba_policy_released", "dp3", "simple_dp3")
@@ -94,10 +96,11 @@ def _batch(cfg, B: int, device: str, seed: int = 0):
 
 
 class TrainStep:
-    """One optimizer step as in training: forward, backward, AdamW, EMA — each part timed."""
+    """One optimizer step as in training: forward (under ``precision``'s autocast, as ``train.precision``),
+    backward, AdamW, EMA — each part timed."""
 
-    def __init__(self, policy, batch: int, device: str) -> None:
-        self.policy, self.device = policy.train(), device
+    def __init__(self, policy, batch: int, device: str, precision: str = "fp32") -> None:
+        self.policy, self.device, self.precision = policy.train(), device, precision
         self.batch = _batch(policy.config, batch, device)
         self.opt = make_optimizer(policy.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
         self.ema = make_ema(policy.parameters(), decay=0.9999, use_ema_warmup=True, power=0.75)
@@ -105,7 +108,8 @@ class TrainStep:
     def __call__(self) -> dict[str, float]:
         d = self.device
         t = [time.perf_counter()]
-        loss = self.policy.compute_loss(self.batch)
+        with autocast(d, self.precision):
+            loss = self.policy.compute_loss(self.batch)
         _sync(d), t.append(time.perf_counter())
         loss.backward()
         _sync(d), t.append(time.perf_counter())
@@ -152,10 +156,7 @@ class TrainStep:
 
 
 def _chunk_inputs(c, batch: int, device: str, seed: int = 1):
-    g = torch.Generator().manual_seed(seed)
-    obs = {"point_cloud": torch.rand(batch, c.n_obs_steps, c.num_points, 3, generator=g).to(device),
-           "agent_pos": torch.rand(batch, c.n_obs_steps, c.state_dim, generator=g).to(device)}
-    return obs, torch.randn(batch, c.horizon, c.action_dim, generator=g).to(device)
+    return sample_inputs(c, batch, device, seed)
 
 
 def chunk_runner(policy, mode: str):
@@ -186,19 +187,6 @@ def chunk_timer(policy, batch: int, mode: str, device: str):
     return run
 
 
-def action_error(policy, runner, draws: int = 8) -> dict[str, float]:
-    """How far ``runner``'s batch-1 actions are from the eager policy's for the same observations and noise,
-    over ``draws`` random draws, in normalized action units (each action dimension's demo range is [-1, 1])."""
-    diffs = []
-    with torch.inference_mode():
-        for k in range(draws):
-            obs, noise = _chunk_inputs(policy.config, 1, policy.device.type, seed=100 + k)
-            a, b = (policy.normalizer.normalize("action", r.predict_action_chunk(obs, noise=noise)) for r in (runner, policy))
-            diffs.append((a - b).abs().flatten())
-    d = torch.cat(diffs)
-    return {"max": d.max().item(), "mean": d.mean().item()}
-
-
 def fast_backends(device: str) -> list[str]:
     """The inference backends this install can time: torch always; on CPU, onnx and openvino when their
     extras are installed."""
@@ -207,9 +195,14 @@ def fast_backends(device: str) -> list[str]:
     return ["torch"] + (["onnx"] if _have("onnx", "onnxruntime") else []) + (["openvino"] if _have("onnx", "openvino") else [])
 
 
-def reduced_precision_modes(device: str) -> list[str]:
-    """Reduced-precision samplers to time beside the fp32 ones (never the fast path: their actions differ)."""
-    return ["openvino_int8"] if device == "cpu" and _have("onnx", "openvino", "nncf") else []
+def reduced_precision_modes(device: str, bf16: bool = False) -> list[str]:
+    """Reduced-precision samplers to time beside the fp32 ones (never the fast path: their actions differ):
+    int8 weights with the int8 extra; with ``bf16``, torch under bf16 autocast and OpenVINO's bf16 hint."""
+    openvino = device == "cpu" and _have("onnx", "openvino")
+    modes = ["openvino_int8"] if openvino and _have("nncf") else []
+    if bf16:
+        modes += ["torch_bf16"] + (["openvino_bf16"] if openvino else [])
+    return modes
 
 
 def _have(*mods) -> bool:

@@ -73,6 +73,24 @@ def _inference_backends():
     return "eval --inference " + " | ".join(shown) + hint
 
 
+def _precision():
+    """Whether bf16 is native here (avx512_bf16 or AMX on the CPU; a GPU's support) and the precision to train in."""
+    from .precision import cpu_bf16, device_has_bf16, recommended_precision
+
+    have = cpu_bf16()
+    found = [f for f in ("avx512_bf16", "amx_bf16") if have[f]]
+    cpu = (f"CPU has {' and '.join(found)}" + ("" if have["onednn_bf16"] else ", but oneDNN reports no bf16 kernels")
+           if found else "CPU has no avx512_bf16 or AMX: bf16 would be emulated, slower than fp32")
+    gpu = ""
+    import torch
+
+    if torch.cuda.is_available():
+        gpu = f"; GPU {'has' if device_has_bf16('cuda') else 'has no'} bf16"
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    return (f"{cpu}{gpu}: recommended train.precision={recommended_precision(device)} "
+            f"(bf16 also for eval/serve --precision; docs/efficiency.md)")
+
+
 def _render():
     os.environ.setdefault("MUJOCO_GL", "egl")
     import mujoco
@@ -131,6 +149,7 @@ def run_doctor() -> int:
         ("mamba_ssm (optional)", _mamba_ssm),
         ("policy families", _families),
         ("inference backends", _inference_backends),
+        ("bf16 arithmetic", _precision),
         ("mujoco", _module("mujoco")),
         ("headless rendering", _render),
         ("metaworld", _metaworld),

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from .deploy.fast import make_sampler
+from .deploy.fast import action_error, make_sampler
 from .fileio import atomic_write_text, check_writable, package_versions
 from .stats import wilson_interval
 from .user_files import check_int
@@ -327,8 +327,11 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
         from .viz.rollout import RolloutRecorder
 
         viewer = RolloutRecorder(rerun, task, policy.config.n_obs_steps)
+    chunk_policy = LearnedChunkPolicy(policy, inference, precision)
+    # a reduced precision's cost in actions, measured before the rollouts (eval_info.json records it)
+    error = None if precision == "fp32" else action_error(policy, chunk_policy.sampler)
     try:
-        result, frames = rollout(LearnedChunkPolicy(policy, inference, precision), task, episodes, envs=envs,
+        result, frames = rollout(chunk_policy, task, episodes, envs=envs,
                                  seed=seed, num_points=num_points or policy.config.num_points,
                                  video_episodes=video_episodes if video else 0, progress=progress, viewer=viewer)
     finally:
@@ -338,6 +341,7 @@ def evaluate_checkpoint(checkpoint: str | os.PathLike, episodes: int = 20, envs:
             "precision": precision, "policy_type": policy.config.type, "fast_paths": sorted(enabled_paths(policy)),
             "sampler": policy.config.sampler, "steps": policy.config.num_inference_steps,
             "spacing": policy.config.timestep_spacing,
+            **({} if error is None else {"action_err_vs_fp32": error}),
             "per_episode": result.per_episode, "aggregated": result.aggregated(),
             "versions": package_versions(), "command": " ".join(sys.argv)}
     if video:
@@ -365,6 +369,10 @@ def _run(args: argparse.Namespace) -> int:
     lo, hi = agg["ci95"]
     print(f"{info['task']}: success {agg['success_rate']:.1%} over {agg['episodes']} episodes "
           f"(95% CI {lo:.1%}-{hi:.1%}), {agg['seconds']:.1f} s, chunk latency p50 {agg['chunk_ms_p50']:.1f} ms")
+    if "action_err_vs_fp32" in info:
+        err = info["action_err_vs_fp32"]
+        print(f"{info['precision']} actions against fp32's: max error {err['max']:.4f}, mean {err['mean']:.4f} "
+              f"(normalised units; 8 random observations)")
     print(f"wrote {info['path']}")
     for v in info.get("videos", []):
         print(f"wrote {v}")
@@ -394,9 +402,11 @@ def add_cli(sub) -> None:
                    help="sampler: torch (FastSampler), onnx (denoiser steps in onnxruntime; the onnx extra) or "
                         "openvino (the same graph in OpenVINO; the openvino extra, fastest on Intel CPUs); the "
                         "graph is exported at start, a few seconds; same actions within 1e-4")
-    p.add_argument("--precision", choices=("fp32", "int8"), default="fp32",
-                   help="fp32 (default), or int8 weights with --inference openvino (the int8 extra): faster "
-                        "chunks, actions no longer equal to fp32's; compare success rates of both")
+    p.add_argument("--precision", choices=("fp32", "bf16", "int8"), default="fp32",
+                   help="fp32 (default); bf16 arithmetic with --inference torch or openvino (fast where the CPU "
+                        "has avx512_bf16 or AMX: mamba-policy doctor); or int8 weights with --inference openvino "
+                        "(the int8 extra): actions no longer equal to fp32's (the largest difference is printed "
+                        "and recorded); compare success rates of both")
     p.add_argument("--steps", type=int, metavar="K", help=f"denoising steps, 1..{MAX_STEPS} and at most the checkpoint's training timesteps "
                    "(default: the checkpoint's, 10 for DDIM)")
     p.add_argument("--rerun", metavar="F.rrd", help="also record every episode (clouds, executed actions, each "

@@ -18,9 +18,10 @@ def sync(device) -> None:
         torch.cuda.synchronize()
 
 
-def matmul_gflops(n: int = 2048, repeats: int = 5, device: str = "cpu") -> float:
-    """The fp32 matmul rate of an n×n product on this process's threads: the best repeat, a limit."""
-    a, b = torch.randn(n, n, device=device), torch.randn(n, n, device=device)
+def matmul_gflops(n: int = 2048, repeats: int = 5, device: str = "cpu", dtype: torch.dtype = torch.float32) -> float:
+    """The ``dtype`` (fp32 unless told) matmul rate of an n×n product on this process's threads: the best
+    repeat, a limit."""
+    a, b = torch.randn(n, n, device=device).to(dtype), torch.randn(n, n, device=device).to(dtype)
     times = []
     for _ in range(repeats + 1):
         sync(device)
@@ -55,6 +56,7 @@ def machine_facts(device="cpu") -> dict:
             with open("/proc/cpuinfo") as f:
                 flags = next((line for line in f if line.startswith("flags")), "").split()
             facts["amx"] = "amx_tile" in flags
+            facts["avx512_bf16"] = "avx512_bf16" in flags
         except OSError:
             pass
     facts["fp32_matmul_gflops"] = round(matmul_gflops(1024, 5, device), 1)

@@ -12,19 +12,20 @@ fp32 each returns the eager policy's actions within 1e-4.
 from __future__ import annotations
 
 from .backend import (INFERENCE_BACKENDS, INFERENCE_PRECISIONS, Backend, FastSampler, TorchBackend,  # noqa: F401
-                      check_precision)
+                      action_error, check_precision, sample_inputs)
 from .onnx_sampler import OnnxSampler
 from .openvino_sampler import OpenVinoSampler
 
 
 def make_sampler(policy, backend: str = "torch", precision: str = "fp32", threads: int | None = None) -> Backend:
     """The backend ``backend`` for ``policy``; in fp32 each returns the eager policy's actions within 1e-4.
-    ``precision="int8"`` (OpenVINO only, the ``int8`` extra) stores the weights as int8: faster at batch 1,
-    with actions that differ from the eager policy's (``mamba-policy bench`` reports by how much)."""
-    if check_precision(precision) != "fp32" and backend != "openvino":
-        raise ValueError(f"precision {precision!r} needs the openvino backend, not {backend!r}")
+    ``precision="bf16"`` (torch or OpenVINO) runs the networks' matmuls and convs in bf16, fast where the CPU
+    has ``avx512_bf16`` or AMX; ``precision="int8"`` (OpenVINO only, the ``int8`` extra) stores the weights as
+    int8: faster at batch 1. Both give actions that differ from the eager policy's (:func:`action_error`,
+    and ``mamba-policy bench``, report by how much)."""
+    check_precision(precision, backend)
     if backend == "torch":
-        return TorchBackend(policy)
+        return TorchBackend(policy, precision=precision)
     if backend == "onnx":
         return OnnxSampler(policy, threads=threads)
     if backend == "openvino":

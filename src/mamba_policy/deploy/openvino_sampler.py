@@ -8,7 +8,8 @@ faster than onnxruntime's on the ~1 MB matrices and a little faster on the 4 MB 
 (``python benchmarks/step_runtimes.py`` measures both side by side). Precision is pinned to fp32 (OpenVINO
 would otherwise pick bf16 on CPUs that have it), so actions equal the eager policy's within 1e-4.
 
-``precision="int8"`` stores the matmul and conv weights as int8 with one scale per output channel
+``precision="bf16"`` sets OpenVINO's inference precision hint to bf16 (matmuls and convs in bf16 where the
+CPU has them, the step's output fp32). ``precision="int8"`` stores the matmul and conv weights as int8 with one scale per output channel
 (NNCF's data-free ``INT8_SYM`` weight compression; activations stay fp32, the CPU plugin widens the
 weights inside its kernels). A step then streams a quarter of the bytes, which is what batch-1 latency
 is bound by, at the price of actions that are no longer the eager policy's: the bench reports the
@@ -50,7 +51,7 @@ def _require_nncf():
 
 def infer_request(path: str | os.PathLike, threads: int, precision: str = "fp32"):
     """An OpenVINO CPU infer request for the graph at ``path``: fp32 arithmetic (with int8 weights for
-    ``precision="int8"``), latency mode, one stream."""
+    ``precision="int8"``; bf16 arithmetic for ``precision="bf16"``), latency mode, one stream."""
     ov = _require_openvino()
     core = ov.Core()
     model = core.read_model(str(path))
@@ -58,7 +59,8 @@ def infer_request(path: str | os.PathLike, threads: int, precision: str = "fp32"
         nncf = _require_nncf()
         with contextlib.redirect_stdout(sys.stderr):  # its progress bar is not output
             model = nncf.compress_weights(model, mode=nncf.CompressWeightsMode.INT8_SYM)
-    return compile_cpu(core, model, threads).create_infer_request()
+    arithmetic = "bf16" if precision == "bf16" else "f32"
+    return compile_cpu(core, model, threads, arithmetic).create_infer_request()
 
 
 def compile_cpu(core, model, threads: int, arithmetic: str = "f32", profile: bool = False):
@@ -71,8 +73,9 @@ def compile_cpu(core, model, threads: int, arithmetic: str = "f32", profile: boo
 
 
 class OpenVinoSampler(ExportedStepSampler):
-    """Denoiser steps in OpenVINO's CPU plugin, latency mode, ``threads`` inference threads; fp32, or int8
-    weights with ``precision="int8"``."""
+    """Denoiser steps in OpenVINO's CPU plugin, latency mode, ``threads`` inference threads; fp32, int8
+    weights with ``precision="int8"``, or bf16 arithmetic with ``precision="bf16"`` (OpenVINO's inference
+    precision hint: it keeps in fp32 what its CPU plugin deems precision-sensitive)."""
 
     def __init__(self, policy, threads: int | None = None, cache_dir: str | os.PathLike | None = None,
                  precision: str = "fp32") -> None:

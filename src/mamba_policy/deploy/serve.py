@@ -77,6 +77,12 @@ def _run(args: argparse.Namespace) -> int:
     service = PolicyService(policy, backend=args.inference, precision=args.precision, threads=args.threads,
                             checkpoint=args.checkpoint, token=token, control_hz=control_hz,
                             rate_limit=args.rate_limit, burst=args.burst, range_margin=args.range_margin)
+    if args.precision != "fp32":  # what the reduced precision costs in actions, said before serving any
+        from .backend import action_error
+
+        err = action_error(policy, service.sampler)
+        print(f"{args.precision} actions against fp32's: max error {err['max']:.4f}, mean {err['mean']:.4f} "
+              f"(normalised units; 8 random observations)", flush=True)
     server = PolicyServer(service, args.host, args.port, max_connections=args.max_connections,
                           ssl_context=ssl_context, allow_origins=args.allow_origin, sock=sock)
 
@@ -110,7 +116,9 @@ def add_cli(sub) -> None:
     p.add_argument("--port", type=int, default=8765, help="TCP port, 0..65535 (default 8765; 0 picks a free one)")
     p.add_argument("--inference", choices=("torch", "onnx", "openvino"), default="torch",
                    help="sampler (as in `eval --inference`)")
-    p.add_argument("--precision", choices=("fp32", "int8"), default="fp32", help="int8 needs --inference openvino")
+    p.add_argument("--precision", choices=("fp32", "bf16", "int8"), default="fp32",
+                   help="bf16 needs --inference torch or openvino, int8 --inference openvino; either prints its "
+                        "largest action difference from fp32 before serving")
     p.add_argument("--threads", type=int, help=f"CPU threads for inference, 1..{MAX_THREADS} (default: the library's)")
     p.add_argument("--steps", type=int, metavar="K", help="denoising steps per chunk (default: the checkpoint's)")
     p.add_argument("--spacing", choices=("leading", "trailing"),

@@ -76,6 +76,9 @@ def ssd_scan(x: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
     x: (b, L, h, p); dt: (b, L, h) positive; A: (h,) negative; B, C: (b, L, g, n) with h divisible by g.
     y_t = Σ_{s≤t} exp(Σ_{s<r≤t} dt_r·A) (C_t·B_s) dt_s x_s.
     """
+    if torch.is_autocast_enabled(x.device.type):  # fp32 inside, as the Mamba-1 scan (Mamba._ssm)
+        with torch.autocast(x.device.type, enabled=False):
+            return ssd_scan(x.float(), dt.float(), A.float(), B.float(), C.float())
     b, L, h, p = x.shape
     g = B.shape[2]
     cum = torch.cumsum(dt * A, dim=1)  # (b, L, h)
@@ -172,7 +175,13 @@ class Mamba(nn.Module):
         conv, x_proj, dt_proj, A_log, D = self._branch(suffix)
         x = F.silu(self._depthwise(x, conv))
         dt, B, C = torch.split(x_proj(x), [self.dt_rank, self.d_state, self.d_state], dim=-1)  # dt: (b, L, dt_rank)
-        y = self._scan(x, dt, dt_proj, -torch.exp(A_log.float()), B, C, D)
+        # fp32 under bf16 autocast: dt_proj, the softplus of the step size and the recurrence, whose decays
+        # exp(dt·A) compound over the steps (bf16's 8-bit mantissa would lose the state's small increments)
+        if torch.is_autocast_enabled(x.device.type):
+            with torch.autocast(x.device.type, enabled=False):
+                y = self._scan(x.float(), dt.float(), dt_proj, -torch.exp(A_log.float()), B.float(), C.float(), D)
+        else:
+            y = self._scan(x, dt, dt_proj, -torch.exp(A_log.float()), B, C, D)
         return y * F.silu(z)
 
     def _scan(self, x: Tensor, dt: Tensor, dt_proj: nn.Linear, A: Tensor, B: Tensor, C: Tensor, D: Tensor) -> Tensor:

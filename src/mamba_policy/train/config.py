@@ -11,6 +11,7 @@ from omegaconf import OmegaConf
 
 from ..config import PolicyConfig, load_policy_config, load_preset
 from ..policies import check_policy_config
+from ..precision import check_precision
 from .budget import BUDGET_CLOCKS
 
 
@@ -50,6 +51,7 @@ class TrainConfig:
     demos: int = 10  # episodes to collect when the task's demonstrations are missing
     collect_workers: int = 1
     threads: Optional[int] = None
+    precision: str = "fp32"  # bf16: matmuls and convs under autocast; weights, optimizer, EMA, loss fp32 (precision.py)
     progress: bool = True
 
 
@@ -108,6 +110,7 @@ def check_train_config(cfg: TrainConfig) -> None:
         raise ValueError(f"train.ema_max must be in [0, 1], got {cfg.ema_max!r}")
     if len(cfg.betas) != 2 or not all(0 <= b < 1 for b in cfg.betas):
         raise ValueError(f"train.betas must be two numbers in [0, 1), got {list(cfg.betas)}")
+    check_precision(cfg.precision, what="train.precision")
     if cfg.lr_scheduler not in LR_SCHEDULERS:
         raise ValueError(f"train.lr_scheduler must be one of {', '.join(LR_SCHEDULERS)}, got {cfg.lr_scheduler!r}")
 

@@ -24,10 +24,11 @@ from ..fileio import atomic_write_text, recover_leftovers
 from ..layout import RunLayout
 from ..machine import machine_facts
 from ..policies import make_policy
+from ..precision import autocast, device_has_bf16
 from .budget import Budget, TrainClock, minutes_crossed
 from .config import RunConfig, check_run_config, default_data_path
 from .rundir import RunLog, guarded_run, start_fresh, trim_log, write_run_spec
-from .state import Progress, load_training_state, save_checkpoint
+from .state import Progress, check_resume_precision, load_training_state, save_checkpoint
 
 
 # ------------------------------------------------------------------------------------------------ helpers
@@ -319,6 +320,7 @@ class Trainer:
         self.run_dir, self.layout = Path(run_dir), RunLayout(run_dir)
         self.resume, self.stop_after_epochs = resume, stop_after_epochs
         self.grad_accum = getattr(cfg, "grad_accum", 1)
+        self.precision = getattr(cfg, "precision", "fp32")  # train.precision; distillation runs in fp32
         self.camera: dict = {}  # what each checkpoint's config.json adds (the dataset's camera)
         self.recorded, self.held_out = False, []  # a recorded dataset: evaluated offline on held-out episodes
         self.ema_policy = self.ema = None
@@ -362,6 +364,11 @@ class Trainer:
         self.acc = self.processes()
         self.main = self.acc.is_main_process
         self.say = (lambda *a: print(*a, flush=True)) if self.main else (lambda *a: None)
+        if self.precision == "bf16" and not device_has_bf16(self.acc.device):
+            if self.acc.device.type != "cpu":
+                raise ValueError(f"train.precision=bf16: {self.acc.device} has no bf16 support; use fp32")
+            self.say("train.precision=bf16 on a CPU without avx512_bf16 or AMX: bf16 is emulated there and "
+                     "slower than fp32 (mamba-policy doctor)")
 
     def processes(self):
         """accelerate's: one process alone, or each of an ``accelerate launch`` (DDP)."""
@@ -461,6 +468,7 @@ class Trainer:
         if not self.resume:
             return
         last = self.layout.last
+        check_resume_precision(last, self.precision)
         try:
             self.progress = load_training_state(last, self.policy, self.optimizer, self.scheduler, self.ema)
         except (OSError, KeyError, TypeError, RuntimeError, ValueError, SafetensorError) as err:
@@ -537,7 +545,8 @@ class Trainer:
             weight = len(mine) / len(idx) * world / len(group)
             last = j == len(group) - 1
             with self.acc.no_sync(self.model) if (world > 1 and not last) else contextlib.nullcontext():
-                loss = self.loss(batch)
+                with autocast(self.acc.device, self.precision):  # the forward only; backward follows its dtypes
+                    loss = self.loss(batch)
                 (loss * weight).backward()
         return loss
 
@@ -579,7 +588,8 @@ class Trainer:
         """``checkpoints/last`` with the training state (what ``--resume`` needs), and ``best`` without."""
         self.sync_ema()
         state = (self.policy, self.ema_policy, self.optimizer, self.scheduler, self.ema, self.progress)
-        save_checkpoint(self.layout.last, *state, with_state=True, extra_config=self.camera)
+        save_checkpoint(self.layout.last, *state, with_state=True, extra_config=self.camera,
+                        precision=self.precision)
         if with_best:
             save_checkpoint(self.layout.best, *state, with_state=False, extra_config=self.camera)
 
@@ -598,7 +608,7 @@ class Trainer:
                    "train_seconds": p.train_seconds, "train_cpu_seconds": p.train_cpu_seconds,
                    **({"max_minutes": cfg.max_minutes, "budget_clock": cfg.budget_clock} if budget.active else {}),
                    "wall_seconds": time.perf_counter() - self.t_start,
-                   "world_size": world, "param_checksum_per_rank": per_rank,
+                   "world_size": world, "param_checksum_per_rank": per_rank, "precision": self.precision,
                    "checkpoint": str(self.layout.last) if self.layout.last.is_dir() else None}
         if self.main and self.recorded:
             self.sync_ema()

@@ -56,7 +56,9 @@ class Progress:
 
 
 def save_checkpoint(target: Path, policy, ema_policy, optimizer, scheduler, ema, progress: Progress,
-                    with_state: bool, extra_config: dict | None = None) -> None:
+                    with_state: bool, extra_config: dict | None = None, precision: str = "fp32") -> None:
+    """``target`` with the saved weights and (``with_state``) the training state; ``precision`` is the
+    arithmetic the run trains in (its state is fp32 either way), recorded so a resume can check it."""
     from safetensors.torch import save_file
 
     tmp = temp_dir_beside(target)
@@ -83,7 +85,8 @@ def save_checkpoint(target: Path, policy, ema_policy, optimizer, scheduler, ema,
             save_file(rng, str(sd / RNG_AND_EMA))
             meta = {"progress": dataclasses.asdict(progress), "optimizer": opt_meta,
                     "scheduler": scheduler.state_dict(),
-                    "ema_optimization_step": None if ema is None else int(ema.optimization_step)}
+                    "ema_optimization_step": None if ema is None else int(ema.optimization_step),
+                    "precision": precision}
             (sd / RunLayout.STATE).write_text(json.dumps(meta, indent=1, default=float))
         replace_dir(tmp, target)
     except BaseException as err:
@@ -92,6 +95,27 @@ def save_checkpoint(target: Path, policy, ema_policy, optimizer, scheduler, ema,
         if reason:
             raise WriteFailed(f"writing the checkpoint {target} failed: {reason}") from None
         raise
+
+
+class PrecisionMismatch(ValueError):
+    """A resume that would continue a run in another arithmetic precision than its checkpoint's."""
+
+
+def check_resume_precision(ckpt: Path, precision: str) -> None:
+    """Refuse, by name, to resume a checkpoint trained in another precision (one without a record is fp32).
+
+    The state itself would load (weights, optimizer and EMA are fp32 in both), but the continuation would
+    not be the run's: resuming is bit-for-bit only in the precision the steps so far were taken in."""
+    path = RunLayout.state_dir(ckpt) / RunLayout.STATE
+    try:
+        saved = json.loads(path.read_text()).get("precision", "fp32")
+    except (OSError, ValueError, AttributeError):
+        return  # missing or unreadable: load_training_state says so
+    if saved != precision:
+        raise PrecisionMismatch(
+            f"{ckpt} was trained with train.precision={saved}, the run asks for {precision}: a resume continues "
+            f"bit-for-bit only in the precision it was trained in; resume with train.precision={saved}, or start "
+            f"a new run (--out) for {precision}")
 
 
 def load_training_state(ckpt: Path, policy, optimizer, scheduler, ema) -> Progress:

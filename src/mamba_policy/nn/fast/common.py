@@ -19,6 +19,8 @@ def derived_weight(module: nn.Module, name: str, sources: tuple[Tensor, ...], bu
     cache = module.__dict__.setdefault("_inference_cache", {})
     hit = cache.get(name)
     if hit is None or hit[0] != key:
-        with torch.no_grad():
+        # in the sources' dtype even under autocast (the key names their dtype, not autocast's): a
+        # later call in another precision must not find a weight cast for this one
+        with torch.no_grad(), torch.autocast(sources[0].device.type, enabled=False):
             hit = cache[name] = (key, build().detach().contiguous())  # detached: may alias the parameter
     return hit[1]

@@ -61,7 +61,7 @@ class DiffusionPolicy(Policy):
         noisy = self.noise_scheduler.add_noise(x0, noise, timesteps)
         pred = self.model(noisy, timesteps, cond)
         target = x0 if c.prediction_type == "sample" else noise
-        return F.mse_loss(pred, target)
+        return F.mse_loss(pred.float(), target)  # in fp32 when the UNet ran under bf16 autocast
 
     # ------------------------------------------------------------------ the sampler's pieces, for distillation and tests
 
