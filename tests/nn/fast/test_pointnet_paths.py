@@ -90,19 +90,27 @@ def test_second_backward_through_the_encoder_is_refused_clearly():
 
 
 def test_encoder_trains_under_mixed_precision():
-    """Under autocast the PointNet's training path stays in fp32 (its backward multiplies the saved fp32
-    activations with the weights): the same values and gradients as without autocast."""
+    """Under bf16 autocast the PointNet's training path multiplies in bf16 (LayerNorms and the parameters'
+    gradients fp32): values and gradients near the plain layers' under the same autocast, and near fp32."""
     torch.manual_seed(0)
     mlp = DP3Encoder(9).point_encoder.mlp
-    pc = torch.rand(3, 100, 3)
-    ref = max_pool_points(mlp, pc)
-    ref.square().sum().backward()
-    want = [p.grad.clone() for p in mlp.parameters()]
-    mlp.zero_grad()
-    with torch.autocast("cpu", dtype=torch.bfloat16):
-        assert mlp(pc).dtype == torch.bfloat16  # autocast is on for the plain layers
-        out = max_pool_points(mlp, pc)
-    out.square().sum().backward()
-    torch.testing.assert_close(out, ref)
-    for p, w in zip(mlp.parameters(), want):
-        torch.testing.assert_close(p.grad, w)
+    pc = torch.rand(3, 1500, 3)  # several cache-sized chunks
+
+    def run(fast: bool, bf16: bool):
+        mlp.zero_grad()
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            out = max_pool_points(mlp, pc) if fast else mlp(pc).amax(1)
+        out.float().square().sum().backward()
+        return out.float().detach(), [p.grad.clone() for p in mlp.parameters()]
+
+    fp32_out, fp32_grads = run(True, False)
+    out, grads = run(True, True)
+    plain_out, plain_grads = run(False, True)
+    assert not torch.equal(out, fp32_out)  # bf16 ran
+    assert all(g.dtype == torch.float32 for g in grads)
+    rel = lambda a, b: ((a - b).norm() / b.norm()).item()  # noqa: E731
+    # no further from fp32 than the plain layers under the same autocast (bf16's rounding, ~5-9 % on
+    # the gradients of this random network), values and every gradient
+    assert rel(out, fp32_out) <= 1.25 * rel(plain_out, fp32_out) + 1e-4
+    for g, p, r in zip(grads, plain_grads, fp32_grads):
+        assert rel(g, r) <= 1.25 * rel(p, r) + 1e-3 and rel(g, r) < 0.15

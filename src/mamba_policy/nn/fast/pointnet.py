@@ -86,16 +86,19 @@ def _per_layer(spec: list, flat, with_norm: int, without: int) -> list[tuple]:
 
 def _forward_chunks(flat: Tensor, P: int, rows: int, spec: list, layers: list):
     """The pooled values of each chunk of ``rows`` points, and per chunk the kept rows, each winner's row
-    among them, and the kept rows' activations (per layer: input[, LayerNorm input, mean, rstd])."""
+    among them, and the kept rows' activations (per layer: input[, LayerNorm input, mean, rstd]). The
+    linear layers compute in ``layers``' weight dtype (bf16 under autocast), the LayerNorms in fp32."""
     pooled, chunks = [], []
+    dtype = layers[0][0].dtype
     for start in range(0, flat.shape[0], rows):
         a, acts = flat[start:start + rows], []
         for (eps, relu), w in zip(spec, layers):
+            a = a.to(dtype)
             h = F.linear(a, w[0], w[1])
             if eps is None:
                 acts.append((a,))
             else:  # the backward needs the LayerNorm's input and statistics
-                z = h
+                z = h.float()
                 h, mean, rstd = torch.native_layer_norm(z, (z.shape[-1],), w[2], w[3], eps)
                 acts.append((a, z, mean, rstd))
             a = torch.relu_(h) if relu else h
@@ -118,11 +121,15 @@ class _WinnersMaxPool(torch.autograd.Function):
     @staticmethod
     def forward(ctx, flat: Tensor, P: int, rows: int, spec: list, *params: Tensor) -> Tensor:
         layers = _per_layer(spec, params, 4, 2)  # weight, bias[, LayerNorm weight, bias]
-        # under mixed precision (autocast) the encoder stays in its weights' dtype: the hand-written
-        # backward multiplies the saved activations with those weights
-        with torch.autocast(flat.device.type, enabled=False):
-            pooled, chunks = _forward_chunks(flat.to(params[0].dtype), P, rows, spec, layers)
-        ctx.spec, ctx.chunks, ctx.n_rows = spec, chunks, flat.shape[0]
+        # under bf16 autocast the linear layers run in bf16 on bf16 copies of their weights (made once
+        # here, kept for the backward), the LayerNorms and every gradient of a parameter in fp32
+        device = flat.device.type
+        dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else params[0].dtype
+        cast = [(w[0].to(dtype), w[1].to(dtype), *w[2:]) for w in layers]
+        with torch.autocast(device, enabled=False):
+            pooled, chunks = _forward_chunks(flat, P, rows, spec, cast)
+        ctx.spec, ctx.chunks, ctx.n_rows, ctx.input_dtype = spec, chunks, flat.shape[0], flat.dtype
+        ctx.cast = cast
         ctx.save_for_backward(*params)
         return torch.cat(pooled)
 
@@ -134,10 +141,12 @@ class _WinnersMaxPool(torch.autograd.Function):
         if chunks is None:
             raise RuntimeError("the point encoder's backward ran twice (retain_graph=True); its saved "
                                "activations are freed after the first")
-        layers = _per_layer(spec, params, 4, 2)
+        layers = ctx.__dict__.pop("cast")  # the weights the forward multiplied with
+        dtype = layers[0][0].dtype
         grads = [torch.zeros_like(p) for p in params]
         grad_layers = _per_layer(spec, grads, 4, 2)
-        grad_input = grad.new_zeros(ctx.n_rows, params[0].shape[1]) if ctx.needs_input_grad[0] else None
+        grad_input = (grad.new_zeros(ctx.n_rows, params[0].shape[1], dtype=ctx.input_dtype)
+                      if ctx.needs_input_grad[0] else None)
         n0 = 0
         for kept, row, acts in chunks:
             n, feats = row.shape
@@ -152,16 +161,20 @@ class _WinnersMaxPool(torch.autograd.Function):
                 if eps is not None:
                     z, mean, rstd = act[1:]
                     g, g_gamma, g_beta = torch.ops.aten.native_layer_norm_backward(
-                        g, z, [z.shape[-1]], mean, rstd, w[2], w[3], [True, True, True])
+                        g.float(), z, [z.shape[-1]], mean, rstd, w[2], w[3], [True, True, True])
                     gw[2].add_(g_gamma), gw[3].add_(g_beta)
-                gw[0].addmm_(g.t(), a_in)
-                gw[1].add_(g.sum(dim=0))
+                g = g.to(dtype)
+                if gw[0].dtype == dtype:
+                    gw[0].addmm_(g.t(), a_in)
+                else:  # a bf16 product, summed over the chunks in fp32
+                    gw[0].add_(g.t() @ a_in)
+                gw[1].add_(g.sum(dim=0, dtype=gw[1].dtype))
                 if i > 0:
                     g = g @ w[0]
                     if spec[i - 1][1]:  # back through the previous layer's ReLU, whose output is a_in
                         g = torch.ops.aten.threshold_backward(g, a_in, 0)
                 elif grad_input is not None:
-                    grad_input.index_copy_(0, kept, g @ w[0])
+                    grad_input.index_copy_(0, kept, (g @ w[0]).to(grad_input.dtype))
         return (grad_input, None, None, None, *grads)
 
 
