@@ -204,5 +204,6 @@ class LcmSampler(DdimSampler):
 
 def make_sampler(config) -> Sampler:
     """The sampler the config names, on its scheduler (:func:`make_scheduler`)."""
-    sched = make_scheduler(config)
-    return (LcmSampler if config.sampler == "lcm" else DdimSampler)(sched, config)
+    with torch.device("cpu"):  # the schedule's tables are host numbers, also when a policy is built on meta
+        sched = make_scheduler(config)
+        return (LcmSampler if config.sampler == "lcm" else DdimSampler)(sched, config)
