@@ -234,6 +234,22 @@ def test_reduced_precision(tmp_path):
 
 
 @pytest.mark.slow
+def test_bf16(tmp_path):
+    out = run("bf16.py", "--out", str(tmp_path), cwd=tmp_path, timeout=300)
+    res = json.loads((tmp_path / "bf16_cpu.json").read_text())
+    finite(res)
+    assert set(res["train"]) == {"mamba_policy_small", "dp3_small"} and set(res["chunk"]) == {"2", "1"}
+    for e in res["train"].values():
+        assert e["fp32"]["step_ms"] > 0 and e["bf16"]["step_ms"] > 0 and e["speedup"] > 0
+        assert len(e["fp32"]["probe_gflops"]) == len(e["bf16"]["probe_gflops"]) == 1  # one probe per step
+    for modes in res["chunk"].values():
+        assert {"eager", "torch_bf16"} <= set(modes) and modes["eager"]["action_err_max"] == 0
+        assert 0 < modes["torch_bf16"]["action_err_max"] < 0.1
+    header, rows = md_table(out)
+    assert header == ["policy", "fp32 ms (× floor)", "bf16 ms (× floor)", "bf16 speed-up"] and len(rows) == 2
+
+
+@pytest.mark.slow
 def test_efficiency(tmp_path):
     run("efficiency.py", "--out", str(tmp_path), cwd=tmp_path, timeout=300)
     res = json.loads((tmp_path / "efficiency_cpu.json").read_text())
@@ -265,6 +281,20 @@ def test_noisy_camera(tmp_path):
     assert {"noise", "demos", "attempts", "record_seconds", "train_seconds", "steps", "success_rate", "ci95",
             "episodes", "eval_seconds"} <= res.keys()
     assert res["demos"] == 2 and res["attempts"] >= 2 and res["steps"] == 2 and res["episodes"] == 1
+
+
+@pytest.mark.slow
+def test_revision_pair(tmp_path):
+    """HEAD against the working tree: both sides run, their losses and actions are compared, timings tabled."""
+    if subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True).returncode != 0:
+        pytest.skip("not a git checkout")
+    out = run("revision_pair.py", "--old", "HEAD", "--json", str(tmp_path / "pair.json"), cwd=tmp_path, timeout=300)
+    res = json.loads((tmp_path / "pair.json").read_text())
+    finite(res)
+    assert {"train_step_ms", "eager_chunk_10_ms", "eager_chunk_1_ms", "torch_chunk_1_ms"} <= res["timings"].keys()
+    assert {"loss", "actions_10", "actions_1"} <= res["differences"].keys()
+    header, rows = md_table(out)
+    assert header[0] == "figure" and len(rows) == len(res["timings"])
 
 
 def test_every_script_the_docs_quote_has_a_smoke_test():
