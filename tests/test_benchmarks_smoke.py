@@ -307,3 +307,14 @@ def test_every_script_the_docs_quote_has_a_smoke_test():
     assert quoted - tested == set(), f"benchmarks the docs quote without a --smoke test: {quoted - tested}"
     for name in quoted:
         assert "--smoke" in (BENCH / f"{name}.py").read_text(), f"benchmarks/{name}.py has no --smoke"
+
+
+@pytest.mark.slow
+@needs("onnxruntime", extra="edge")
+def test_edge_latency(tmp_path):
+    out = json.loads(run("edge_latency.py", "--out", str(tmp_path / "edge.json"), cwd=tmp_path, timeout=300))
+    finite(out)
+    assert out["frame"] == [848, 480] and len(out["rows"]) == 1
+    row = out["rows"][0]
+    assert row["steps"] == 1 and row["action_err_max"] < 1e-4
+    assert 0 < row["1t_p50_ms"] <= row["1t_p95_ms"] and 0 < row["2t_p50_ms"] <= row["2t_p95_ms"]
