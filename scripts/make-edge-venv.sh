@@ -2,12 +2,10 @@
 # The robot computer's environment: a virtual environment holding only the edge runtime's dependencies
 # (pyproject's `edge` extra, no torch), at the versions the main environment has (the same wheels, from pip's
 # cache). The package itself is not installed: tests put src/ on PYTHONPATH, so the code tested is this tree's.
-# Reused while pyproject.toml is unchanged.  usage: scripts/make-edge-venv.sh MAIN_PYTHON [EDGE_VENV]
+# Reused while those requirements are unchanged.  usage: scripts/make-edge-venv.sh MAIN_PYTHON [EDGE_VENV]
 set -euo pipefail
 MAIN=${1:?usage: make-edge-venv.sh MAIN_PYTHON [EDGE_VENV]}
 VENV=${2:-.venv-edge}
-stamp=$(sha256sum pyproject.toml | cut -c1-16)
-if [ -x "$VENV/bin/python" ] && [ "$(cat "$VENV/.stamp" 2>/dev/null)" = "$stamp" ]; then exit 0; fi
 base=$("$MAIN" -c "import sys; print(sys._base_executable)")
 # the edge extra's requirements, each pinned to the main environment's version where it has one
 reqs=$("$MAIN" - <<'PY'
@@ -21,6 +19,8 @@ for req in extra + ["pytest>=8"]:
         print(req)
 PY
 )
+stamp=$(echo "$reqs" | sha256sum | cut -c1-16)
+if [ -x "$VENV/bin/python" ] && [ "$(cat "$VENV/.stamp" 2>/dev/null)" = "$stamp" ]; then exit 0; fi
 rm -rf "$VENV"
 "$base" -m venv "$VENV"
 # shellcheck disable=SC2086

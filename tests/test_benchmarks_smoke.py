@@ -318,3 +318,14 @@ def test_edge_latency(tmp_path):
     row = out["rows"][0]
     assert row["steps"] == 1 and row["action_err_max"] < 1e-4
     assert 0 < row["1t_p50_ms"] <= row["1t_p95_ms"] and 0 < row["2t_p50_ms"] <= row["2t_p95_ms"]
+
+
+@pytest.mark.slow
+@needs("onnxruntime", extra="edge")
+def test_edge_latency(tmp_path):
+    out = json.loads(run("edge_latency.py", "--out", str(tmp_path / "edge.json"), cwd=tmp_path, timeout=300))
+    finite(out)
+    assert out["frame"] == [848, 480] and len(out["rows"]) == 1
+    row = out["rows"][0]
+    assert row["steps"] == 1 and row["action_err_max"] < 1e-4
+    assert 0 < row["1t_p50_ms"] <= row["1t_p95_ms"] and 0 < row["2t_p50_ms"] <= row["2t_p95_ms"]

@@ -29,13 +29,13 @@ def _serve(args: argparse.Namespace) -> int:
     import asyncio
     import logging
 
-    from ..deploy.serve import _tls, bind
+    from ..deploy.listen import bind, tls_context
     from ..deploy.server import PolicyServer
     from ..user_files import check_int
 
     check_int("--port", args.port, 0, 65535)
     check_int("--threads", args.threads, 1, 1024)
-    ssl_context = _tls(args.tls_cert, args.tls_key)
+    ssl_context = tls_context(args.tls_cert, args.tls_key)
     sock = bind(args.host, args.port)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     token = args.token or os.environ.get("MAMBA_POLICY_TOKEN") or None
