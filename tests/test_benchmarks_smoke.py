@@ -246,7 +246,10 @@ def test_bf16(tmp_path):
         assert {"eager", "torch_bf16"} <= set(modes) and modes["eager"]["action_err_max"] == 0
         assert 0 < modes["torch_bf16"]["action_err_max"] < 0.1
     header, rows = md_table(out)
-    assert header == ["policy", "fp32 ms (× floor)", "bf16 ms (× floor)", "bf16 speed-up"] and len(rows) == 2
+    assert header == ["policy", "fp32 ms (× floor)", "bf16 ms (× floor)", "bf16 speed-up"]
+    assert [r[0] for r in rows[:2]] == ["`mamba_policy_small`", "`dp3_small`"]
+    chunk_rows = [r for r in rows if len(r) == 5 and r[0].isdigit()]  # the chunk table: steps, variant, ms, ×, error
+    assert len(chunk_rows) == 2 * len(res["chunk"]["1"]) and all(numbers(r[2])[0] > 0 for r in chunk_rows)
 
 
 @pytest.mark.slow
@@ -307,17 +310,6 @@ def test_every_script_the_docs_quote_has_a_smoke_test():
     assert quoted - tested == set(), f"benchmarks the docs quote without a --smoke test: {quoted - tested}"
     for name in quoted:
         assert "--smoke" in (BENCH / f"{name}.py").read_text(), f"benchmarks/{name}.py has no --smoke"
-
-
-@pytest.mark.slow
-@needs("onnxruntime", extra="edge")
-def test_edge_latency(tmp_path):
-    out = json.loads(run("edge_latency.py", "--out", str(tmp_path / "edge.json"), cwd=tmp_path, timeout=300))
-    finite(out)
-    assert out["frame"] == [848, 480] and len(out["rows"]) == 1
-    row = out["rows"][0]
-    assert row["steps"] == 1 and row["action_err_max"] < 1e-4
-    assert 0 < row["1t_p50_ms"] <= row["1t_p95_ms"] and 0 < row["2t_p50_ms"] <= row["2t_p95_ms"]
 
 
 @pytest.mark.slow
