@@ -2,6 +2,7 @@
 over a 10 s session; the numbers docs/viewer.md quotes. Also writes the recordings its pictures show.
 
     python benchmarks/viz_cost.py CKPT --out /tmp/viz [--hz 10] [--seconds 10]
+    python benchmarks/viz_cost.py --smoke --out /tmp/viz_smoke   # a tiny untrained checkpoint, 1 s: checks the script
 
 1. a Recorder run: MetaWorld drawer-open through its simulated depth camera, the scripted expert acting,
    recorded as real data (``OUT/recorded.zarr``, shown by ``mamba-policy view``);
@@ -64,7 +65,7 @@ class _Timed:
         self.spent += time.perf_counter() - t
 
 
-def rollout_cost(out: Path) -> dict:
+def rollout_cost(out: Path, episode_steps: int | None = None) -> dict:
     from mamba_policy.evaluate import ConstantChunkPolicy, rollout
 
     t = time.perf_counter()  # paid once per process, by the first recording (rerun, its layouts, colour maps)
@@ -78,7 +79,7 @@ def rollout_cost(out: Path) -> dict:
     rec = _Timed(RolloutRecorder(out, TASK, n_obs_steps=2))
     opened = time.perf_counter() - t
     result, _ = rollout(ConstantChunkPolicy(np.array([0.0, 0.3, 0.0, -1.0], np.float32)), TASK, 1, progress=False,
-                        viewer=rec)
+                        viewer=rec, env_kwargs={"episode_steps": episode_steps} if episode_steps else None)
     t = time.perf_counter()
     rec.inner.close()
     spent = opened + rec.spent + time.perf_counter() - t
@@ -121,15 +122,24 @@ def runner_cost(checkpoint: str, out: Path, hz: float, seconds: float) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("checkpoint", help="a MetaWorld drawer-open checkpoint for the runner session")
+    p.add_argument("checkpoint", nargs="?", help="a MetaWorld drawer-open checkpoint for the runner session")
     p.add_argument("--out", required=True, help="folder for the recordings")
     p.add_argument("--hz", type=float, default=10.0)
     p.add_argument("--seconds", type=float, default=10.0)
+    p.add_argument("--smoke", action="store_true", help="a tiny untrained checkpoint, a short recording, episode and "
+                   "session: checks the script runs (its numbers mean nothing)")
     a = p.parse_args()
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    record(out / "recorded.zarr")
-    result = {"rollout": rollout_cost(out / "rollout.rrd"),
+    if a.smoke:
+        from smoke import one_thread, tiny_checkpoint  # benchmarks/smoke.py, beside this script
+
+        one_thread()
+        a.checkpoint, a.seconds = str(tiny_checkpoint(out / "tiny_ckpt")), 1.0
+    elif not a.checkpoint:
+        p.error("give a checkpoint or --smoke")
+    record(out / "recorded.zarr", steps=8 if a.smoke else 60)
+    result = {"rollout": rollout_cost(out / "rollout.rrd", 12 if a.smoke else None),
               "runner": runner_cost(a.checkpoint, out / "runner.rrd", a.hz, a.seconds)}
     print(json.dumps(result, indent=1))
 
