@@ -253,6 +253,17 @@ def test_bf16(tmp_path):
 
 
 @pytest.mark.slow
+def test_bf16_loss(tmp_path):
+    out = run("bf16_loss.py", "--out", str(tmp_path), cwd=tmp_path, timeout=300)
+    res = json.loads((tmp_path / "bf16_loss.json").read_text())
+    finite(res)
+    assert [(r["precision"], r["seed"]) for r in res["runs"]] == [("fp32", 0), ("bf16", 0)]
+    assert all(len(r["loss"]) == res["steps"] == 10 for r in res["runs"])
+    assert (tmp_path / "bf16_loss.png").stat().st_size > 10_000
+    assert len([line for line in out.splitlines() if "mean loss of the last" in line]) == 2
+
+
+@pytest.mark.slow
 def test_efficiency(tmp_path):
     run("efficiency.py", "--out", str(tmp_path), cwd=tmp_path, timeout=300)
     res = json.loads((tmp_path / "efficiency_cpu.json").read_text())
@@ -298,6 +309,17 @@ def test_revision_pair(tmp_path):
     assert {"loss", "actions_10", "actions_1"} <= res["differences"].keys()
     header, rows = md_table(out)
     assert header[0] == "figure" and len(rows) == len(res["timings"])
+
+
+@pytest.mark.slow
+@needs("rerun", extra="viz")
+def test_viz_cost(tmp_path):
+    out = run("viz_cost.py", "--out", str(tmp_path / "viz"), cwd=tmp_path, timeout=300)
+    res = json.loads(out[out.index("{"):])
+    finite(res)
+    assert res["rollout"]["episode_steps"] == 12 and res["rollout"]["write_seconds"] > 0
+    assert res["runner"]["ticks"] >= 1 and res["runner"]["telemetry_ms_per_tick"] > 0
+    assert (tmp_path / "viz" / "rollout.rrd").is_file() and (tmp_path / "viz" / "runner.jsonl").is_file()
 
 
 def test_every_script_the_docs_quote_has_a_smoke_test():

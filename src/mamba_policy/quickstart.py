@@ -28,6 +28,16 @@ DEFAULT_TRAIN_PRESET = "quickstart"
 DEFAULT_STEPS, DEFAULT_SPACING = 1, "trailing"
 
 
+def default_precision() -> str:
+    """bf16 where the training device has it natively (a CPU with avx512_bf16 or AMX; docs/efficiency.md
+    measures the training step and the loss curves), else fp32; ``train.precision=...`` overrides it."""
+    import torch
+
+    from .precision import recommended_precision
+
+    return recommended_precision("cuda" if torch.cuda.is_available() else "cpu")
+
+
 def _plots(run_dir: Path, history: list[dict], final: dict, out: Path) -> list[str]:
     import matplotlib
 
@@ -154,7 +164,8 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     # the quickstart's sampling, then the user's overrides, then --steps/--spacing
-    default = [f"policy.num_inference_steps={DEFAULT_STEPS}", f"policy.timestep_spacing={DEFAULT_SPACING}"]
+    default = [f"policy.num_inference_steps={DEFAULT_STEPS}", f"policy.timestep_spacing={DEFAULT_SPACING}",
+               f"train.precision={default_precision()}"]
     sampling = [*([f"policy.num_inference_steps={steps}"] if steps is not None else []),
                 *([f"policy.timestep_spacing={spacing}"] if spacing is not None else [])]
     run = load_run_config(task, policy, train_preset, [f"train.seed={seed}", *default, *overrides, *sampling],
@@ -192,6 +203,7 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
         "train_job_seconds": train_done - t0, "eval_seconds": result.seconds, "baseline_seconds": const.seconds,
         "steps": summary["steps"], "sampling_steps": run.policy.num_inference_steps,
         "timestep_spacing": run.policy.timestep_spacing, "demos": run.train.demos, "batch_size": run.train.batch_size,
+        "precision": run.train.precision,
         "num_points": run.policy.num_points, "down_dims": list(run.policy.down_dims),
         "params": params, "chunk_latency_ms": latency, "eval_history": summary["eval_history"],
         "per_episode": result.per_episode, "checkpoint": str(ckpt), "versions": package_versions(),
@@ -212,7 +224,7 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
         f"- policy: {params['total'] / 1e6:.2f} M parameters (denoiser {params['denoiser'] / 1e6:.2f} M, "
         f"encoder {params['encoder']:,}), down_dims {list(run.policy.down_dims)}, {run.policy.num_points} points",
         f"- training: {summary['steps']} steps of batch {run.train.batch_size} on {run.train.demos} demos "
-        f"in {summary['train_seconds']:.0f} s",
+        f"in {summary['train_seconds']:.0f} s, {_precision_note(run.train.precision)}",
         f"- inference: {latency['p50']:.0f} ms per action chunk (p50, batch 1; p95 {latency['p95']:.0f} ms)",
         f"- total wall time: {wall:.0f} s (training job {train_done - t0:.0f} s, evaluation {result.seconds:.0f} s, "
         f"baseline {const.seconds:.0f} s)",
@@ -233,6 +245,13 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
     written = [Path(p).name for p in [*plots, media["strip"], media["video"]] if p]
     say(f"wrote {out / 'report.md'}, {out / 'report.json'} and {', '.join(written)}")
     return report
+
+
+def _precision_note(precision: str) -> str:
+    """What the report says of the training arithmetic."""
+    if precision == "bf16":
+        return "in bf16 (autocast; weights and optimizer fp32): this machine has bf16 (train.precision=fp32 to compare)"
+    return "in fp32"
 
 
 def _run(args: argparse.Namespace) -> int:
