@@ -88,7 +88,7 @@ def _precision():
         gpu = f"; GPU {'has' if device_has_bf16('cuda') else 'has no'} bf16"
     device = "cuda" if torch.cuda.is_available() else "cpu"
     return (f"{cpu}{gpu}: recommended train.precision={recommended_precision(device)} "
-            f"(bf16 also for eval/serve --precision; docs/efficiency.md)")
+            f"(batch-1 inference gains little from bf16: docs/efficiency.md, bf16)")
 
 
 def _render():
