@@ -57,11 +57,8 @@ def test_quickstart_report_shows_an_episode(tmp_path):
     saved = json.loads((Path(report["checkpoint"]) / "config.json").read_text())["policy"]
     assert (saved["num_inference_steps"], saved["timestep_spacing"]) == (2, "trailing")
     md = (tmp_path / "report.md").read_text()
-    # bf16 where this machine has it natively, and the report says which it trained in
-    from mamba_policy.precision import recommended_precision
-
-    assert report["precision"] == recommended_precision() == json.loads(
-        (tmp_path / "run" / "run.json").read_text())["train"]["precision"]
+    # fp32 unless told (bf16 did not make this recipe faster), and the report says which it trained in
+    assert report["precision"] == "fp32" == json.loads((tmp_path / "run" / "run.json").read_text())["train"]["precision"]
     assert f"demos in {report['train_seconds']:.0f} s, in {report['precision']}" in md
     assert "![frames of one evaluated episode](episode.png)" in md
     assert "training_loss.png" in md and "success_rate.png" in md

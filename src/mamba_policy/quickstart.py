@@ -27,15 +27,9 @@ DEFAULT_TRAIN_PRESET = "quickstart"
 # paper's presets keep ten; this is the quickstart's choice only, and --steps/--spacing override it.
 DEFAULT_STEPS, DEFAULT_SPACING = 1, "trailing"
 
-
-def default_precision() -> str:
-    """bf16 where the training device has it natively (a CPU with avx512_bf16 or AMX; docs/efficiency.md
-    measures the training step and the loss curves), else fp32; ``train.precision=...`` overrides it."""
-    import torch
-
-    from .precision import recommended_precision
-
-    return recommended_precision("cuda" if torch.cuda.is_available() else "cpu")
+# Training arithmetic: fp32. bf16 (train.precision=bf16) trained this small network no faster on a CPU with
+# avx512_bf16 (docs/efficiency.md, "bf16"); the paper-size presets are where it pays.
+DEFAULT_PRECISION = "fp32"
 
 
 def _plots(run_dir: Path, history: list[dict], final: dict, out: Path) -> list[str]:
@@ -165,7 +159,7 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
     out.mkdir(parents=True, exist_ok=True)
     # the quickstart's sampling, then the user's overrides, then --steps/--spacing
     default = [f"policy.num_inference_steps={DEFAULT_STEPS}", f"policy.timestep_spacing={DEFAULT_SPACING}",
-               f"train.precision={default_precision()}"]
+               f"train.precision={DEFAULT_PRECISION}"]
     sampling = [*([f"policy.num_inference_steps={steps}"] if steps is not None else []),
                 *([f"policy.timestep_spacing={spacing}"] if spacing is not None else [])]
     run = load_run_config(task, policy, train_preset, [f"train.seed={seed}", *default, *overrides, *sampling],
@@ -250,7 +244,7 @@ def run_quickstart(out: str | os.PathLike = "outputs/quickstart", task: str = DE
 def _precision_note(precision: str) -> str:
     """What the report says of the training arithmetic."""
     if precision == "bf16":
-        return "in bf16 (autocast; weights and optimizer fp32): this machine has bf16 (train.precision=fp32 to compare)"
+        return "in bf16 (train.precision=bf16: autocast, weights and optimizer fp32)"
     return "in fp32"
 
 
