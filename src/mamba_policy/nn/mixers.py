@@ -19,6 +19,7 @@ Fast paths (``nn.fast``, switched on by ``use_fast_paths``; same values and grad
 
 from __future__ import annotations
 
+import contextlib
 import math
 from dataclasses import dataclass
 
@@ -28,6 +29,23 @@ from torch import Tensor, nn
 
 # ----------------------------------------------------------------------------------------------
 # scans
+
+
+def autocast_enabled(device_type: str) -> bool:
+    """Whether autocast is on for ``device_type``; False for a device autocast does not know (the meta
+    device, on which FLOPs are counted without weights), where torch would raise instead."""
+    try:
+        return torch.is_autocast_enabled(device_type)
+    except RuntimeError:
+        return False
+
+
+def autocast_off(device_type: str):
+    """A context with autocast off on ``device_type`` (nothing to switch off on a device autocast does not know)."""
+    try:
+        return torch.autocast(device_type, enabled=False)
+    except RuntimeError:
+        return contextlib.nullcontext()
 
 
 def selective_scan(
@@ -76,8 +94,8 @@ def ssd_scan(x: Tensor, dt: Tensor, A: Tensor, B: Tensor, C: Tensor) -> Tensor:
     x: (b, L, h, p); dt: (b, L, h) positive; A: (h,) negative; B, C: (b, L, g, n) with h divisible by g.
     y_t = Σ_{s≤t} exp(Σ_{s<r≤t} dt_r·A) (C_t·B_s) dt_s x_s.
     """
-    if torch.is_autocast_enabled(x.device.type):  # fp32 inside, as the Mamba-1 scan (Mamba._ssm)
-        with torch.autocast(x.device.type, enabled=False):
+    if autocast_enabled(x.device.type):  # fp32 inside, as the Mamba-1 scan (Mamba._ssm)
+        with autocast_off(x.device.type):
             return ssd_scan(x.float(), dt.float(), A.float(), B.float(), C.float())
     b, L, h, p = x.shape
     g = B.shape[2]
@@ -177,8 +195,8 @@ class Mamba(nn.Module):
         dt, B, C = torch.split(x_proj(x), [self.dt_rank, self.d_state, self.d_state], dim=-1)  # dt: (b, L, dt_rank)
         # fp32 under bf16 autocast: dt_proj, the softplus of the step size and the recurrence, whose decays
         # exp(dt·A) compound over the steps (bf16's 8-bit mantissa would lose the state's small increments)
-        if torch.is_autocast_enabled(x.device.type):
-            with torch.autocast(x.device.type, enabled=False):
+        if autocast_enabled(x.device.type):
+            with autocast_off(x.device.type):
                 y = self._scan(x.float(), dt.float(), dt_proj, -torch.exp(A_log.float()), B.float(), C.float(), D)
         else:
             y = self._scan(x, dt, dt_proj, -torch.exp(A_log.float()), B, C, D)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from ..mixers import autocast_off
+
 
 def needs_grad(*tensors: Tensor) -> bool:
     """True when autograd records ops on any of ``tensors``; False means a derived copy may stand in for them."""
@@ -21,6 +23,6 @@ def derived_weight(module: nn.Module, name: str, sources: tuple[Tensor, ...], bu
     if hit is None or hit[0] != key:
         # in the sources' dtype even under autocast (the key names their dtype, not autocast's): a
         # later call in another precision must not find a weight cast for this one
-        with torch.no_grad(), torch.autocast(sources[0].device.type, enabled=False):
+        with torch.no_grad(), autocast_off(sources[0].device.type):
             hit = cache[name] = (key, build().detach().contiguous())  # detached: may alias the parameter
     return hit[1]

@@ -7,6 +7,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from ..encoders import PointNetXYZ, PointNetXYZRGB
+from ..mixers import autocast_enabled, autocast_off
 from . import fast_path
 
 
@@ -124,9 +125,9 @@ class _WinnersMaxPool(torch.autograd.Function):
         # under bf16 autocast the linear layers run in bf16 on bf16 copies of their weights (made once
         # here, kept for the backward), the LayerNorms and every gradient of a parameter in fp32
         device = flat.device.type
-        dtype = torch.get_autocast_dtype(device) if torch.is_autocast_enabled(device) else params[0].dtype
+        dtype = torch.get_autocast_dtype(device) if autocast_enabled(device) else params[0].dtype
         cast = [(w[0].to(dtype), w[1].to(dtype), *w[2:]) for w in layers]
-        with torch.autocast(device, enabled=False):
+        with autocast_off(device):
             pooled, chunks = _forward_chunks(flat, P, rows, spec, cast)
         ctx.spec, ctx.chunks, ctx.n_rows, ctx.input_dtype = spec, chunks, flat.shape[0], flat.dtype
         ctx.cast = cast
