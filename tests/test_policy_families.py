@@ -164,3 +164,23 @@ def test_a_family_is_one_folder_that_imports_no_other_family():
         for other, elsewhere in folders.items():
             if other != family:
                 assert not graph.chain_exists(importer=folder, imported=elsewhere, as_packages=True), (family, other)
+
+
+def test_a_checkpoint_from_before_families_loads_as_diffusion(tmp_path):
+    """config.json files written before policy families had no ``type``: they are diffusion checkpoints."""
+    import json
+
+    policy = fitted("diffusion").eval()
+    ckpt = policy.save_pretrained(tmp_path / "old")
+    meta = json.loads((ckpt / "config.json").read_text())
+    del meta["policy"]["type"]
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    loaded = load_policy(ckpt).eval()
+    assert type(loaded) is policy_class("diffusion") and loaded.config.type == "diffusion"
+    noise = torch.randn(2, 4, 4)
+    torch.testing.assert_close(loaded.predict_trajectory(_obs(), noise=noise),
+                               policy.predict_trajectory(_obs(), noise=noise), atol=0, rtol=0)
+    meta["policy"]["type"] = "consistency"
+    (ckpt / "config.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="unknown policy type 'consistency'"):
+        load_policy(ckpt)
