@@ -440,7 +440,7 @@ def _self_signed(tmp_path):
 
 
 def test_tls_serves_wss_and_the_client_verifies_the_certificate(tmp_path):
-    from mamba_policy.deploy.serve import _tls
+    from mamba_policy.deploy.listen import tls_context as _tls
 
     cert, key = _self_signed(tmp_path)
     service = PolicyService(tiny_policy(steps=1))

@@ -4,36 +4,10 @@ from __future__ import annotations
 
 import argparse
 import os
-import socket
 import sys
 
 from ..user_files import check_int
-
-
-def bind(host: str, port: int) -> socket.socket:
-    """The listening address, bound before the model loads so a busy port fails at once and clearly."""
-    family, kind, proto, _, addr = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
-    sock = socket.socket(family, kind, proto)
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-        sock.bind(addr)
-    except OSError:
-        sock.close()
-        raise
-    return sock
-
-
-def _tls(cert: str | None, key: str | None):
-    if not cert and not key:
-        return None
-    if not (cert and key):
-        raise ValueError("--tls-cert and --tls-key go together")
-    import ssl
-
-    ctx = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
-    ctx.minimum_version = ssl.TLSVersion.TLSv1_2
-    ctx.load_cert_chain(cert, key)
-    return ctx
+from .listen import bind, tls_context
 
 
 MAX_THREADS = 1024  # --threads range: 1..MAX_THREADS
@@ -45,7 +19,7 @@ def _run(args: argparse.Namespace) -> int:
     if args.threads is not None:
         check_int("--threads", args.threads, 1, MAX_THREADS)
     try:
-        ssl_context = _tls(args.tls_cert, args.tls_key)
+        ssl_context = tls_context(args.tls_cert, args.tls_key)
     except (ValueError, OSError) as err:  # ssl.SSLError is an OSError
         print(f"mamba-policy serve: cannot use the TLS certificate: {err}", file=sys.stderr)
         return 2
