@@ -87,7 +87,7 @@ class ConditionalUnet1D(nn.Module):
     @property
     def film_width(self) -> int:
         """Width of one row of :meth:`film_table`: every residual block's scale and bias."""
-        return sum(2 * blk.film.channels for blk in self.residual_blocks())
+        return 2 * sum(self._film_channels())
 
     def film_table(self, timesteps: Tensor, global_cond: Tensor) -> Tensor:
         """Every residual block's FiLM (scale ‖ bias) at each of S timesteps for a fixed condition:
