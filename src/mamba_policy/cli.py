@@ -11,6 +11,8 @@ import argparse
 import importlib
 import sys
 
+from .user_files import run_command
+
 # Order is the order shown in --help.
 COMMAND_MODULES = (
     "mamba_policy.info",
@@ -50,33 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    try:
-        return int(args.func(args) or 0)
-    except Exception as err:  # noqa: BLE001 - only bad input is turned into a message, see _is_bad_input
-        if not _is_bad_input(err):
-            raise
-        print(f"mamba-policy {args.command}: error: {_one_line(err)}", file=sys.stderr)
-        return 2
-
-
-def _is_bad_input(err: Exception) -> bool:
-    """Errors that mean the user's input (arguments, files, overrides) is wrong, not a bug: they get one
-    line and exit code 2; anything else keeps its traceback."""
-    if isinstance(err, (ValueError, OSError)):
-        return True
-    return type(err).__module__.startswith("omegaconf")  # a bad override (unknown key, wrong type)
-
-
-def _one_line(err: Exception) -> str:
-    text = " ".join(str(err).split())
-    if isinstance(err, OSError) and err.filename and str(err.filename) not in text:
-        text = f"{err.filename}: {text}"
-    return text or type(err).__name__
+    return run_command(build_parser(), argv)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,7 @@ import dataclasses
 import functools
 import math
 import re
+import sys
 import types
 import typing
 from pathlib import Path
@@ -461,3 +462,35 @@ def check_int(name: str, value, low: int, high: int) -> int:
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
         raise ValueError(f"{name} must be an integer in {low}..{high}, got {value!r}")
     return value
+
+
+def run_command(parser, argv=None) -> int:
+    """Parse ``argv`` and run the chosen subcommand's ``func``: its exit code, or 2 with the help when none is
+    chosen. Bad input (arguments, files, overrides) ends in one line naming the problem and exit code 2;
+    anything else keeps its traceback. Both the ``mamba-policy`` and the torch-free ``mamba-policy-edge``
+    commands run through here."""
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except Exception as err:  # noqa: BLE001 - only bad input is turned into a message, see _is_bad_input
+        if not _is_bad_input(err):
+            raise
+        print(f"{parser.prog} {args.command}: error: {_one_line(err)}", file=sys.stderr)
+        return 2
+
+
+def _is_bad_input(err: Exception) -> bool:
+    """Errors that mean the user's input is wrong, not a bug."""
+    if isinstance(err, (ValueError, OSError)):
+        return True
+    return type(err).__module__.startswith("omegaconf")  # a bad override (unknown key, wrong type)
+
+
+def _one_line(err: Exception) -> str:
+    text = " ".join(str(err).split())
+    if isinstance(err, OSError) and err.filename and str(err.filename) not in text:
+        text = f"{err.filename}: {text}"
+    return text or type(err).__name__

@@ -12,6 +12,8 @@ import json
 import os
 import sys
 
+from ..user_files import check_int, run_command
+
 
 def make_service(directory: str, threads: int = 1, **kw):
     """A PolicyService whose model is the exported policy in ``directory`` (its crop and camera from the
@@ -31,7 +33,6 @@ def _serve(args: argparse.Namespace) -> int:
 
     from ..deploy.listen import bind, tls_context
     from ..deploy.server import PolicyServer
-    from ..user_files import check_int
 
     check_int("--port", args.port, 0, 65535)
     check_int("--threads", args.threads, 1, 1024)
@@ -91,16 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    try:
-        return int(args.func(args) or 0)
-    except (ValueError, OSError) as err:
-        print(f"mamba-policy-edge {args.command}: error: {' '.join(str(err).split())}", file=sys.stderr)
-        return 2
+    return run_command(build_parser(), argv)
 
 
 if __name__ == "__main__":
