@@ -170,6 +170,56 @@ def test_shooting_expert_knows_the_outcome_of_its_plan():
             door.close()
 
 
+def test_shooting_noise_seed_makes_the_search_independent_of_the_episode_seed():
+    """noise_seed >= 0: every episode draws the same search noise, so the plan depends on the state only."""
+    env = AdroitEnv("adroit/pen", num_points=64, observe_point_cloud=False, episode_steps=6)
+    try:
+        def plan(config, seed):
+            env.reset(seed=4)  # the same state (and goal) every time; only the planner's seed changes
+            expert = AdroitExpert(env, config)
+            expert.reset(seed)
+            return expert.planner.plan.copy()
+
+        tiny = ShootingConfig(samples=6, knots=3, min_iterations=2, max_iterations=2)
+        fixed = dataclasses.replace(tiny, noise_seed=0)
+        assert not np.array_equal(plan(tiny, 4), plan(tiny, 5))  # the default: noise from the episode's seed
+        assert np.array_equal(plan(fixed, 4), plan(fixed, 5))
+        assert np.array_equal(plan(fixed, 4), plan(dataclasses.replace(tiny, noise_seed=0), 0))
+        assert not np.array_equal(plan(fixed, 4), plan(dataclasses.replace(tiny, noise_seed=1), 4))
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="noise_seed"):
+        ShootingConfig(noise_seed=-2)
+
+
+def test_replanning_shooting_keeps_its_past_and_still_knows_the_outcome():
+    """replan_every > 0: the rest of the plan is searched again from the episode's state. The actions already
+    taken stay, and the prediction made at the last replan is the episode's end, bit for bit."""
+    import mujoco
+
+    tiny = ShootingConfig(samples=6, knots=4, min_iterations=2, max_iterations=2, replan_every=3,
+                          replan_iterations=2)
+    env = AdroitEnv("adroit/pen", num_points=64, observe_point_cloud=False, episode_steps=8)
+    try:
+        env.reset(seed=4)
+        expert = AdroitExpert(env, tiny)
+        expert.reset(4)
+        planner, first_plan, taken = expert.planner, expert.planner.plan.copy(), []
+        for t in range(8):
+            taken.append(expert())
+            assert np.array_equal(planner.plan[: t + 1], np.stack(taken))  # the past is never rewritten
+            *_, info = env.step(taken[-1])
+        assert np.array_equal(np.stack(taken)[:3], first_plan[:3].astype(np.float32))  # before the first replan
+        state = np.empty(planner.nstate)
+        mujoco.mj_getState(env.model, env.data, state, planner.spec)
+        assert np.array_equal(state, planner.predicted_final_state)
+        assert info["episode_success"] == planner.predicted_success
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="replan_every"):
+        ShootingConfig(replan_every=-1)
+
+
 def test_mppi_settings_are_checked():
     with pytest.raises(ValueError, match="eval_points"):
         MPPIConfig(horizon=2, eval_points=3)

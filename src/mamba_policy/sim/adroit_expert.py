@@ -105,8 +105,25 @@ class ShootingConfig:
     sigma_min: float = 0.05  # ... down to this
     temperature: float = 0.05  # relative to median - min of the sample costs
     threads: int = 1  # MjData threads for mujoco.rollout
+    # -1: the search's noise depends on the episode's seed. >= 0: every episode draws the same noise, so
+    # episodes whose goals are alike take alike searches (and plans).
+    noise_seed: int = -1
+    # > 0: closed loop. Every replan_every policy steps the rest of the plan is searched again from the state
+    # the episode is in (replan_iterations rounds of `samples` perturbations of sigma_min) and replaced only
+    # by a rest predicted to cost less, so the planner corrects what executed-action noise did to the state.
+    # 0: the plan made at reset, played back open loop.
+    replan_every: int = 0
+    replan_iterations: int = 3
+    # Demos only (DemoRunner), DART: as MPPIConfig.execute_noise. With replan_every > 0 the planner corrects
+    # what the noise did; open loop it cannot.
+    execute_noise: float = 0.0
 
     def __post_init__(self) -> None:
+        check_execute_noise(self.execute_noise)
+        if self.replan_every < 0 or self.replan_iterations < 1:
+            raise ValueError(f"replan_every must be >= 0 (0: open loop) and replan_iterations >= 1: {self}")
+        if self.noise_seed < -1:
+            raise ValueError(f"noise_seed must be -1 (the episode's seed) or >= 0, got {self.noise_seed}")
         if (self.samples < 2 or self.knots < 2 or self.threads < 1 or self.min_iterations < 1
                 or self.restart_every < 1):
             raise ValueError(f"bad shooting settings: {self}")
@@ -410,16 +427,18 @@ class ShootingPlanner(_SimPlanner):
         self.predicted_final_state = np.full(self.nstate, np.nan)  # full physics state after the last step
         self._seed(seed)
 
-    def _score(self, k: int) -> tuple[float, bool, float]:
-        """Cost of sample k's rollout, whether it ends in success by the env's rule, its final cosine."""
+    def _score(self, k: int, start: int = 0, states: np.ndarray | None = None) -> tuple[float, bool, float]:
+        """Cost of sample k's rollout (of the policy steps from `start` on), whether it ends in success by
+        the env's rule, its final cosine."""
+        states = self._state_out if states is None else states
         total, ok, dropped, cos = 0.0, True, False, float("nan")
-        env_steps = self.steps * ACTION_REPEAT
+        env_steps = (self.steps - start) * ACTION_REPEAT
         for e in range(env_steps):
             # The env judges an env step by the site positions mj_step leaves behind, which are those of the
             # state before its last physics step: score that state, so the prediction is the env's verdict.
-            d = self._load(self._state_out[k, (e + 1) * self.substeps - 2])
+            d = self._load(states[k, (e + 1) * self.substeps - 2])
             ends_policy_step = (e + 1) % ACTION_REPEAT == 0
-            p = (e + 1) // ACTION_REPEAT - 1 if ends_policy_step else None
+            p = start + (e + 1) // ACTION_REPEAT - 1 if ends_policy_step else None
             cost, drop, step_cos = self.cost.step(d, p)
             total += cost
             dropped |= drop
@@ -431,8 +450,8 @@ class ShootingPlanner(_SimPlanner):
     def reset(self, seed: int) -> None:
         """Plan the episode from the env's current (just reset) state; the noise depends on `seed` only."""
         t0 = time.perf_counter()
-        self._seed(seed)
         c = self.config
+        self._seed(seed if c.noise_seed < 0 else c.noise_seed)
         hold = np.tile(self.hold_action(), (c.knots, 1))
         knots, sigma = hold, c.sigma
         best: tuple[float, np.ndarray, bool, float] | None = None
@@ -462,8 +481,33 @@ class ShootingPlanner(_SimPlanner):
         self._t = 0
         self.plan_seconds = time.perf_counter() - t0
 
+    def _replan(self) -> None:
+        """Search the rest of the plan again from the current state; keep the cheaper of old and new."""
+        c, t = self.config, self._t
+        states = np.empty((c.samples, (self.steps - t) * self.frame_skip, self.nstate))
+        interp = self.interp[t:]  # perturbations of the knots move only the actions still to come
+        best_cost, best_plan, best_ok, best_cos = float("inf"), self.plan[t:], False, float("nan")
+        for it in range(c.replan_iterations):
+            eps = c.sigma_min * self.rng.standard_normal((c.samples, c.knots, self.nu))
+            eps[0] = 0.0  # the plan as it stands is always a candidate
+            actions = np.clip(best_plan[None] + np.einsum("tk,skn->stn", interp, eps), -1.0, 1.0)
+            actions = actions.astype(np.float32).astype(np.float64)
+            self._rollout(actions, states)
+            scores = [self._score(k, t, states) for k in range(c.samples)]
+            kb = int(np.argmin([sc[0] for sc in scores]))
+            if scores[kb][0] < best_cost:
+                best_cost, best_plan, best_ok, best_cos = scores[kb][0], actions[kb].copy(), *scores[kb][1:]
+                self.predicted_final_state = states[kb, -1].copy()
+        self.plan = np.concatenate([self.plan[:t], best_plan])
+        self.predicted_success, self.predicted_cosine = best_ok, best_cos
+
     def __call__(self) -> np.ndarray:
         """The plan's next action (its last one again past the planned length)."""
+        every = self.config.replan_every
+        if every and 0 < self._t < self.steps and self._t % every == 0:
+            t0 = time.perf_counter()
+            self._replan()
+            self.plan_seconds += time.perf_counter() - t0
         action = self.plan[min(self._t, self.steps - 1)]
         self._t += 1
         return action.astype(np.float32)
@@ -527,7 +571,11 @@ def describe(task: str, c: ExpertConfig) -> str:
         return (f"whole-episode shooting on privileged MuJoCo state (mamba_policy.sim.adroit_expert, "
                 f"PenEpisodeCost): {c.samples} samples, {c.knots} knots, {c.min_iterations}-{c.max_iterations} "
                 f"iterations, sigma {c.sigma} x {c.sigma_decay}/iteration (min {c.sigma_min}), temperature "
-                f"{c.temperature} x cost spread")
+                f"{c.temperature} x cost spread"
+                + (f", the same search noise every episode (seed {c.noise_seed})" if c.noise_seed >= 0 else "")
+                + (f"; closed loop: the rest of the plan searched again every {c.replan_every} steps "
+                   f"({c.replan_iterations} rounds at sigma {c.sigma_min})" if c.replan_every else "")
+                + dart.replace("script's", "plan's"))
     return (f"MPPI on privileged MuJoCo state (mamba_policy.sim.adroit_expert, {COSTS[task].__name__}): "
             f"{c.samples} samples, horizon {c.horizon} policy steps, sigma {c.sigma}, temperature {c.temperature} "
             f"x cost spread, AR(1) noise {c.smoothing}, cost at {c.eval_points} points, action cost {c.action_cost}"
