@@ -394,6 +394,17 @@ def test_task_step_cost(tmp_path):
     assert res["rounds"] * res["steps_per_round"] == 4
 
 
+@needs("gymnasium_robotics", extra="adroit")
+def test_hammer_failures(tmp_path):
+    run("hammer_failures.py", "--json", str(tmp_path / "h.json"), cwd=tmp_path)
+    rows = {r["name"]: r for r in json.loads((tmp_path / "h.json").read_text())["rows"]}
+    finite(rows)
+    script, still = rows["script"]["summary"], rows["constant zero action"]["summary"]
+    assert script["episodes"] == still["episodes"] == 2
+    assert script["lifted"] == 2 and still["lifted"] == 0  # the script carries the hammer by step 30; zeros do not
+    assert script["median_first_aim_steps"] > 0 and script["median_closest_m"] < still["median_closest_m"]
+
+
 def test_every_script_the_docs_quote_has_a_smoke_test():
     quoted = set()
     for md in [ROOT / "README.md", *(ROOT / "docs").glob("*.md")]:
