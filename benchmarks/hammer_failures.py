@@ -4,7 +4,8 @@ Hammer succeeds when the nail is driven within 1 cm of its goal. A policy (or an
 by not lifting the hammer, by bringing the head to the wrong place, or by reaching the nail without driving
 it. This rolls episodes out and measures each: the hammer's lift, the head's closest approach to the nail
 head, and where the head sat relative to the nail over the last 30 steps (along the nail's axis, negative
-= behind its head; and across it). For expert variants it also counts the steps of the first aim phase.
+= behind its head; and across it). For the scripted expert's variants it also records the first aim phase:
+its length and the head's distance from the aim point at each of its steps (the JSON's per-episode rows).
 
     python benchmarks/hammer_failures.py --checkpoint RUN/checkpoints/last --episodes 5
     python benchmarks/hammer_failures.py --expert script script:strike_gain=0.3,strike_steps=30 \\
@@ -47,6 +48,12 @@ class Probe:
         self.places.append((along, float(np.linalg.norm(v - along * axis))))
         self.lift = max(self.lift, float(d.xpos[self.hammer][2]) - self.z0)
         self.closest = min(self.closest, float(np.linalg.norm(v)))
+
+    def distance_to_aim(self, back: float) -> float:
+        """The head's distance from the scripts' aim point, `back` m short of the nail head on its axis."""
+        d = self.d
+        aim = d.site_xpos[self.nail] - back * d.xaxis[self.axis_joint]
+        return float(np.linalg.norm(d.site_xpos[self.tool] - aim))
 
     def result(self, success: bool) -> dict:
         along, across = np.mean(self.places[-TAIL:], axis=0)
@@ -108,18 +115,21 @@ def run_expert(spec: str, noise: float, episodes: int, episode_steps: int | None
             expert.reset(s)
             probe.start()
             rng = np.random.default_rng(np.random.SeedSequence([s, 0x4A44]))
-            aim_steps, aiming_done, done, info = 0, False, False, {}
+            aim_steps, aiming_done, done, info, aim_cm = 0, False, False, {}, []
             while not done:
                 action = expert()
                 phase = getattr(expert.planner, "phase", "")
                 aiming_done |= phase == "strike"
-                aim_steps += phase == "aim" and not aiming_done
+                if phase == "aim" and not aiming_done:
+                    aim_steps += 1
+                    aim_cm.append(round(100 * probe.distance_to_aim(expert.config.back), 1))
                 if noise:
                     action = np.clip(action + noise * rng.standard_normal(action.shape), -1, 1).astype(np.float32)
                 _, _, term, trunc, info = env.step(action)
                 probe.step()
                 done = term or trunc
-            out.append({"seed": s, "first_aim_steps": aim_steps, **probe.result(info["episode_success"])})
+            out.append({"seed": s, "first_aim_steps": aim_steps, "first_aim_distance_cm": aim_cm,
+                        **probe.result(info["episode_success"])})
     finally:
         env.close()
     res = summary(out)
