@@ -163,6 +163,25 @@ def test_the_hammer_script_lifts_the_hammer_and_drives_the_nail(hammer, door):
         HammerScriptConfig(thumb=(0.5, 0.5, 0.5, 0.5, 1.5))
 
 
+def test_the_direct_hammer_strike_has_no_aim_phase_and_drives_the_nail(hammer):
+    from mamba_policy.sim.adroit_expert import describe
+
+    assert CONFIGS["hammer"] is EXPERTS["hammer"]["direct"]  # hammer's default
+    assert expert_name("hammer", CONFIGS["hammer"]) == "direct"
+    assert "straight to 0.02 m past the nail head" in describe("hammer", CONFIGS["hammer"])
+    assert "aim the head" in describe("hammer", EXPERTS["hammer"]["script"])
+    expert = AdroitExpert(hammer, CONFIGS["hammer"])
+    hammer.reset(seed=101)
+    expert.reset(101)
+    phases = []
+    for _ in range(hammer.episode_steps):
+        *_, info = hammer.step(expert())
+        if not phases or phases[-1] != expert.planner.phase:
+            phases.append(expert.planner.phase)
+    assert phases == ["descend", "grasp", "strike"]  # one strike from the grasp to the end, no aiming
+    assert info["episode_success"]  # 30 of 30 of seeds 100-129 (docs/adroit.md)
+
+
 def test_dart_noise_with_a_script_stores_the_scripts_actions():
     from mamba_policy.sim.adroit_expert import DemoRunner
 

@@ -232,14 +232,18 @@ ExpertConfig = MPPIConfig | ShootingConfig | DoorScriptConfig | HammerScriptConf
 # records which it was (its `expert` and `expert_config` attributes), so older demos stay reproducible.
 EXPERTS: dict[str, dict[str, ExpertConfig]] = {
     "door": {"mppi": MPPIConfig(samples=32, horizon=12), "script": DoorScriptConfig()},
-    "hammer": {"mppi": MPPIConfig(samples=32, horizon=12, spread="median"), "script": HammerScriptConfig()},
+    # "direct": the script with no aim phase and one strike that never ends: after the grasp the head goes
+    # straight for 2 cm past the nail head, so every action is one function of the state (docs/adroit.md).
+    "hammer": {"mppi": MPPIConfig(samples=32, horizon=12, spread="median"), "script": HammerScriptConfig(),
+               "direct": HammerScriptConfig(strike_gain=0.25, strike_steps=100, aim_tolerance=1.0, through=0.02)},
     "pen": {"shooting": ShootingConfig()},
 }
 # The expert each task's demos use unless told otherwise. Door's and hammer's are the scripted controllers: the
-# state MLP of docs/adroit.md imitates their demos and not the MPPI planner's (`collect --expert mppi` makes those).
+# state MLP of docs/adroit.md imitates their demos and not the MPPI planner's (`collect --expert mppi` makes those);
+# hammer's is the direct strike, which the paper-size policy learns where it does not learn the aimed one.
 CONFIGS: dict[str, ExpertConfig] = {
     "door": EXPERTS["door"]["script"],
-    "hammer": EXPERTS["hammer"]["script"],
+    "hammer": EXPERTS["hammer"]["direct"],
     "pen": EXPERTS["pen"]["shooting"],
 }
 
@@ -564,9 +568,12 @@ def describe(task: str, c: ExpertConfig) -> str:
                 f"IK onto the handle, grasp, turn the latch to {c.latch_goal} rad, pull, let go at {c.release_at} rad"
                 + dart)
     if isinstance(c, HammerScriptConfig):
-        return ("scripted hammer controller on privileged MuJoCo state (mamba_policy.sim.adroit_scripted): IK "
-                f"over the handle, grasp, then aim the head {c.back} m behind the nail and strike {c.through} m "
-                f"through it, {c.strike_steps} steps a strike" + dart)
+        head = ("scripted hammer controller on privileged MuJoCo state (mamba_policy.sim.adroit_scripted): IK "
+                "over the handle, grasp, then ")
+        if c.aim_tolerance >= 1.0 and c.strike_steps >= TASKS["hammer"].episode_steps:  # no aim phase, one strike
+            return head + f"drive the head straight to {c.through} m past the nail head (gain {c.strike_gain})" + dart
+        return (head + f"aim the head {c.back} m behind the nail and strike {c.through} m through it, "
+                f"{c.strike_steps} steps a strike" + dart)
     if isinstance(c, ShootingConfig):
         return (f"whole-episode shooting on privileged MuJoCo state (mamba_policy.sim.adroit_expert, "
                 f"PenEpisodeCost): {c.samples} samples, {c.knots} knots, {c.min_iterations}-{c.max_iterations} "
