@@ -59,10 +59,9 @@ EXPERIMENTS: dict[str, dict] = {
         },
     },
     "main_table_cpu": {
-        "doc": "docs/adroit.md#the-main-table-at-cpu-scale-step-counts-for-adroit",
+        "doc": "docs/results.md#main-table-at-cpu-scale",
         "commands": {
-            "sweep": "mamba-policy sweep main_table_cpu --tasks adroit/door,adroit/hammer --methods mamba_policy "
-                     "--seeds 0 --jobs 2",
+            "sweep": "mamba-policy sweep main_table_cpu --restore results/equal_compute/cells --jobs 2",
             "report": "mamba-policy report sweeps/main_table_cpu --out results/main_table_cpu "
                       "--archive results/main_table_cpu/cells",
         },

@@ -137,7 +137,7 @@ def rebuilt(tmp_path_factory):
         setattr(module, name, lambda *a, **k: None)
     try:
         out = {}
-        for exp in ("main_table-cpu", "equal_compute", "horizon-cpu"):
+        for exp in ("main_table-cpu", "equal_compute", "horizon-cpu", "main_table_cpu"):
             dest = tmp_path_factory.mktemp(exp)
             make_report(RESULTS / exp / "cells", dest)
             out[exp] = md_tables((dest / "report.md").read_text())
@@ -160,6 +160,22 @@ def test_equal_compute_view_tables_are_the_reports(rebuilt):
     assert len(views) == 2  # equal compute, equal steps
     for t in views:
         assert_matches_one(t, rebuilt["equal_compute"], "equal compute")
+
+
+def test_main_table_at_cpu_scale_tables_are_the_reports(rebuilt):
+    section = doc_sections()["Main table at CPU scale"]
+    report = [t for t in md_tables(section) if t[0][:2] in (["Method", "Hammer"], ["Task", "Method"])]
+    assert len(report) == 2  # the paper's metric and the honest metric
+    for t in report:
+        assert_matches_one(t, rebuilt["main_table_cpu"], "main table at CPU scale")
+    # the hand-made table beside the paper quotes the same pooled finals
+    (header, rows), = [t for t in md_tables(section) if "here: final, pooled" in t[0]]
+    honest = [t for t in report if t[0][0] == "Task"][0]
+    pooled = {(r[0].split("/")[-1], r[1]): r[4] for r in honest[1] if r[1].startswith("Mamba Policy (")}
+    for r in rows:
+        final = r[header.index("here: final, pooled")].replace("**", "")
+        if final:
+            assert pooled[(r[0], "Mamba Policy (47.9 M)")] == final, r
 
 
 def test_time_budget_table_is_its_cells():
