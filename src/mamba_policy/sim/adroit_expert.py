@@ -431,10 +431,19 @@ class ShootingPlanner(_SimPlanner):
         self.predicted_final_state = np.full(self.nstate, np.nan)  # full physics state after the last step
         self._seed(seed)
 
-    def _score(self, k: int, start: int = 0, states: np.ndarray | None = None) -> tuple[float, bool, float]:
+    def _evaluate(self, actions: np.ndarray, states: np.ndarray, start: int = 0
+                  ) -> tuple[np.ndarray, list[tuple[float, bool, float]], int]:
+        """Roll (K, steps - start, nu) actions out from the current state into `states` and score each: the
+        actions as rolled out, their scores and the cheapest's index. They are rounded to float32 first, as
+        the env receives them (collect stores float32): the rollout is then the episode, bit for bit."""
+        actions = actions.astype(np.float32).astype(np.float64)
+        self._rollout(actions, states)
+        scores = [self._score(k, start, states) for k in range(len(actions))]
+        return actions, scores, int(np.argmin([sc[0] for sc in scores]))
+
+    def _score(self, k: int, start: int, states: np.ndarray) -> tuple[float, bool, float]:
         """Cost of sample k's rollout (of the policy steps from `start` on), whether it ends in success by
         the env's rule, its final cosine."""
-        states = self._state_out if states is None else states
         total, ok, dropped, cos = 0.0, True, False, float("nan")
         env_steps = (self.steps - start) * ACTION_REPEAT
         for e in range(env_steps):
@@ -465,12 +474,8 @@ class ShootingPlanner(_SimPlanner):
             eps = sigma * self.rng.standard_normal((c.samples, c.knots, self.nu))
             eps[0] = 0.0  # the current mean plan is always a candidate
             samples = np.clip(knots[None] + eps, -1.0, 1.0)
-            # float32 as the env receives them (collect stores float32): the rollout is then the episode, bit for bit
-            actions = np.einsum("tk,skn->stn", self.interp, samples).astype(np.float32).astype(np.float64)
-            self._rollout(actions, self._state_out)
-            scores = [self._score(k) for k in range(c.samples)]
+            actions, scores, kb = self._evaluate(np.einsum("tk,skn->stn", self.interp, samples), self._state_out)
             costs = np.array([sc[0] for sc in scores])
-            kb = int(np.argmin(costs))
             if best is None or costs[kb] < best[0]:
                 best = (float(costs[kb]), actions[kb].copy(), scores[kb][1], scores[kb][2])
                 self.predicted_final_state = self._state_out[kb, -1].copy()
@@ -494,11 +499,8 @@ class ShootingPlanner(_SimPlanner):
         for it in range(c.replan_iterations):
             eps = c.sigma_min * self.rng.standard_normal((c.samples, c.knots, self.nu))
             eps[0] = 0.0  # the plan as it stands is always a candidate
-            actions = np.clip(best_plan[None] + np.einsum("tk,skn->stn", interp, eps), -1.0, 1.0)
-            actions = actions.astype(np.float32).astype(np.float64)
-            self._rollout(actions, states)
-            scores = [self._score(k, t, states) for k in range(c.samples)]
-            kb = int(np.argmin([sc[0] for sc in scores]))
+            actions, scores, kb = self._evaluate(
+                np.clip(best_plan[None] + np.einsum("tk,skn->stn", interp, eps), -1.0, 1.0), states, t)
             if scores[kb][0] < best_cost:
                 best_cost, best_plan, best_ok, best_cos = scores[kb][0], actions[kb].copy(), *scores[kb][1:]
                 self.predicted_final_state = states[kb, -1].copy()
